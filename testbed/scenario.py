@@ -1,0 +1,656 @@
+"""Scenario configuration: frozen dataclasses, TOML in and out, a stable content hash.
+
+A :class:`Scenario` says everything the truth side needs: orbit (TLE), time grid, environment model
+choices, spacecraft geometry and mass properties, sensors, actuators, controller gains, which
+disturbances act, the initial state, the random seed and an opaque list of anomalies (validated by
+the ``anomalies`` package, carried here uninterpreted).
+
+Units are SI and radians inside; fields that hold degrees end in ``_deg`` (or ``_deg_s``). Vectors in
+the body frame (SBC) end in ``_b`` where the frame is not obvious from the section.
+
+Bad input raises :class:`ScenarioError` naming the field (``sensors.fine_sun.sigma``), both for
+unknown keys in a TOML file and for out-of-range values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+Vec3 = tuple[float, float, float]
+
+__all__ = [
+    "ActuatorsConfig",
+    "AnomalySpec",
+    "ControllerConfig",
+    "DirectionSensorConfig",
+    "DisturbancesConfig",
+    "EnvironmentConfig",
+    "GyroConfig",
+    "InitialConfig",
+    "MagnetorquerConfig",
+    "OrbitConfig",
+    "PanelConfig",
+    "Scenario",
+    "ScenarioError",
+    "SensorsConfig",
+    "SpacecraftConfig",
+    "StarTrackerConfig",
+    "TimeConfig",
+    "WheelsConfig",
+    "dump",
+    "dumps",
+    "from_dict",
+    "load",
+    "loads",
+    "thesis",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario field is unknown, malformed or out of range; the message names the field."""
+
+
+# --------------------------------------------------------------------------------------------- checks
+def _finite(name: str, value: Any) -> None:
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{name}: must be finite, got {value!r}")
+
+
+def _positive(name: str, value: float, strict: bool = True) -> None:
+    _finite(name, value)
+    if (value <= 0.0) if strict else (value < 0.0):
+        raise ScenarioError(f"{name}: must be {'> 0' if strict else '>= 0'}, got {value!r}")
+
+
+def _unit_direction(name: str, value: Vec3) -> None:
+    _finite(name, value)
+    if len(value) != 3:
+        raise ScenarioError(f"{name}: must have 3 components, got {len(value)}")
+    if math.sqrt(sum(c * c for c in value)) < 1e-9:
+        raise ScenarioError(f"{name}: direction must be non-zero, got {value!r}")
+
+
+def _vec3(name: str, value: Vec3) -> None:
+    _finite(name, value)
+    if len(value) != 3:
+        raise ScenarioError(f"{name}: must have 3 components, got {len(value)}")
+
+
+# --------------------------------------------------------------------------------------------- sections
+@dataclass(frozen=True)
+class OrbitConfig:
+    """Orbit as a two-line element set (SGP4, WGS-72). The onboard TLE defaults to the truth TLE."""
+
+    tle_line1: str
+    tle_line2: str
+    onboard_tle_line1: str | None = None
+    onboard_tle_line2: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.onboard_tle_line1 is None) != (self.onboard_tle_line2 is None):
+            raise ScenarioError("orbit.onboard_tle_line1/onboard_tle_line2: give both or neither")
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """Time grid: step ``dt_s``, RK4 ``substeps`` per step, length in orbits or seconds.
+
+    ``start_jd`` (UTC Julian date) defaults to the TLE epoch. At most one of ``n_orbits`` and
+    ``duration_s`` sets the length (neither: one orbit); one orbit is the TLE's mean-motion period
+    rounded to whole steps (5,671 steps for the thesis preset).
+    """
+
+    dt_s: float = 1.0
+    substeps: int = 10
+    n_orbits: float | None = None
+    duration_s: float | None = None
+    start_jd: float | None = None
+
+    def __post_init__(self) -> None:
+        _positive("time.dt_s", self.dt_s)
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ScenarioError(f"time.substeps: must be an integer >= 1, got {self.substeps!r}")
+        if self.n_orbits is not None and self.duration_s is not None:
+            raise ScenarioError("time.n_orbits/time.duration_s: give at most one of them")
+        if self.n_orbits is not None:
+            _positive("time.n_orbits", self.n_orbits)
+        if self.duration_s is not None:
+            _positive("time.duration_s", self.duration_s)
+        if self.start_jd is not None:
+            _finite("time.start_jd", self.start_jd)
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    """Environment model choices (truth versus onboard; DESIGN.md "Truth and onboard models").
+
+    ``igrf_truth_max_degree`` ``None`` means the full IGRF degree (13). ``external_field_nT`` is the
+    amplitude of a seeded, slowly varying external field added to the truth only.
+    """
+
+    igrf_truth_max_degree: int | None = None
+    igrf_onboard_max_degree: int = 10
+    external_field_nT: float = 0.0
+    eclipse_model: Literal["cylindrical", "conical"] = "cylindrical"
+    halve_density_in_eclipse: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("igrf_truth_max_degree", "igrf_onboard_max_degree"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or not 1 <= v <= 13):
+                raise ScenarioError(f"environment.{name}: must be an integer in 1..13, got {v!r}")
+        _positive("environment.external_field_nT", self.external_field_nT, strict=False)
+        if self.eclipse_model not in ("cylindrical", "conical"):
+            raise ScenarioError(
+                f"environment.eclipse_model: must be 'cylindrical' or 'conical', got {self.eclipse_model!r}"
+            )
+
+
+@dataclass(frozen=True)
+class PanelConfig:
+    """A flat deployed solar panel: a rectangle in the body frame.
+
+    ``center_m`` is its centre, ``normal_b`` the outward normal of its active (cell) face, ``u_axis_b`` the
+    in-plane direction of its first side ``size_m[0]``; the second side is along ``normal × u``.
+    ``current_max_A`` is the loop current at full normal illumination (thesis Eq 5.14, I_max).
+    """
+
+    name: str
+    center_m: Vec3
+    normal_b: Vec3
+    u_axis_b: Vec3
+    size_m: tuple[float, float] = (0.3, 0.3)
+    current_max_A: float = 0.45
+
+    def __post_init__(self) -> None:
+        p = f"spacecraft.panels[{self.name}]"
+        _vec3(f"{p}.center_m", self.center_m)
+        _unit_direction(f"{p}.normal_b", self.normal_b)
+        _unit_direction(f"{p}.u_axis_b", self.u_axis_b)
+        n = np.asarray(self.normal_b) / np.linalg.norm(self.normal_b)
+        u = np.asarray(self.u_axis_b) / np.linalg.norm(self.u_axis_b)
+        if abs(float(n @ u)) > 1e-6:
+            raise ScenarioError(f"{p}.u_axis_b: must be perpendicular to normal_b")
+        if len(self.size_m) != 2:
+            raise ScenarioError(f"{p}.size_m: must have 2 components")
+        for s in self.size_m:
+            _positive(f"{p}.size_m", s)
+        _positive(f"{p}.current_max_A", self.current_max_A, strict=False)
+
+
+def _thesis_panels() -> tuple[PanelConfig, ...]:
+    return (
+        PanelConfig("panel_px", (0.30, 0.0, -0.2), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)),
+        PanelConfig("panel_mx", (-0.30, 0.0, -0.2), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)),
+    )
+
+
+@dataclass(frozen=True)
+class SpacecraftConfig:
+    """Mass properties and geometry: a box body centred on the centre of mass plus flat panels."""
+
+    mass_kg: float = 20.0
+    inertia_kg_m2: tuple[Vec3, Vec3, Vec3] = ((0.4, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, 0.0, 0.3))
+    body_size_m: Vec3 = (0.3, 0.3, 0.4)
+    panels: tuple[PanelConfig, ...] = field(default_factory=_thesis_panels)
+
+    def __post_init__(self) -> None:
+        _positive("spacecraft.mass_kg", self.mass_kg)
+        J = np.asarray(self.inertia_kg_m2, dtype=float)
+        if J.shape != (3, 3):
+            raise ScenarioError(f"spacecraft.inertia_kg_m2: must be 3x3, got shape {J.shape}")
+        _finite("spacecraft.inertia_kg_m2", J)
+        if not np.allclose(J, J.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(J).max())):
+            raise ScenarioError("spacecraft.inertia_kg_m2: must be symmetric")
+        if np.linalg.eigvalsh(J).min() <= 0.0:
+            raise ScenarioError("spacecraft.inertia_kg_m2: must be positive definite")
+        _vec3("spacecraft.body_size_m", self.body_size_m)
+        for s in self.body_size_m:
+            _positive("spacecraft.body_size_m", s)
+        names = [p.name for p in self.panels]
+        if len(set(names)) != len(names):
+            raise ScenarioError(f"spacecraft.panels: names must be unique, got {names}")
+
+    @property
+    def inertia(self) -> np.ndarray:
+        """Inertia matrix J (kg·m²) about the centre of mass in SBC, shape (3, 3)."""
+        return np.asarray(self.inertia_kg_m2, dtype=float)
+
+
+@dataclass(frozen=True)
+class DirectionSensorConfig:
+    """A unit-vector sensor: measured = normalise(true + N(0, σ² I₃)).
+
+    ``boresight_b`` and ``fov_half_deg`` define its field of view (``fov_half_deg = 180`` means
+    unlimited); ``active_size_m`` is the size of its active area (sun sensors: for the reflection model),
+    perpendicular to the boresight.
+    """
+
+    enabled: bool = True
+    sigma: float = 1e-3
+    position_m: Vec3 = (0.0, 0.0, 0.0)
+    boresight_b: Vec3 = (0.0, 0.0, 1.0)
+    fov_half_deg: float = 180.0
+    active_size_m: tuple[float, float] = (0.0, 0.0)
+
+    def _check(self, prefix: str) -> None:
+        _positive(f"{prefix}.sigma", self.sigma, strict=False)
+        _vec3(f"{prefix}.position_m", self.position_m)
+        _unit_direction(f"{prefix}.boresight_b", self.boresight_b)
+        _finite(f"{prefix}.fov_half_deg", self.fov_half_deg)
+        if not 0.0 < self.fov_half_deg <= 180.0:
+            raise ScenarioError(f"{prefix}.fov_half_deg: must be in (0, 180], got {self.fov_half_deg!r}")
+        for s in self.active_size_m:
+            _positive(f"{prefix}.active_size_m", s, strict=False)
+
+
+@dataclass(frozen=True)
+class StarTrackerConfig:
+    """Star tracker: a full-attitude sensor with a small rotation-vector noise σ (rad, per axis)."""
+
+    enabled: bool = False
+    sigma: float = 1e-4
+    boresight_b: Vec3 = (0.0, 1.0, 0.0)
+    fov_half_deg: float = 10.0
+    sun_exclusion_deg: float = 40.0
+    earth_exclusion_deg: float = 20.0
+
+    def _check(self, prefix: str) -> None:
+        _positive(f"{prefix}.sigma", self.sigma, strict=False)
+        _unit_direction(f"{prefix}.boresight_b", self.boresight_b)
+        for name in ("fov_half_deg", "sun_exclusion_deg", "earth_exclusion_deg"):
+            v = getattr(self, name)
+            _finite(f"{prefix}.{name}", v)
+            if not 0.0 <= v <= 180.0:
+                raise ScenarioError(f"{prefix}.{name}: must be in [0, 180], got {v!r}")
+
+
+@dataclass(frozen=True)
+class GyroConfig:
+    """Rate gyro: white noise (rad/s per sample), bias random walk (rad/s/√s), initial bias bound (rad/s)."""
+
+    enabled: bool = False
+    sigma_rad_s: float = 1e-4
+    bias_walk_rad_s_sqrt_s: float = 1e-6
+    initial_bias_max_rad_s: float = 1e-3
+
+    def _check(self, prefix: str) -> None:
+        for name in ("sigma_rad_s", "bias_walk_rad_s_sqrt_s", "initial_bias_max_rad_s"):
+            _positive(f"{prefix}.{name}", getattr(self, name), strict=False)
+
+
+def _fine_sun() -> DirectionSensorConfig:
+    return DirectionSensorConfig(True, 1e-3, (0.15, 0.0, 0.186), (0.940, 0.0, 0.342), 80.0, (0.028, 0.023))
+
+
+def _coarse_sun() -> DirectionSensorConfig:
+    return DirectionSensorConfig(True, 3e-3, (-0.15, 0.0, 0.186), (-0.940, 0.0, 0.342), 80.0, (0.028, 0.023))
+
+
+def _nadir() -> DirectionSensorConfig:
+    return DirectionSensorConfig(True, 7e-3, (0.0, 0.0, 0.2), (0.0, 0.0, 1.0), 75.0)
+
+
+def _magnetometer() -> DirectionSensorConfig:
+    return DirectionSensorConfig(True, 1e-2, (0.1, 0.1, 0.133), (0.0, 0.0, 1.0), 180.0)
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """The sensor suite (SCENARIO.md "Sensors"); the thesis preset has no star tracker and no gyro."""
+
+    fine_sun: DirectionSensorConfig = field(default_factory=_fine_sun)
+    coarse_sun: DirectionSensorConfig = field(default_factory=_coarse_sun)
+    nadir: DirectionSensorConfig = field(default_factory=_nadir)
+    magnetometer: DirectionSensorConfig = field(default_factory=_magnetometer)
+    star_tracker: StarTrackerConfig = field(default_factory=StarTrackerConfig)
+    gyro: GyroConfig = field(default_factory=GyroConfig)
+    tachometer_sigma_Nms: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ("fine_sun", "coarse_sun", "nadir", "magnetometer", "star_tracker", "gyro"):
+            getattr(self, name)._check(f"sensors.{name}")
+        _positive("sensors.tachometer_sigma_Nms", self.tachometer_sigma_Nms, strict=False)
+
+
+@dataclass(frozen=True)
+class WheelsConfig:
+    """Reaction wheels (Sinclair RW-0.06 in the preset): one row of ``axes_b``/``positions_m`` per wheel."""
+
+    axes_b: tuple[Vec3, ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    positions_m: tuple[Vec3, ...] = ((0.05, 0.0, 0.0), (0.0, 0.05, 0.0), (0.0, 0.0, 0.05))
+    inertia_kg_m2: float = 88.1e-6
+    h_max_Nms: float = 0.06
+    torque_max_Nm: float = 0.005
+    static_imbalance_kg_m: float = 2.08e-7
+    dynamic_imbalance_kg_m2: float = 2.08e-9
+
+    def __post_init__(self) -> None:
+        if len(self.axes_b) != len(self.positions_m):
+            raise ScenarioError("actuators.wheels.positions_m: need one position per axis in axes_b")
+        for i, a in enumerate(self.axes_b):
+            _unit_direction(f"actuators.wheels.axes_b[{i}]", a)
+        for i, p in enumerate(self.positions_m):
+            _vec3(f"actuators.wheels.positions_m[{i}]", p)
+        for name in ("inertia_kg_m2", "h_max_Nms", "torque_max_Nm"):
+            _positive(f"actuators.wheels.{name}", getattr(self, name))
+        for name in ("static_imbalance_kg_m", "dynamic_imbalance_kg_m2"):
+            _positive(f"actuators.wheels.{name}", getattr(self, name), strict=False)
+
+
+@dataclass(frozen=True)
+class MagnetorquerConfig:
+    """Magnetorquers along ``axes_b`` with a dipole limit (A·m²) each."""
+
+    axes_b: tuple[Vec3, ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    m_max_Am2: float = 0.2
+
+    def __post_init__(self) -> None:
+        for i, a in enumerate(self.axes_b):
+            _unit_direction(f"actuators.magnetorquers.axes_b[{i}]", a)
+        _positive("actuators.magnetorquers.m_max_Am2", self.m_max_Am2)
+
+
+@dataclass(frozen=True)
+class ActuatorsConfig:
+    """Reaction wheels and magnetorquers."""
+
+    wheels: WheelsConfig = field(default_factory=WheelsConfig)
+    magnetorquers: MagnetorquerConfig = field(default_factory=MagnetorquerConfig)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Quaternion-feedback gains (thesis Eq 4.13–4.14) and momentum dumping (Eq 4.18–4.19).
+
+    ``Kp = 2 ωn²``, ``Kd = 2 ζ ωn``; the preset ``ωn = 1/(150·0.707)`` rad/s. Dumping starts
+    ``dump_delay_s`` after the switch to nadir pointing. ``sun_axis_b`` is the body axis pointed at the sun
+    (the panels' active face, +z).
+    """
+
+    omega_n_rad_s: float = 1.0 / (150.0 * 0.707)
+    zeta: float = 0.707
+    k_w: float = 2e-3
+    h_ref_Nms: Vec3 = (0.0, 0.0, 0.0)
+    dump_delay_s: float = 200.0
+    sun_axis_b: Vec3 = (0.0, 0.0, 1.0)
+    normal_axis_b: Vec3 = (0.0, 1.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _positive("controller.omega_n_rad_s", self.omega_n_rad_s)
+        _positive("controller.zeta", self.zeta)
+        _positive("controller.k_w", self.k_w, strict=False)
+        _vec3("controller.h_ref_Nms", self.h_ref_Nms)
+        _positive("controller.dump_delay_s", self.dump_delay_s, strict=False)
+        _unit_direction("controller.sun_axis_b", self.sun_axis_b)
+        _unit_direction("controller.normal_axis_b", self.normal_axis_b)
+        a = np.asarray(self.sun_axis_b) / np.linalg.norm(self.sun_axis_b)
+        b = np.asarray(self.normal_axis_b) / np.linalg.norm(self.normal_axis_b)
+        if abs(float(a @ b)) > 1e-6:
+            raise ScenarioError("controller.normal_axis_b: must be perpendicular to controller.sun_axis_b")
+
+
+@dataclass(frozen=True)
+class DisturbancesConfig:
+    """Which disturbance torques act on the truth (thesis Ch. 3.3), and the aerodynamic coefficients."""
+
+    gravity_gradient: bool = True
+    gyroscopic: bool = True
+    aerodynamic: bool = True
+    wheel_imbalance: bool = False
+    sigma_t: float = 0.8
+    sigma_n: float = 0.8
+    exit_velocity_ratio: float = 0.8
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_t", "sigma_n"):
+            v = getattr(self, name)
+            _finite(f"disturbances.{name}", v)
+            if not 0.0 <= v <= 1.0:
+                raise ScenarioError(f"disturbances.{name}: must be in [0, 1], got {v!r}")
+        _positive("disturbances.exit_velocity_ratio", self.exit_velocity_ratio, strict=False)
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    """Initial truth state and the seeded initial estimation error (SCENARIO.md)."""
+
+    q_bo: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 0.0)
+    omega_bo_b_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    wheel_momentum_Nms: tuple[float, ...] = (0.0, 0.0, 0.0)
+    estimate_attitude_error_deg: float = 5.0
+    estimate_rate_error_deg_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        _finite("initial.q_bo", self.q_bo)
+        if len(self.q_bo) != 4 or abs(math.sqrt(sum(c * c for c in self.q_bo)) - 1.0) > 1e-6:
+            raise ScenarioError(f"initial.q_bo: must be a unit quaternion [q1, q2, q3, q4], got {self.q_bo!r}")
+        _vec3("initial.omega_bo_b_rad_s", self.omega_bo_b_rad_s)
+        _finite("initial.wheel_momentum_Nms", self.wheel_momentum_Nms)
+        _positive("initial.estimate_attitude_error_deg", self.estimate_attitude_error_deg, strict=False)
+        _positive("initial.estimate_rate_error_deg_s", self.estimate_rate_error_deg_s, strict=False)
+
+
+@dataclass(frozen=True)
+class AnomalySpec:
+    """One ``[[anomalies]]`` table: a registry name and its parameters, carried uninterpreted.
+
+    ``params`` is a sorted tuple of ``(key, value)`` pairs (lists frozen to tuples) so the spec is hashable.
+    """
+
+    name: str
+    params: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def from_mapping(cls, mapping: dict[str, Any], where: str = "anomalies") -> AnomalySpec:
+        if "name" not in mapping or not isinstance(mapping["name"], str):
+            raise ScenarioError(f"{where}.name: every anomaly needs a string 'name'")
+        params = tuple(sorted((k, _freeze(v)) for k, v in mapping.items() if k != "name"))
+        return cls(mapping["name"], params)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Parameters as a plain dict (without the name)."""
+        return {k: _thaw(v) for k, v in self.params}
+
+
+def _freeze(v: Any) -> Any:
+    if isinstance(v, list | tuple):
+        return tuple(_freeze(x) for x in v)
+    if isinstance(v, dict):
+        return tuple(sorted((k, _freeze(x)) for k, x in v.items()))
+    return v
+
+
+def _thaw(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_thaw(x) for x in v]
+    return v
+
+
+THESIS_TLE = (
+    "1 99999U 17001A   17171.64600000  .00000000  00000-0  19400-4 0  9995",
+    "2 99999  97.4000 275.0000 0000920  57.4000  29.3000 15.23550000    14",
+)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """The whole truth-side configuration. ``Scenario()`` is the thesis preset (SCENARIO.md)."""
+
+    name: str = "thesis"
+    seed: int = 0
+    orbit: OrbitConfig = field(default_factory=lambda: OrbitConfig(*THESIS_TLE))
+    time: TimeConfig = field(default_factory=TimeConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    spacecraft: SpacecraftConfig = field(default_factory=SpacecraftConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    actuators: ActuatorsConfig = field(default_factory=ActuatorsConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    disturbances: DisturbancesConfig = field(default_factory=DisturbancesConfig)
+    initial: InitialConfig = field(default_factory=InitialConfig)
+    anomalies: tuple[AnomalySpec, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ScenarioError(f"seed: must be a non-negative integer, got {self.seed!r}")
+        n_w = len(self.actuators.wheels.axes_b)
+        if len(self.initial.wheel_momentum_Nms) != n_w:
+            raise ScenarioError(
+                f"initial.wheel_momentum_Nms: need {n_w} values (one per wheel), "
+                f"got {len(self.initial.wheel_momentum_Nms)}"
+            )
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with top-level fields replaced (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (TOML-ready: no ``None`` values, tuples as lists)."""
+        return _to_plain(self)
+
+    def content_hash(self) -> str:
+        """Stable SHA-256 (hex, 16 chars) of the canonical JSON of :meth:`to_dict`."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _to_plain(obj: Any) -> Any:
+    if isinstance(obj, AnomalySpec):
+        return {"name": obj.name, **obj.as_dict()}
+    if dataclasses.is_dataclass(obj):
+        out = {}
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if v is None:
+                continue
+            out[f.name] = _to_plain(v)
+        return out
+    if isinstance(obj, tuple | list):
+        return [_to_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# --------------------------------------------------------------------------------------------- TOML
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        non_none = [a for a in args if a is not type(None)]
+        last: Exception | None = None
+        for a in non_none:
+            try:
+                return _convert(a, value, where)
+            except ScenarioError as exc:
+                last = exc
+        raise last if last else ScenarioError(f"{where}: bad value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ScenarioError(f"{where}: must be one of {list(args)}, got {value!r}")
+        return value
+    if tp is AnomalySpec:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where}: must be a table")
+        return AnomalySpec.from_mapping(value, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where}: must be a table, got {type(value).__name__}")
+        return _build(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ScenarioError(f"{where}: must be an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ScenarioError(f"{where}: must have {len(args)} elements, got {len(value)}")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{where}: must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: must be an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{where}: must be a string, got {value!r}")
+        return value
+    raise ScenarioError(f"{where}: unsupported field type {tp!r}")
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ScenarioError(f"{prefix}{unknown[0]}: unknown field (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for key, value in data.items():
+        sub = f"{where}.{key}" if where else key
+        kwargs[key] = _convert(hints[key], value, sub)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a required field is missing
+        raise ScenarioError(f"{where or 'scenario'}: {exc}") from exc
+
+
+def from_dict(data: dict[str, Any]) -> Scenario:
+    """Build a :class:`Scenario` from a nested dict; missing sections or fields take the preset values."""
+    return _build(Scenario, data, "")
+
+
+def loads(text: str) -> Scenario:
+    """Parse a scenario from TOML text."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario TOML: {exc}") from exc
+    return from_dict(data)
+
+
+def load(path: str | Path) -> Scenario:
+    """Read a scenario TOML file (unknown or out-of-range fields raise :class:`ScenarioError`)."""
+    return loads(Path(path).read_text())
+
+
+def dumps(scenario: Scenario) -> str:
+    """TOML text of a scenario (round-trips through :func:`loads`)."""
+    import tomli_w
+
+    return tomli_w.dumps(scenario.to_dict())
+
+
+def dump(scenario: Scenario, path: str | Path) -> None:
+    """Write a scenario to a TOML file."""
+    Path(path).write_text(dumps(scenario))
+
+
+def thesis(**time_changes: Any) -> Scenario:
+    """The thesis preset; keyword arguments replace :class:`TimeConfig` fields (e.g. ``n_orbits=0.2``)."""
+    s = Scenario()
+    if time_changes:
+        s = s.replace(time=dataclasses.replace(s.time, **time_changes))
+    return s
