@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 __all__ = [
+    "angle_between_attitudes_deg",
     "attitude_error",
     "dcm_to_euler",
     "dcm_to_quat",
@@ -40,7 +41,6 @@ __all__ = [
     "quat_to_rotvec",
     "rotvec_to_quat",
     "skew",
-    "angle_between_attitudes_deg",
 ]
 
 
@@ -189,12 +189,12 @@ def omega_matrix(omega: ArrayLike) -> FloatArray:
     """Kinematics matrix Ω of thesis Eq 4.5, ``q̇ = ½ Ω(ω) q``; shape (..., 3) -> (..., 4, 4)."""
     w = _as_float(omega)
     wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    O = np.zeros((*w.shape[:-1], 4, 4))
-    O[..., 0, 1], O[..., 0, 2], O[..., 0, 3] = wz, -wy, wx
-    O[..., 1, 0], O[..., 1, 2], O[..., 1, 3] = -wz, wx, wy
-    O[..., 2, 0], O[..., 2, 1], O[..., 2, 3] = wy, -wx, wz
-    O[..., 3, 0], O[..., 3, 1], O[..., 3, 2] = -wx, -wy, -wz
-    return O
+    om = np.zeros((*w.shape[:-1], 4, 4))
+    om[..., 0, 1], om[..., 0, 2], om[..., 0, 3] = wz, -wy, wx
+    om[..., 1, 0], om[..., 1, 2], om[..., 1, 3] = -wz, wx, wy
+    om[..., 2, 0], om[..., 2, 1], om[..., 2, 3] = wy, -wx, wz
+    om[..., 3, 0], om[..., 3, 1], om[..., 3, 2] = -wx, -wy, -wz
+    return om
 
 
 def quat_propagate(q: ArrayLike, omega: ArrayLike, dt_s: float) -> FloatArray:

@@ -30,7 +30,7 @@ from testbed.kernels import dcm_from_quat, quat_from_dcm, quat_product
 from testbed.scenario import ControllerConfig
 from testbed.vec3 import cross, dot, norm
 
-__all__ = ["MODE_NADIR", "MODE_SUN", "Controller", "ControlOutput", "sun_following_dcm"]
+__all__ = ["MODE_NADIR", "MODE_SUN", "ControlOutput", "Controller", "sun_following_dcm"]
 
 MODE_NADIR = 0
 MODE_SUN = 1

@@ -31,11 +31,11 @@ from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["orc_dcm", "efc_dcm", "orbit_rate", "normalize"]
+__all__ = ["efc_dcm", "normalize", "orbit_rate", "orc_dcm"]
 
 
 def normalize(v: ArrayLike, name: str = "vector") -> FloatArray:
-    """Unit vector(s) along ``v`` (shape (..., 3)); raises ``ValueError`` naming ``name`` on a zero or non-finite one."""
+    """Unit vector(s) along ``v``, shape (..., 3); ``ValueError`` naming ``name`` on a zero or non-finite one."""
     v = np.asarray(v, dtype=np.float64)
     n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
     if not np.all(np.isfinite(n)) or np.any(n == 0.0):

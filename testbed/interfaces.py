@@ -193,11 +193,13 @@ class StepState:
 class PlantInput:
     """What reaches the plant in one step, for the plant-side anomaly hooks to change in place.
 
-    ``wheel_torque_Nm`` (n_w,) applied motor torques; ``extra_dipole_b_Am2`` (3,) a dipole added to the
-    magnetorquers' (e.g. the solar panels'); ``extra_torque_b_Nm`` (3,) any other torque on the body.
+    ``wheel_torque_Nm`` (n_w,) applied motor torques; ``coil_dipole_b_Am2`` (3,) the magnetorquers' dipole after
+    saturation; ``extra_dipole_b_Am2`` (3,) a dipole added to it (e.g. the solar panels'); ``extra_torque_b_Nm``
+    (3,) any other torque on the body.
     """
 
     wheel_torque_Nm: np.ndarray
+    coil_dipole_b_Am2: np.ndarray
     extra_dipole_b_Am2: np.ndarray
     extra_torque_b_Nm: np.ndarray
 

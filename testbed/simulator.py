@@ -26,12 +26,12 @@ import numpy as np
 from testbed import __version__ as testbed_version
 from testbed.actuators import Magnetorquers, ReactionWheels
 from testbed.attitude import dcm_to_quat, quat_conj, quat_mul, quat_normalize, quat_to_dcm
-from testbed.kernels import dcm_from_quat, quat_product
 from testbed.controller import Controller
 from testbed.disturbances import OMEGA_EARTH_RAD_S, aerodynamic_torque, gravity_gradient_torque, surfaces_of
 from testbed.dynamics import MU_EARTH_M3_S2, rk4_step, wheel_radial_axes
 from testbed.environment import Environment, precompute
 from testbed.interfaces import DIRECTION_SENSORS, Commands, Controls, Measurements, PlantInput, StepState
+from testbed.kernels import dcm_from_quat, quat_product
 from testbed.scenario import Scenario, dumps
 from testbed.sensors import DirectionSensor, SensorNoise, mount_face_normal, star_tracker_measurement
 from testbed.telemetry import Telemetry
@@ -101,7 +101,8 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     noise = SensorNoise(scenario.sensors, N, W, ss_sensors, dt)
     scfg = scenario.sensors
     sensors = {
-        "sun_fine": DirectionSensor("sun_fine", scfg.fine_sun, mount_face_normal(scfg.fine_sun.position_m, sc.body_size_m)),
+        "sun_fine": DirectionSensor("sun_fine", scfg.fine_sun,
+                                    mount_face_normal(scfg.fine_sun.position_m, sc.body_size_m)),
         "sun_coarse": DirectionSensor("sun_coarse", scfg.coarse_sun,
                                       mount_face_normal(scfg.coarse_sun.position_m, sc.body_size_m)),
         "nadir": DirectionSensor("nadir", scfg.nadir),
@@ -129,6 +130,9 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     omega_e = np.array([0.0, 0.0, OMEGA_EARTH_RAD_S])
     v_rel_i = np.cross(omega_e, env.r_i_m) - env.v_i_m_s  # atmosphere relative to spacecraft, Eq 3.22
     eclipse = np.asarray(env.eclipse, dtype=bool)
+    # Hermite interpolation at RK4 stages needs the derivative of the SGP4 position; SGP4's own velocity differs
+    # from it by up to a few cm/s (sub-mm interpolation only with the derivative, testbed.environment)
+    rdot = env.rdot_i_m_s
     eclipse_ref = eclipse  # modelled flag: same sun model and (by default) the same TLE onboard
     refs = {"ref_sun_o": env.sun_o_ref, "ref_nadir_o": np.tile([0.0, 0.0, 1.0], (N, 1)),
             "ref_mag_o": env.mag_o_ref_T / np.linalg.norm(env.mag_o_ref_T, axis=1, keepdims=True)}
@@ -153,7 +157,8 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         "gyro": z(3, fill=np.nan),
         "wheel_h_meas": z(W),
         "wheel_torque_cmd": z(W), "wheel_torque_applied": z(W),
-        "dipole_cmd_b": z(3), "dipole_extra_b": z(3), "magnetic_torque_b": z(3), "aero_torque_b": z(3),
+        "dipole_cmd_b": z(3), "dipole_applied_b": z(3), "dipole_extra_b": z(3),
+        "magnetic_torque_b": z(3), "aero_torque_b": z(3),
         "gg_torque_b": z(3),
         "mode": np.zeros(N, dtype=np.int8), "q_c": z(4),
     }
@@ -176,7 +181,6 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     theta_w = np.zeros(W)
     sigma = {s: sensors[s].sigma for s in DIRECTION_SENSORS}
     ctrl_prev = Controls(np.zeros(3), np.zeros(3), np.zeros(3))
-    zeros3 = np.zeros(3)
     torque_w = np.zeros(W)
 
     for k in range(N):
@@ -267,7 +271,7 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
 
         # ---------------- actuators and plant-side anomalies
         torque_w = wheels.saturate(tau_cmd, h_w)
-        plant = PlantInput(torque_w, np.zeros(3), np.zeros(3))
+        plant = PlantInput(torque_w, dip, np.zeros(3), np.zeros(3))
         if plant_hooks:
             st = state if truth_hooks else StepState(
                 k, A_bo, q_bi, w, h_w, sun_b, nadir_b, A_bo @ moon_o[k], mag_b, ecl,
@@ -275,7 +279,9 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
             for hk in plant_hooks:
                 hk.plant_side(k, st, plant)
         torque_w = np.asarray(plant.wheel_torque_Nm, dtype=float)
+        dip = np.asarray(plant.coil_dipole_b_Am2, dtype=float)
         a["wheel_torque_applied"][k] = torque_w
+        a["dipole_applied_b"][k] = dip
         a["dipole_extra_b"][k] = plant.extra_dipole_b_Am2
         n_mag = Magnetorquers.torque(dip + plant.extra_dipole_b_Am2, mag_b)
         a["magnetic_torque_b"][k] = n_mag
@@ -291,8 +297,7 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         # ---------------- dynamics to k + 1
         if k + 1 < N:
             rk4_step(q_bi, w, h_w, theta_w, dt, scenario.time.substeps, J, Jinv, wheels.axes_b, torque_w,
-                     n_ext if n_ext is not zeros3 else zeros3, env.r_i_m[k], env.v_i_m_s[k], env.r_i_m[k + 1],
-                     env.v_i_m_s[k + 1], MU_EARTH_M3_S2, dist.gravity_gradient, dist.gyroscopic,
+                     n_ext, env.r_i_m[k], rdot[k], env.r_i_m[k + 1], rdot[k + 1], MU_EARTH_M3_S2, dist.gravity_gradient, dist.gyroscopic,
                      dist.wheel_imbalance, wcfg.inertia_kg_m2, wcfg.static_imbalance_kg_m,
                      wcfg.dynamic_imbalance_kg_m2, wheel_pos, e1, e2)
             if k % 256 == 0:
@@ -303,8 +308,11 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         a["gg_torque_b"] = gravity_gradient_torque(a["nadir_true_b"], J, r_norm)
     label_meta = {}
     for i, hk in enumerate(hooks):
-        a[f"label_{hk.name}"] = labels[i]
-        label_meta[hk.name] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", "")}
+        lab = getattr(hk, "label", "") or hk.name
+        if f"label_{lab}" in a:
+            raise ValueError(f"anomalies: two anomalies share the label {lab!r}; give one a distinct 'label'")
+        a[f"label_{lab}"] = labels[i]
+        label_meta[lab] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", ""), "name": hk.name}
     meta = {
         "scenario_toml": dumps(scenario),
         "scenario_hash": scenario.content_hash(),

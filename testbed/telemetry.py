@@ -31,6 +31,7 @@ wheel_h_meas           (N, W)       tachometer
 wheel_torque_cmd       (N, W)       commanded motor torques (N·m)
 wheel_torque_applied   (N, W)       applied motor torques after saturation and anomalies
 dipole_cmd_b           (N, 3)       commanded dipole after coil saturation (A·m²)
+dipole_applied_b       (N, 3)       coil dipole reaching the plant (after plant-side anomalies)
 dipole_extra_b         (N, 3)       anomaly dipole (A·m²)
 magnetic_torque_b      (N, 3)       applied magnetic torque (N·m)
 aero_torque_b          (N, 3)       aerodynamic torque (N·m)
@@ -93,7 +94,7 @@ class Telemetry:
         """Names of the anomaly label columns (without the ``label_`` prefix)."""
         return [k[6:] for k in self.arrays if k.startswith("label_")]
 
-    def scenario(self):  # noqa: ANN201 - avoids an import cycle in the signature
+    def scenario(self):
         """The :class:`testbed.scenario.Scenario` this telemetry was simulated from."""
         from testbed.scenario import loads
 

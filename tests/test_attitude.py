@@ -105,15 +105,15 @@ def test_euler_gimbal_lock_keeps_rotation():
 @settings(max_examples=50)
 def test_closed_form_propagation_matches_rk4(q, w, dt):
     # Eq 4.5 closed form is exact for constant ω: compare with a fine RK4 of q̇ = ½ Ω(ω) q
-    O = att.omega_matrix(w)
+    Om = att.omega_matrix(w)
     x = q.copy()
     n = 200
     h = dt / n
     for _ in range(n):
-        k1 = 0.5 * O @ x
-        k2 = 0.5 * O @ (x + h / 2 * k1)
-        k3 = 0.5 * O @ (x + h / 2 * k2)
-        k4 = 0.5 * O @ (x + h * k3)
+        k1 = 0.5 * Om @ x
+        k2 = 0.5 * Om @ (x + h / 2 * k1)
+        k3 = 0.5 * Om @ (x + h / 2 * k2)
+        k4 = 0.5 * Om @ (x + h * k3)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     assert same_rotation(att.quat_propagate(q, w, dt), x / np.linalg.norm(x), 1e-10)
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.attitude import angle_between_attitudes_deg, dcm_to_quat, quat_to_dcm, quat_normalize
+from testbed.attitude import angle_between_attitudes_deg, dcm_to_quat, quat_normalize, quat_to_dcm
 from testbed.disturbances import gravity_gradient_torque
 from testbed.dynamics import MU_EARTH_M3_S2, rk4_step, wheel_radial_axes
 

@@ -1,0 +1,149 @@
+"""The thesis's physical anomalies (Ch. 5) as simulator hooks; the geometry lives in its own modules.
+
+* ``reflection`` — sun-sensor reflection from the solar panels (:mod:`anomalies.reflection`, Eq 5.1–5.3):
+  while the reflected sun reaches the sensor, it reports the reflected ray (worst case). Label: that
+  condition, in sunlight. Targets ``sun_fine`` (default), ``sun_coarse`` or ``sun_both``.
+* ``moon_horizon`` — the moon on the IR earth sensor's horizon (:mod:`anomalies.moon_horizon`, §5.2 with the
+  tangent-cone limb): the sensor reports the circle-fit centre of the limb it sees. Label: the moon changes
+  the edge-point set inside the field of view.
+* ``panel_dipole`` — the solar panels' current loops (:mod:`anomalies.dipole`, Eq 5.13–5.16): their field is
+  added (tesla, SI) to the Earth field at the magnetometer, and their dipole to the magnetorquers' on the
+  plant (torque ``m × B``). Label: the panels carry current (lit). ``current_scale`` scales the loop current
+  for stress studies (1 = the physical I_max of the scenario's panels).
+
+All act on the noise-free truth (``truth_side``), before the sensor's own noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from anomalies.base import Anomaly
+from anomalies.dipole import dipole_field_T, panel_dipoles_Am2
+from anomalies.moon_horizon import earth_sensor_measurement, moon_near_limb
+from anomalies.reflection import reflection
+
+__all__ = ["MoonOnHorizon", "PanelDipole", "Reflection"]
+
+
+@dataclass
+class Reflection(Anomaly):
+    """Solar-panel reflection on a sun sensor (thesis §5.1)."""
+
+    name: ClassVar[str] = "reflection"
+    kind: ClassVar[str] = "physical"
+    targets: ClassVar[tuple[str, ...]] = ("sun_fine", "sun_coarse", "sun_both")
+    default_target: ClassVar[str] = "sun_fine"
+
+    def setup(self, context: Any) -> None:
+        s = context.scenario
+        self._state["sensors"] = {
+            "sun_fine": s.sensors.fine_sun, "sun_coarse": s.sensors.coarse_sun,
+        }
+        self._state["names"] = ("sun_fine", "sun_coarse") if self.target == "sun_both" else (self.target,)
+        self._state["panels"] = s.spacecraft.panels
+        self._state["body"] = s.spacecraft.body_size_m
+
+    def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
+        if state.eclipse or not self.scheduled_[k]:
+            return
+        hit = False
+        for name in self._state["names"]:
+            r = reflection(state.sun_b, self._state["sensors"][name], self._state["panels"], self._state["body"])
+            if bool(r.active[0]):
+                truth_b[name] = r.reflected_dir_b[0]
+                hit = True
+        self.labels_[k] = hit
+
+
+@dataclass
+class MoonOnHorizon(Anomaly):
+    """The moon on the IR earth sensor's horizon (thesis §5.2)."""
+
+    name: ClassVar[str] = "moon_horizon"
+    kind: ClassVar[str] = "physical"
+    targets: ClassVar[tuple[str, ...]] = ("nadir",)
+    default_target: ClassVar[str] = "nadir"
+    n_limb: int = 360
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.n_limb, int) or self.n_limb < 16:
+            from anomalies.base import AnomalyError
+
+            raise AnomalyError(f"{self.name}.n_limb: must be an integer >= 16, got {self.n_limb!r}")
+
+    def setup(self, context: Any) -> None:
+        env = context.env
+        # the nadir–moon angle does not depend on the attitude: prefilter the whole run in EIC
+        moon_rel = env.moon_i_m - env.r_i_m
+        dist = np.linalg.norm(moon_rel, axis=1)
+        r = np.linalg.norm(env.r_i_m, axis=1)
+        nadir_i = -env.r_i_m / r[:, None]
+        from testbed.simulator import R_EARTH_M, R_MOON_M
+
+        rho = np.arcsin(np.minimum(R_EARTH_M / r, 1.0))
+        alpha = np.arcsin(R_MOON_M / dist)
+        self._state["near"] = moon_near_limb(nadir_i, moon_rel / dist[:, None], rho, alpha, margin=1e-3)
+        nadir = context.scenario.sensors.nadir
+        self._state["boresight"] = np.asarray(nadir.boresight_b, dtype=float)
+        self._state["fov"] = nadir.fov_half_deg
+
+    def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
+        if not (self.scheduled_[k] and self._state["near"][k]):
+            return
+        res = earth_sensor_measurement(state.nadir_b, state.moon_b, state.moon_angular_radius_rad,
+                                       state.earth_angular_radius_rad, self._state["boresight"],
+                                       self._state["fov"], n_limb=self.n_limb)
+        if bool(res.active) and bool(res.valid):
+            truth_b["nadir"] = np.asarray(res.nadir_b, dtype=float).reshape(3)
+            self.labels_[k] = True
+
+
+@dataclass
+class PanelDipole(Anomaly):
+    """The solar panels' current loops as a magnetic dipole (thesis §5.3): field at the magnetometer and torque."""
+
+    name: ClassVar[str] = "panel_dipole"
+    kind: ClassVar[str] = "physical"
+    targets: ClassVar[tuple[str, ...]] = ("mag",)
+    default_target: ClassVar[str] = "mag"
+    current_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_positive("current_scale", self.current_scale)
+
+    def setup(self, context: Any) -> None:
+        s = context.scenario
+        self._state["panels"] = s.spacecraft.panels
+        self._state["body"] = s.spacecraft.body_size_m
+        self._state["r"] = np.array([np.asarray(s.sensors.magnetometer.position_m) - np.asarray(p.center_m)
+                                     for p in s.spacecraft.panels])
+        self._state["m"] = np.zeros(3)
+
+    def _dipoles(self, k: int, state: Any) -> np.ndarray:
+        """Per-panel dipoles (P, 3) of step ``k`` (A·m²), computed once per step."""
+        if self._state.get("k") != k:
+            if state.eclipse or not self.scheduled_[k]:
+                m = np.zeros((len(self._state["panels"]), 3))
+            else:
+                m = self.current_scale * panel_dipoles_Am2(state.sun_b, self._state["panels"], self._state["body"],
+                                                           sun_fraction=state.sunlit_fraction)[0]
+            self._state["k"] = k
+            self._state["m"] = m
+            self.labels_[k] = bool(np.any(m != 0.0))
+        return self._state["m"]
+
+    def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
+        m = self._dipoles(k, state)
+        if self.labels_[k]:
+            truth_b["mag"] = truth_b["mag"] + dipole_field_T(self._state["r"], m).sum(axis=0)
+
+    def plant_side(self, k: int, state: Any, plant: Any) -> None:
+        m = self._dipoles(k, state)
+        if self.labels_[k]:
+            plant.extra_dipole_b_Am2 = plant.extra_dipole_b_Am2 + m.sum(axis=0)

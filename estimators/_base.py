@@ -1,0 +1,168 @@
+"""What every estimator of the package shares: sklearn-style parameters, input checks, the update order.
+
+* :class:`EstimatorBase` gives ``get_params`` / ``set_params`` / ``clone`` / ``repr`` from the ``__init__``
+  signature (scikit-learn's contract: ``__init__`` stores keyword config as given, validation happens in
+  ``reset``, running state ends in ``_``).
+* :func:`check_reset` validates the arguments of ``reset`` (naming the field on error).
+* :func:`usable_directions` decides which direction measurements a step uses. **Bad measurement policy**
+  (DESIGN.md "Bad input"): a measurement flagged valid but non-finite (NaN/Inf) or of zero length is *marked
+  invalid and counted*: it is left out of the update and its sensor name is listed in
+  ``Estimate.extra["rejected"]`` (``EstimateHistory.rejected`` counts them). A finite measurement of non-unit
+  length is normalised. Onboard *model* inputs (reference vectors, σ, orbit rate, field, controls) are not
+  sensor data: a non-finite one raises ``ValueError`` naming the field.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import math
+from typing import Any
+
+import numpy as np
+
+from testbed.attitude import quat_normalize
+from testbed.interfaces import Controls, Measurements
+from testbed.scenario import SpacecraftConfig
+
+__all__ = ["UPDATE_ORDER", "EstimatorBase", "check_controls", "check_reset", "clone", "usable_directions"]
+
+# Sequential update order of the thesis EKF (SCENARIO.md): magnetometer, earth, sun (fine, then coarse).
+UPDATE_ORDER: tuple[str, ...] = ("mag", "nadir", "sun_fine", "sun_coarse")
+
+# P0 symmetry tolerance: relative to its largest entry (round-off of a covariance built by products)
+SYMMETRY_RTOL = 1e-9
+
+
+class EstimatorBase:
+    """sklearn-style parameter handling for estimators (``get_params``, ``set_params``, ``clone``)."""
+
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        sig = inspect.signature(cls.__init__)
+        return [p.name for p in sig.parameters.values()
+                if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """The configuration given to ``__init__`` (what a results table records)."""
+        return {name: getattr(self, name) for name in self._param_names()}
+
+    def set_params(self, **params: Any) -> EstimatorBase:
+        """Change configuration (unknown names raise ``ValueError``); takes effect at the next ``reset``."""
+        names = set(self._param_names())
+        for key, value in params.items():
+            if key not in names:
+                raise ValueError(f"{key}: unknown parameter of {type(self).__name__} (known: {sorted(names)})")
+            setattr(self, key, value)
+        return self
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+
+def clone(estimator: Any) -> Any:
+    """A fresh, unreset copy with the same configuration (sklearn's ``clone``)."""
+    if hasattr(estimator, "get_params"):
+        return type(estimator)(**copy.deepcopy(estimator.get_params()))
+    return copy.deepcopy(estimator)
+
+
+def inertia_of(value: Any) -> np.ndarray:
+    """The onboard inertia (3, 3) kg·m² of a parameter value (``None``: the thesis spacecraft's)."""
+    J = SpacecraftConfig().inertia if value is None else np.asarray(value, dtype=float)
+    if J.shape != (3, 3) or not np.all(np.isfinite(J)):
+        raise ValueError(f"inertia_kg_m2: must be a finite 3x3 matrix, got {value!r}")
+    if not np.allclose(J, J.T, rtol=0.0, atol=SYMMETRY_RTOL * np.abs(J).max()):
+        raise ValueError("inertia_kg_m2: must be symmetric")
+    if np.linalg.eigvalsh(J).min() <= 0.0:
+        raise ValueError("inertia_kg_m2: must be positive definite")
+    return J
+
+
+def check_covariance(P: Any, name: str, n: int) -> np.ndarray:
+    """A symmetric positive definite (n, n) covariance, or ``ValueError`` naming ``name``."""
+    P = np.asarray(P, dtype=float)
+    if P.shape != (n, n):
+        raise ValueError(f"{name}: must have shape ({n}, {n}), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError(f"{name}: must be finite")
+    scale = np.abs(P).max()
+    if not np.allclose(P, P.T, rtol=0.0, atol=SYMMETRY_RTOL * scale):
+        raise ValueError(f"{name}: must be symmetric")
+    try:
+        np.linalg.cholesky(0.5 * (P + P.T))
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{name}: must be positive definite (it is singular or indefinite)") from None
+    return 0.5 * (P + P.T)
+
+
+def check_reset(t_s: Any, q_bo: Any, omega_bi_b: Any, P0: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Validate ``reset`` arguments: returns ``(t_s, unit q_bo, ω, P0)``; ``ValueError`` names the field."""
+    t = float(t_s)
+    if not math.isfinite(t):
+        raise ValueError(f"t_s: must be finite, got {t_s!r}")
+    q = np.asarray(q_bo, dtype=float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
+        raise ValueError(f"q_bo: must be a finite non-zero quaternion of shape (4,), got {q_bo!r}")
+    w = np.asarray(omega_bi_b, dtype=float)
+    if w.shape != (3,) or not np.all(np.isfinite(w)):
+        raise ValueError(f"omega_bi_b: must be a finite vector of shape (3,), got {omega_bi_b!r}")
+    return t, quat_normalize(q), w.copy(), check_covariance(P0, "P0", 6)
+
+
+def _finite3(v: Any) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
+
+
+def check_controls(meas: Measurements, ctrl: Controls) -> None:
+    """``ValueError`` naming the field if an onboard model input the dynamics model uses is not finite."""
+    if not math.isfinite(meas.omega_o_rad_s):
+        raise ValueError(f"meas.omega_o_rad_s: must be finite, got {meas.omega_o_rad_s!r}")
+    if not math.isfinite(meas.t_s):
+        raise ValueError(f"meas.t_s: must be finite, got {meas.t_s!r}")
+    if not _finite3(meas.mag_ref_o_T):
+        raise ValueError("meas.mag_ref_o_T: must be finite")
+    for name in ("wheel_torque_b", "dipole_b", "wheel_h_b"):
+        if not _finite3(getattr(ctrl, name)):
+            raise ValueError(f"ctrl.{name}: must be finite")
+
+
+def usable_directions(meas: Measurements, order: tuple[str, ...] = UPDATE_ORDER
+                      ) -> tuple[list[tuple[str, np.ndarray, np.ndarray, float]], list[str]]:
+    """The direction measurements of a step to use, in ``order``, and the names rejected as bad input.
+
+    Returns
+    -------
+    used : list of (name, v_b, v_o, sigma)
+        Unit measured vector in body (3,), unit reference in ORC (3,), noise σ.
+    rejected : list of str
+        Sensors flagged valid whose vector is non-finite or zero (left out; see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        If a used sensor's reference vector or σ is not finite and positive (an onboard model error).
+    """
+    used = []
+    rejected = []
+    for name in order:
+        if not meas.valid.get(name, False):
+            continue
+        v = meas.vectors_b[name]
+        if not _finite3(v):
+            rejected.append(name)
+            continue
+        n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        if n == 0.0:
+            rejected.append(name)
+            continue
+        r = meas.refs_o[name]
+        nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) if _finite3(r) else float("nan")
+        if not nr > 0.0:
+            raise ValueError(f"meas.refs_o[{name!r}]: reference vector must be finite and non-zero")
+        s = float(meas.sigma[name])
+        if not (math.isfinite(s) and s > 0.0):
+            raise ValueError(f"meas.sigma[{name!r}]: must be finite and > 0, got {s!r}")
+        used.append((name, v / n if n != 1.0 else v, r / nr if nr != 1.0 else r, s))
+    return used, rejected

@@ -1,0 +1,143 @@
+"""IGRF through ppigrf against pyIGRF14, GMST against sgp4, truncation, validity, external field."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pyIGRF14.calculate
+import pytest
+from sgp4.propagation import gstime
+
+from testbed.environment import precompute
+from testbed.environment.magnetic import (
+    FieldModelError,
+    check_igrf_date,
+    external_field_eic,
+    gmst_rad,
+    igrf_eic,
+    igrf_validity,
+    jd_to_datetime,
+)
+from testbed.frames import efc_dcm
+from testbed.scenario import thesis
+
+# DESIGN.md: within 1 nT of pyIGRF14 (measured ≤ 0.18 nT; the residual is the two packages' different
+# interpolation of the 5-yearly coefficients in time: pandas time-weighted vs decimal years).
+IGRF_TOL_NT = 1.0
+# sgp4's gstime adds jd + fr in one float (≈ 4e-10 day resolution ≈ 3e-9 rad of Earth rotation)
+GMST_TOL_RAD = 1e-8
+# SCENARIO.md: degree-10 truncation error ~11 nT median, ~31 nT max in LEO (measured on the preset orbit:
+# 10.1 nT median, 27.1 nT max); a generous band that still catches a wrong or missing truncation.
+TRUNC_MEDIAN_RANGE_NT = (5.0, 20.0)
+TRUNC_MAX_RANGE_NT = (15.0, 60.0)
+DATES = [
+    dt.datetime(2001, 3, 1),
+    dt.datetime(2017, 6, 20, 15, 30, 14),  # the thesis preset's epoch
+    dt.datetime(2024, 11, 5, 6),
+    dt.datetime(2029, 12, 1),
+]
+
+
+def _decimal_year(d: dt.datetime) -> float:
+    y0, y1 = dt.datetime(d.year, 1, 1), dt.datetime(d.year + 1, 1, 1)
+    return d.year + (d - y0) / (y1 - y0)
+
+
+def _leo_points(n=300, seed=11):
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    r = u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(6650e3, 7400e3, (n, 1))
+    return r, rng.uniform(0.0, 2.0 * np.pi, n)
+
+
+@pytest.mark.parametrize("date", DATES, ids=[d.date().isoformat() for d in DATES])
+def test_igrf_matches_pyigrf14(date):
+    r_i, gmst = _leo_points()
+    b_i = igrf_eic(r_i, gmst, date)
+    A_fi = efc_dcm(gmst)
+    r_f = np.einsum("nij,nj->ni", A_fi, r_i)
+    b_f = np.einsum("nij,nj->ni", A_fi, b_i) * 1e9
+    year = _decimal_year(date)
+    worst = 0.0
+    for rf, bf in zip(r_f, b_f, strict=True):
+        rn = np.linalg.norm(rf)
+        lat = np.degrees(np.arcsin(rf[2] / rn))
+        lon = np.degrees(np.arctan2(rf[1], rf[0])) % 360.0
+        # itype=2: geocentric input (radius km, geocentric latitude) and geocentric output
+        # x north, y east, z down (pyIGRF14.calculate.igrf12syn docstring)
+        x, y, z, _ = pyIGRF14.calculate.igrf12syn(year, 2, rn / 1e3, lat, lon)
+        th, ph = np.radians(90.0 - lat), np.radians(lon)
+        north = -np.array([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), -np.sin(th)])
+        east = np.array([-np.sin(ph), np.cos(ph), 0.0])
+        up = rf / rn
+        ref = x * north + y * east - z * up
+        worst = max(worst, float(np.linalg.norm(ref - bf)))
+    assert worst < IGRF_TOL_NT, worst
+
+
+def test_gmst_matches_sgp4_gstime():
+    jd = np.full(7, 2457925.0)
+    fr = np.array([0.0, 0.146, 0.5, 0.9, 1.7, 35.2, -3000.4])
+    ours = gmst_rad(jd, fr)
+    ref = np.array([gstime(j + f) for j, f in zip(jd, fr, strict=True)])
+    d = np.angle(np.exp(1j * (ours - ref)))
+    assert np.abs(d).max() < GMST_TOL_RAD
+    assert np.all((ours >= 0.0) & (ours < 2.0 * np.pi))
+
+
+def test_field_magnitude_and_truncation_on_the_preset_orbit():
+    env = precompute(thesis())
+    b = np.linalg.norm(env.B_i_T, axis=1)
+    assert 15e-6 < b.min() and b.max() < 60e-6  # LEO at ~500 km: ~18–52 µT
+    d_nt = np.linalg.norm(env.mag_o_T - env.mag_o_ref_T, axis=1) * 1e9
+    assert TRUNC_MEDIAN_RANGE_NT[0] < np.median(d_nt) < TRUNC_MEDIAN_RANGE_NT[1], np.median(d_nt)
+    assert TRUNC_MAX_RANGE_NT[0] < d_nt.max() < TRUNC_MAX_RANGE_NT[1], d_nt.max()
+
+
+def test_truncation_degrees():
+    r, g = _leo_points(50)
+    date = DATES[1]
+    full = igrf_eic(r, g, date)
+    np.testing.assert_array_equal(full, igrf_eic(r, g, date, 13))
+    d10 = np.linalg.norm(full - igrf_eic(r, g, date, 10), axis=1)
+    d1 = np.linalg.norm(full - igrf_eic(r, g, date, 1), axis=1)
+    assert np.all(d10 < 100e-9) and np.median(d1) > 3e-6  # the dipole alone misses several µT
+
+
+def test_date_outside_igrf_validity_raises():
+    lo, hi = igrf_validity()
+    assert (lo, hi) == (dt.datetime(1900, 1, 1), dt.datetime(2030, 1, 1))  # IGRF-14 as shipped by ppigrf
+    r, g = _leo_points(3)
+    with pytest.raises(FieldModelError, match=r"^time\.start_jd: date 2031-01-01 .* outside .* 1900-01-01"):
+        igrf_eic(r, g, dt.datetime(2031, 1, 1), name="time.start_jd")
+    with pytest.raises(FieldModelError, match="outside the IGRF model's validity"):
+        check_igrf_date(dt.datetime(1899, 12, 31))
+    for bad in (0, 14, 2.5, True):
+        with pytest.raises(FieldModelError, match="igrf_max_degree"):
+            igrf_eic(r, g, DATES[1], bad)
+
+
+def test_jd_to_datetime():
+    assert jd_to_datetime(2451545.0) == dt.datetime(2000, 1, 1, 12)
+    d = jd_to_datetime(2457925.0, 0.146)
+    assert abs((d - dt.datetime(2017, 6, 20, 15, 30, 14, 400000)).total_seconds()) < 1e-3
+
+
+def test_external_field_rms_smooth_and_seeded():
+    t = np.arange(0.0, 20 * 5671.0, 10.0)
+    rms_nt = 100.0
+
+    def draw(seed):
+        return external_field_eic(t, rms_nt, np.random.default_rng(seed))
+
+    b = draw(5)
+    assert b.shape == (t.size, 3)
+    np.testing.assert_array_equal(b, draw(5))
+    assert not np.allclose(b, draw(6))
+    rms = np.sqrt(np.mean(np.sum(b * b, axis=1))) * 1e9
+    assert 0.6 * rms_nt < rms < 1.4 * rms_nt  # expected value rms_nt; a finite window of ~19 periods
+    # slowly varying: periods ≥ 30 min, so the change over 10 s is < 2π·10/1800 of the amplitude
+    step = np.abs(np.diff(b, axis=0)).max() * 1e9
+    assert step < 2.0 * np.pi * 10.0 / 1800.0 * 2.0 * rms_nt
+    np.testing.assert_array_equal(external_field_eic(t, 0.0, np.random.default_rng(0)), 0.0)

@@ -1,0 +1,54 @@
+"""The compiled single-step kernels equal their vectorised reference implementations."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from testbed import kernels
+from testbed.attitude import dcm_to_quat, quat_mul, quat_normalize, quat_to_dcm
+from testbed.disturbances import surfaces_of
+from testbed.scenario import SpacecraftConfig
+
+quats = arrays(np.float64, 4, elements=st.floats(-1, 1)).filter(lambda q: np.linalg.norm(q) > 1e-3).map(
+    quat_normalize)
+
+
+@settings(deadline=None)  # the first example includes numba's compilation
+@given(quats, quats)
+def test_dcm_and_product(p, q):
+    np.testing.assert_allclose(kernels.dcm_from_quat(q), quat_to_dcm(q), atol=1e-15)
+    np.testing.assert_allclose(kernels.quat_product(p, q), quat_mul(p, q), atol=1e-15)
+    np.testing.assert_allclose(kernels.quat_from_dcm(quat_to_dcm(q)), dcm_to_quat(quat_to_dcm(q)), atol=1e-14)
+
+
+def test_aero_kernel_against_numpy_formula():
+    """Eq 3.20 written out with numpy (independent of the kernel's loop) on random flows."""
+    surf = surfaces_of(SpacecraftConfig())
+    rng = np.random.default_rng(3)
+    st_, sn, s = 0.8, 0.8, 0.8
+    for _ in range(20):
+        v = rng.normal(size=3) * 7500.0
+        rho = 1e-12
+        vh = v / np.linalg.norm(v)
+        n_in = -surf.normal_b
+        c = n_in @ vh
+        m = c > 0
+        w = rho * (v @ v) * surf.area_m2[m] * c[m]
+        expected = (w * st_) @ np.cross(surf.centre_m[m], vh) + (w * (sn * s + (2 - sn - st_) * c[m])) @ np.cross(
+            surf.centre_m[m], n_in[m])
+        got = kernels.aero_torque(v, rho, surf.area_m2, surf.normal_b, surf.centre_m, st_, sn, s)
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-20)
+
+
+def test_aero_symmetric_body_has_no_torque_in_symmetric_flow():
+    surf = surfaces_of(SpacecraftConfig())
+    # a flow along −x hits only the +x face, whose centre of pressure lies on the flow line: no torque
+    tq = kernels.aero_torque(np.array([-7500.0, 0, 0]), 1e-12, surf.area_m2, surf.normal_b, surf.centre_m,
+                             0.8, 0.8, 0.8)
+    assert np.abs(tq).max() < 1e-20
+    # tilted in the xz plane: mirror symmetric about xz → only a pitch (y) torque, from the panels below the CoM
+    tq = kernels.aero_torque(np.array([-7000.0, 0, -2000.0]), 1e-12, surf.area_m2, surf.normal_b, surf.centre_m,
+                             0.8, 0.8, 0.8)
+    assert abs(tq[0]) < 1e-20 and abs(tq[2]) < 1e-20
+    assert abs(tq[1]) > 1e-8
