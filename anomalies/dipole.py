@@ -26,8 +26,9 @@ to 0.18° of a 50–30 µT Earth field, below the magnetometer's 0.57° noise; t
 perpendicular to m. The point-dipole form (kept, as in the thesis) overstates the Biot–Savart field of the real
 0.3 m square loops at this range by 13% for the +x panel and 6% in total (90.1 nT).
 
-Cost on the project machine: :func:`panel_dipoles_Am2` ~15 µs for one step (numba kernel, ~1 µs per step and
-panel for long arrays), :func:`dipole_field_T` ~20 µs, :func:`magnetometer_disturbance_T` ~45 µs per step.
+Cost on the project machine for one step: :func:`panel_dipoles_Am2` ~9 µs (numba kernel; ≤ 1 µs per step and
+panel for long arrays), :func:`dipole_field_T` ~15 µs, :func:`dipole_torque_Nm` ~15 µs,
+:func:`magnetometer_disturbance_T` ~30 µs (~15 µs given precomputed dipoles).
 """
 
 from __future__ import annotations

@@ -37,8 +37,8 @@ clear of the limb or hidden behind the earth. Preset size (nadir-pointing, ρ = 
 arc-weighted (0.26° with the thesis's equal weights), growing as the moon moves outward across the limb and
 dropping to zero once the discs no longer overlap — far below the sensor's 0.4° noise, as the thesis found.
 
-Cost on the project machine: ~0.7 ms per step (n_limb = 360; only for steps :func:`moon_near_limb` flags),
-~90 µs per step for batches; the prefilter ~6 µs for one step, ~0.07 µs per step for N = 5671.
+Cost on the project machine: ~0.6 ms for one step (n_limb = 360; only for the steps :func:`moon_near_limb`
+flags), ~0.1 ms per step in batches; the prefilter ~7 µs for one step, ~0.07 µs per step for N = 5671.
 """
 
 from __future__ import annotations

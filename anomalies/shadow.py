@@ -22,7 +22,7 @@ hull, intersect it with the panel rectangle", the reference the tests use beside
 ray-sampling oracle.
 
 The kernels are compiled with numba (``cache=True``) and loop over time (``kernel.py_func`` is the same
-code in pure Python). Cost on the project machine: ~1 µs per step and panel for N = 5671 steps, ~8 µs
+code in pure Python). Cost on the project machine: ≤ 1 µs per step and panel for N = 5671 steps, ~5 µs
 for one step (mostly argument checking).
 """
 

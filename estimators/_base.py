@@ -25,7 +25,16 @@ from testbed.attitude import quat_normalize
 from testbed.interfaces import Controls, Measurements
 from testbed.scenario import SpacecraftConfig
 
-__all__ = ["UPDATE_ORDER", "EstimatorBase", "check_controls", "check_reset", "clone", "usable_directions"]
+__all__ = [
+    "UPDATE_ORDER",
+    "EstimatorBase",
+    "check_controls",
+    "check_covariance",
+    "check_reset",
+    "clone",
+    "inertia_of",
+    "usable_directions",
+]
 
 # Sequential update order of the thesis EKF (SCENARIO.md): magnetometer, earth, sun (fine, then coarse).
 UPDATE_ORDER: tuple[str, ...] = ("mag", "nadir", "sun_fine", "sun_coarse")

@@ -297,7 +297,8 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         # ---------------- dynamics to k + 1
         if k + 1 < N:
             rk4_step(q_bi, w, h_w, theta_w, dt, scenario.time.substeps, J, Jinv, wheels.axes_b, torque_w,
-                     n_ext, env.r_i_m[k], rdot[k], env.r_i_m[k + 1], rdot[k + 1], MU_EARTH_M3_S2, dist.gravity_gradient, dist.gyroscopic,
+                     n_ext, env.r_i_m[k], rdot[k], env.r_i_m[k + 1], rdot[k + 1], MU_EARTH_M3_S2,
+                     dist.gravity_gradient, dist.gyroscopic,
                      dist.wheel_imbalance, wcfg.inertia_kg_m2, wcfg.static_imbalance_kg_m,
                      wcfg.dynamic_imbalance_kg_m2, wheel_pos, e1, e2)
             if k % 256 == 0:
@@ -312,7 +313,8 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         if f"label_{lab}" in a:
             raise ValueError(f"anomalies: two anomalies share the label {lab!r}; give one a distinct 'label'")
         a[f"label_{lab}"] = labels[i]
-        label_meta[lab] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", ""), "name": hk.name}
+        label_meta[lab] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", ""),
+                           "name": hk.name}
     meta = {
         "scenario_toml": dumps(scenario),
         "scenario_hash": scenario.content_hash(),

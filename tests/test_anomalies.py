@@ -49,7 +49,7 @@ def test_registry_complete():
                 "bias", "drift", "noise", "stuck", "dropout", "scale", "spikes", "bit_flip", "sign_flip", "zero_bit",
                 "inverted_polarity"}
     assert set(an.ANOMALIES) == expected
-    for name, cls in an.ANOMALIES.items():
+    for name in an.ANOMALIES:
         a = an.make(name)
         assert a.name == name and a.kind in ("physical", "generic")
         assert any(hasattr(a, h) for h in ("truth_side", "measurement_side", "plant_side")), name
@@ -218,7 +218,7 @@ def test_wheel_spurious_torques(sunlit, name, kw, expected):
 
 
 def test_inverted_polarity(eclipse_run):
-    s, env, nominal = eclipse_run
+    s, env, _ = eclipse_run
     a = an.make("inverted_polarity", coils=(2,))
     tel = simulate(s, env=env, anomalies=[a])
     on = np.abs(tel["dipole_cmd_b"][:, 2]) > 0

@@ -20,12 +20,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon, Rectangle, Wedge  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon, Rectangle, Wedge
 
-from anomalies.reflection import active_area_corners, reflection  # noqa: E402
-from testbed.scenario import Scenario  # noqa: E402
+from anomalies.reflection import active_area_corners, reflection
+from testbed.scenario import Scenario
 
 SUN_TILT_DEG = 34.0  # inside the fine sensor's reflection window (30.0°–38.3°)
 
@@ -49,8 +49,10 @@ def _side_view(ax: plt.Axes, sc: Scenario) -> None:
                     arrowprops={"arrowstyle": "->", "color": color, "lw": 1.5})
         c = active_area_corners(sen)
         ax.plot(c[[1, 2], 0], c[[1, 2], 2], color=color, lw=3)  # the active area, edge-on
-        ax.text(x + (0.02 if x > 0 else -0.02), z + 0.055, f"{name} sun sensor\nFOV ±{fov:.0f}°",
-                ha="left" if x > 0 else "right", fontsize=7, color=color)
+        up = math.degrees(math.atan2(b[2], abs(b[0])))
+        ax.text(x + (0.01 if x > 0 else -0.01), z + 0.13, f"{name} sun sensor\nboresight {up:.0f}° above "
+                f"{'+' if x > 0 else '−'}x, FOV ±{fov:.0f}°", ha="left" if x > 0 else "right", fontsize=7,
+                color=color)
     # reflection at the chosen tilt: incoming rays onto the panel, reflected rays back up to the fine sensor
     t = math.radians(SUN_TILT_DEG)
     s = np.array([math.sin(t), 0.0, math.cos(t)])
@@ -92,7 +94,7 @@ def _top_view(ax: plt.Axes, sc: Scenario) -> None:
 
 
 def _window(ax: plt.Axes, sc: Scenario) -> None:
-    tilt = np.radians(np.arange(0.0, 60.0, 0.1))
+    tilt = np.radians(np.arange(20.0, 50.0, 0.05))
     az = np.radians(np.arange(-180.0, 180.0, 0.25))
     T, A = np.meshgrid(tilt, az, indexing="ij")
     S = np.stack([np.sin(T) * np.cos(A), np.sin(T) * np.sin(A), np.cos(T)], axis=-1).reshape(-1, 3)
@@ -103,7 +105,10 @@ def _window(ax: plt.Axes, sc: Scenario) -> None:
         ax.contourf(np.degrees(A), np.degrees(T), act, levels=[0.5, 1.5], colors=[color], alpha=0.6)
         ax.plot([], [], color=color, lw=6, alpha=0.6, label=label)
     ax.set(xlabel="sun azimuth from +x_b toward +y_b (deg)", ylabel="sun tilt from +z_b (deg)",
-           title="(c) sun directions whose reflection reaches a sensor", xlim=(-180, 180), ylim=(0, 60))
+           title="(c) sun directions whose reflection reaches a sensor", xlim=(-180, 180), ylim=(20, 50))
+    ax.axhline(30.0, color="0.4", lw=0.8, ls=":")
+    ax.axhline(38.3, color="0.4", lw=0.8, ls=":")
+    ax.text(-120, 34, "in the x–z plane: 30.0°–38.3°", fontsize=7, color="0.3")
     ax.set_xticks(range(-180, 181, 45))
     ax.legend(loc="upper center", fontsize=7)
     ax.grid(alpha=0.3)
