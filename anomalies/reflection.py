@@ -74,7 +74,7 @@ BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
 __all__ = [
-    "Reflection",
+    "ReflectionResult",
     "active_area_corners",
     "reflected_direction",
     "reflection",
@@ -82,7 +82,7 @@ __all__ = [
 ]
 
 
-class Reflection(NamedTuple):
+class ReflectionResult(NamedTuple):
     """Result of :func:`reflection` (unpacks as ``active, reflected_dir_b, panel_index``)."""
 
     active: BoolArray
@@ -199,7 +199,7 @@ def reflection(
     sensor: DirectionSensorConfig,
     panels: Sequence[PanelConfig],
     body_size_m: ArrayLike,
-) -> Reflection:
+) -> ReflectionResult:
     """Does a panel reflect the sun onto the sensor, and which direction does the sensor then report?
 
     Implements the four conditions of the module notes (Eq 5.1–5.3 in 3-D, with the field-of-view and
@@ -219,7 +219,7 @@ def reflection(
 
     Returns
     -------
-    Reflection
+    ReflectionResult
         ``active`` (N,) bool; ``reflected_dir_b`` (N, 3) unit, body frame — ``s_ref`` where active and ``sun_b``
         elsewhere, so it is always the direction the sensor would report if it sees anything;
         ``panel_index`` (N,) int, −1 where inactive.
@@ -239,11 +239,11 @@ def reflection(
         active[:] = False
         idx[:] = -1
         ref[:] = s
-        return Reflection(active, ref, idx)
+        return ReflectionResult(active, ref, idx)
     C, Nn, U, W, half = panel_arrays(panels)
     _reflection_kernel(s, pos, bore, cos_fov, corners, C, Nn, U, W, half, h, REL_TOL * 2.0 * float(h.max()),
                        active, ref, idx)
-    return Reflection(active, ref, idx)
+    return ReflectionResult(active, ref, idx)
 
 
 def _ray_hits_panels(pos: FloatArray, d: FloatArray, panels: tuple[PanelConfig, ...]) -> BoolArray:

@@ -105,11 +105,7 @@ def as_points(p: ArrayLike, name: str) -> FloatArray:
 
 def body_half_sizes(body_size_m: ArrayLike) -> FloatArray:
     """Half sizes, shape (3,), of the box body from its full sizes ``body_size_m`` (m); raises on bad input."""
-    try:
-        key = tuple(float(x) for x in body_size_m)  # type: ignore[union-attr]
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"body_size_m: expected 3 finite positive sizes (m), got {body_size_m!r}") from exc
-    return _half_sizes_cached(key).copy()
+    return half_sizes(body_size_m).copy()
 
 
 @functools.lru_cache(maxsize=64)

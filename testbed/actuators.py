@@ -48,7 +48,8 @@ class ReactionWheels:
 
     def saturate(self, torque_cmd: np.ndarray, h_w: np.ndarray) -> np.ndarray:
         """Applied motor torques (n_w,) after the torque limit and the momentum limit over one step."""
-        tau = np.clip(torque_cmd, -self.torque_max, self.torque_max)
+        tm = self.torque_max
+        tau = np.minimum(np.maximum(torque_cmd, -tm), tm)  # np.clip costs ~5 µs a call on 3 elements
         hi = (self.h_max - h_w) / self.dt_s
         lo = (-self.h_max - h_w) / self.dt_s
         return np.minimum(np.maximum(tau, np.minimum(lo, 0.0)), np.maximum(hi, 0.0))
@@ -70,7 +71,7 @@ class Magnetorquers:
 
     def saturate(self, dipole_cmd_b: np.ndarray) -> np.ndarray:
         """Body dipole (A·m², (3,)) the coils produce for a commanded body dipole, each coil clipped."""
-        per_coil = np.clip(self.axes_pinv @ dipole_cmd_b, -self.m_max, self.m_max)
+        per_coil = np.minimum(np.maximum(self.axes_pinv @ dipole_cmd_b, -self.m_max), self.m_max)
         return per_coil @ self.axes_b
 
     @staticmethod

@@ -43,7 +43,7 @@ def _triad(a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
     n2 = norm(t2)
     t2 = t2 / n2
     t3 = cross(t1, t2)
-    return np.stack([t1, t2, t3])
+    return np.array([t1, t2, t3])
 
 
 def sun_following_dcm(sun_o: np.ndarray, sun_axis_b: np.ndarray, normal_axis_b: np.ndarray,

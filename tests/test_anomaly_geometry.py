@@ -26,8 +26,15 @@ from anomalies.dipole import (
     total_dipole_Am2,
 )
 from anomalies.moon_horizon import earth_sensor_measurement, fit_circle, moon_near_limb
-from anomalies.reflection import active_area_corners, reflected_direction, reflection, sun_visible
-from anomalies.shadow import _lit_kernel, body_blocks_ray, panel_frame, panel_lit_fraction
+from anomalies.reflection import (
+    _reflection_kernel,
+    _sensor_geometry,
+    active_area_corners,
+    reflected_direction,
+    reflection,
+    sun_visible,
+)
+from anomalies.shadow import _lit_kernel, body_blocks_ray, panel_arrays, panel_frame, panel_lit_fraction
 from testbed.scenario import DirectionSensorConfig, PanelConfig, Scenario
 
 SC = Scenario()
@@ -344,6 +351,20 @@ def test_sun_visible():
     # a panel can also occlude the sun when asked to: from below the +x panel
     s = _unit([0.3, 0.0, -1.0])
     assert sun_visible(s, flat, BODY)[0] != sun_visible(s, flat, BODY, panels=PANELS)[0]
+
+
+def test_reflection_kernel_equals_its_pure_python_form():
+    s = np.ascontiguousarray(_tilt(np.arange(25.0, 45.0, 0.5), np.arange(25.0, 45.0, 0.5) - 35.0))
+    fast = reflection(s, FINE, PANELS, BODY)
+    pos, bore, corners, cos_fov = _sensor_geometry(FINE)
+    C, Nn, U, W, half = panel_arrays(PANELS)
+    h = np.asarray(BODY) / 2.0
+    act, ref, idx = np.empty(len(s), bool), np.empty((len(s), 3)), np.empty(len(s), np.int64)
+    _reflection_kernel.py_func(s, pos, bore, cos_fov, corners, C, Nn, U, W, half, h, 1e-12, act, ref, idx)
+    assert fast.active.any() and not fast.active.all()
+    np.testing.assert_array_equal(act, fast.active)
+    np.testing.assert_array_equal(idx, fast.panel_index)
+    np.testing.assert_allclose(ref, fast.reflected_dir_b, atol=EXACT)
 
 
 def test_reflection_bad_input():
