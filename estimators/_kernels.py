@@ -559,19 +559,52 @@ def torque_qc(Jinv, torque_psd, attitude_psd):
 
 # --------------------------------------------------------------------------------- MEKF
 @_jit
-def mekf_propagate_dynamics(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
-                            torque_psd, attitude_psd):
-    """Dynamics-form MEKF time update over ``dt``: returns ``(q, ω, P)``.
+def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
+                            torque_psd, attitude_psd, tau_c, tau_sigma):
+    """Dynamics-form MEKF time update over ``dt``: returns ``(q, x2, P)``.
 
+    ``x2 = ω̂`` (P 6×6) or ``x2 = [ω̂, τ̂_d]`` (P 9×9) with an unmodelled body torque ``τ_d`` (N·m) modelled
+    as a first-order Gauss–Markov process of time constant ``tau_c`` (s) and stationary σ ``tau_sigma`` per
+    axis: ``τ̇_d = −τ_d/τ_c + w``, PSD of w ``2 σ²/τ_c``; its mean decays by ``exp(−dt/τ_c)``.
     F is evaluated at the step start; ``Φ = I + F dt + F² dt²/2`` (its truncation error, ``‖F dt‖³/6``, is
     below 2e-3 even at the wheels' momentum limit, where ``‖J⁻¹[h×]‖`` ≈ 0.2 rad/s; ~1e-7 at the few
     mN·m·s of the thesis runs); ``Q_d`` from :func:`discrete_q`.
     """
-    F = mekf_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
-    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, False)
+    n = P.shape[0]
+    w = x2[:3].copy()
+    B_held = dipole_b
+    Nw = N_w.copy()
+    if n == 9:
+        for j in range(3):
+            Nw[j] -= x2[3 + j]  # the estimated disturbance acts like a negative wheel torque on the body
+    F6 = mekf_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
+    q1, w1 = propagate_state(q, w, dt, J, Jinv, B_held, B_o, Nw, h0, omega_o, substeps, False)
+    Qc6 = torque_qc(Jinv, torque_psd, attitude_psd)
+    if n == 6:
+        F = F6
+        Qc = Qc6
+    else:
+        F = np.zeros((9, 9))
+        Qc = np.zeros((9, 9))
+        for i in range(6):
+            for j in range(6):
+                F[i, j] = F6[i, j]
+                Qc[i, j] = Qc6[i, j]
+        for i in range(3):
+            for j in range(3):
+                F[3 + i, 6 + j] = Jinv[i, j]
+            F[6 + i, 6 + i] = -1.0 / tau_c
+            Qc[6 + i, 6 + i] = 2.0 * tau_sigma * tau_sigma / tau_c
     Phi = taylor_phi(F, dt)
-    Qd = discrete_q(F, torque_qc(Jinv, torque_psd, attitude_psd), dt)
-    return q1, w1, propagate_cov(P, Phi, Qd)
+    Qd = discrete_q(F, Qc, dt)
+    x2n = x2.copy()
+    for j in range(3):
+        x2n[j] = w1[j]
+    if n == 9:
+        decay = math.exp(-dt / tau_c)
+        for j in range(3):
+            x2n[3 + j] = x2[3 + j] * decay
+    return q1, x2n, propagate_cov(P, Phi, Qd)
 
 
 @_jit
@@ -649,7 +682,7 @@ def _joseph_reset(q, x2, P, K, H, y, r_var):
     dth = dx[:3].copy()
     qn = quat_normalize(_qmul(rotvec_to_quat(dth), q))
     x2n = x2.copy()
-    for j in range(3):
+    for j in range(n - 3):
         x2n[j] += dx[3 + j]
     return qn, x2n, Pn
 
@@ -764,7 +797,7 @@ def star_to_q_bo(q_bi, A_oi):
 
 @_jit
 def mekf_step(q, x2, P, mode, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, torque_psd,
-              attitude_psd, g_prev, g_now, sigma_v, sigma_u, n_dir, V_b, V_o, sig, star_on, q_star,
+              attitude_psd, tau_c, tau_sigma, g_prev, g_now, sigma_v, sigma_u, n_dir, V_b, V_o, sig, star_on, q_star,
               A_oi, star_sigma, loss, gamma, max_iter, innov, S3, nis, wts, iters):
     """One whole MEKF step (time update, then sequential updates): returns ``(q, x2, P)``.
 
@@ -776,7 +809,7 @@ def mekf_step(q, x2, P, mode, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, subs
     if dt > 0.0:
         if mode == 0:
             q, x2, P = mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o,
-                                               substeps, torque_psd, attitude_psd)
+                                               substeps, torque_psd, attitude_psd, tau_c, tau_sigma)
         else:
             q, P = mekf_propagate_gyro(q, x2, P, dt, g_prev, g_now, omega_o, sigma_v, sigma_u)
     for i in range(n_dir):

@@ -89,7 +89,8 @@ class MEKF(EstimatorBase):
                  attitude_psd_rad2_s: float = 0.0, substeps: int = 1, model: str = "auto",
                  gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
                  gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), loss: str = "none",
-                 gamma: float | None = None, max_iter: int = 10, backend: str = "numba") -> None:
+                 gamma: float | None = None, max_iter: int = 10, disturbance_tau_s: float | None = None,
+                 disturbance_sigma_Nm: float = 1.5e-7, backend: str = "numba") -> None:
         self.inertia_kg_m2 = inertia_kg_m2
         self.torque_psd_Nm2s = torque_psd_Nm2s
         self.attitude_psd_rad2_s = attitude_psd_rad2_s
@@ -101,6 +102,8 @@ class MEKF(EstimatorBase):
         self.loss = loss
         self.gamma = gamma
         self.max_iter = max_iter
+        self.disturbance_tau_s = disturbance_tau_s
+        self.disturbance_sigma_Nm = disturbance_sigma_Nm
         self.backend = backend
 
     # ------------------------------------------------------------------------------------------ config
@@ -140,6 +143,13 @@ class MEKF(EstimatorBase):
         self.mode_: int | None = None
         self.x2_ = self.omega0_.copy()
         self.P_ = self.P0_.copy()
+        self.n_dist_ = 0 if self.disturbance_tau_s is None else 3
+        if self.n_dist_:
+            P = np.zeros((9, 9))
+            P[:6, :6] = self.P0_
+            P[6:, 6:] = np.eye(3) * self.disturbance_sigma_Nm**2
+            self.P_ = P
+            self.x2_ = np.concatenate([self.omega0_, np.zeros(3)])
         self.B_o_ = np.zeros(3)
         self.omega_o_ = 0.0
         self.g_prev_ = np.zeros(3)
@@ -210,7 +220,8 @@ class MEKF(EstimatorBase):
             self.q_, self.x2_, self.P_, self.mode_, dt, self.J_, self.Jinv_,
             np.asarray(ctrl.dipole_b, dtype=float), self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float),
             np.asarray(ctrl.wheel_h_b, dtype=float), self.omega_o_, self.substeps, float(self.torque_psd_Nm2s),
-            float(self.attitude_psd_rad2_s), self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
+            float(self.attitude_psd_rad2_s), float(self.disturbance_tau_s or 1.0), float(self.disturbance_sigma_Nm),
+            self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
             float(self.gyro_bias_walk_rad_s_sqrt_s), n, self.Vb_, self.Vo_, self.sig_, star_on, self.star_q_,
             self.A_oi_, float(meas.star_sigma), self.loss_id_, self.gamma_, self.max_iter, self.innov_,
             self.S3_, self.nis_, self.w_, self.iters_)
@@ -239,6 +250,8 @@ class MEKF(EstimatorBase):
             omega = self.g_prev_ - self.x2_
             extra["gyro_bias_rad_s"] = self.x2_.copy()
         else:
-            P6 = self.P_.copy()
-            omega = self.x2_.copy()
+            P6 = self.P_[:6, :6].copy()
+            omega = self.x2_[:3].copy()
+            if self.n_dist_:
+                extra["disturbance_torque_Nm"] = self.x2_[3:].copy()
         return Estimate(self.q_.copy(), omega, P6, innovations, S, nis, weights, extra)

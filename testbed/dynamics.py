@@ -33,7 +33,7 @@ import math
 import numpy as np
 from numba import njit
 
-from testbed.kernels import dcm_from_quat
+from testbed.kernels import dcm_from_quat, hermite_position
 
 __all__ = ["MU_EARTH_M3_S2", "rk4_step", "wheel_radial_axes"]
 
@@ -106,18 +106,6 @@ def _q_dot(q, w0, w1, w2, out):
     out[1] = 0.5 * (-w2 * q1 + w0 * q3 + w1 * q4)
     out[2] = 0.5 * (w1 * q1 - w0 * q2 + w2 * q4)
     out[3] = 0.5 * (-w0 * q1 - w1 * q2 - w2 * q3)
-
-
-@njit(cache=True)
-def _hermite(r0, v0, r1, v1, dt, tau, out):
-    t2 = tau * tau
-    t3 = t2 * tau
-    h00 = 2 * t3 - 3 * t2 + 1
-    h10 = t3 - 2 * t2 + tau
-    h01 = -2 * t3 + 3 * t2
-    h11 = t3 - t2
-    for j in range(3):
-        out[j] = h00 * r0[j] + h10 * dt * v0[j] + h01 * r1[j] + h11 * dt * v1[j]
 
 
 @njit(cache=True)
@@ -204,7 +192,7 @@ def rk4_step(q, w, h_w, theta_w, dt, substeps, J, Jinv, axes, torque_w, n_ext, r
             ws1 = w[1] + (cq * h * kw[stage - 1, 1] if stage > 0 else 0.0)
             ws2 = w[2] + (cq * h * kw[stage - 1, 2] if stage > 0 else 0.0)
             tau = (s + frac) / substeps
-            _hermite(r0, v0, r1, v1, dt, tau, r)
+            hermite_position(r0, v0, r1, v1, dt, tau, r)
             # wheel momentum at the stage: torque held, so h(t) is linear
             for i in range(n_w):
                 hs[i] = h_w[i] + torque_w[i] * frac * h

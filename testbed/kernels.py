@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["aero_torque", "dcm_from_quat", "quat_from_dcm", "quat_product"]
+__all__ = ["aero_torque", "dcm_from_quat", "hermite_position", "quat_from_dcm", "quat_product"]
 
 
 @njit(cache=True)
@@ -90,3 +90,16 @@ def aero_torque(v_b, rho, area, normal, centre, sigma_t, sigma_n, s_ratio):
         out[1] += w * (sigma_t * (rz * vx - rx * vz) + cn * (rz * nx - rx * nz))
         out[2] += w * (sigma_t * (rx * vy - ry * vx) + cn * (rx * ny - ry * nx))
     return out
+
+
+@njit(cache=True)
+def hermite_position(r0, v0, r1, v1, dt, tau, out):
+    """Cubic Hermite position at ``tau`` in [0, 1] of a step (see ``environment.orbit.hermite_interpolate``)."""
+    t2 = tau * tau
+    t3 = t2 * tau
+    h00 = 2 * t3 - 3 * t2 + 1
+    h10 = t3 - 2 * t2 + tau
+    h01 = -2 * t3 + 3 * t2
+    h11 = t3 - t2
+    for j in range(3):
+        out[j] = h00 * r0[j] + h10 * dt * v0[j] + h01 * r1[j] + h11 * dt * v1[j]

@@ -52,3 +52,14 @@ def test_aero_symmetric_body_has_no_torque_in_symmetric_flow():
                              0.8, 0.8, 0.8)
     assert abs(tq[0]) < 1e-20 and abs(tq[2]) < 1e-20
     assert abs(tq[1]) > 1e-8
+
+
+def test_hermite_kernel_matches_orbit_module():
+    from testbed.environment.orbit import hermite_interpolate
+
+    rng = np.random.default_rng(5)
+    r0, v0, r1, v1 = (rng.normal(size=3) * 7e6 for _ in range(4))
+    out = np.empty(3)
+    for tau in (0.0, 0.25, 0.5, 0.95, 1.0):
+        kernels.hermite_position(r0, v0, r1, v1, 1.0, tau, out)
+        np.testing.assert_allclose(out, hermite_interpolate(r0, v0, r1, v1, 1.0, tau)[0], rtol=1e-14, atol=1e-6)
