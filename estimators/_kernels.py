@@ -117,11 +117,8 @@ def _symmetrize(P):
 
 
 @_jit
-def chol_solve(S, B):
-    """``S⁻¹ B`` for a symmetric positive definite ``S`` (n, n) by Cholesky, ``B`` (n, m).
-
-    Returns an array of NaN if ``S`` is not positive definite (the caller checks).
-    """
+def _cholesky(S):
+    """Lower Cholesky factor of a symmetric positive definite (m, m) ``S``; NaN-filled if it is not."""
     n = S.shape[0]
     L = np.zeros((n, n))
     for j in range(n):
@@ -129,28 +126,60 @@ def chol_solve(S, B):
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if not s > 0.0:
-            return np.full(B.shape, np.nan)
+            L[:, :] = np.nan
+            return L
         L[j, j] = math.sqrt(s)
         for i in range(j + 1, n):
             t = S[i, j]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t / L[j, j]
-    m = B.shape[1]
-    X = np.zeros((n, m))
-    for c in range(m):
-        y = np.zeros(n)
-        for i in range(n):
-            t = B[i, c]
+    return L
+
+
+@_jit
+def _gain(PHt, S):
+    """``K = PHt S⁻¹`` (n, m) for a symmetric positive definite ``S`` (m, m), by Cholesky (no inverse)."""
+    L = _cholesky(S)
+    n, m = PHt.shape
+    K = np.empty((n, m))
+    y = np.empty(m)
+    for r in range(n):
+        for i in range(m):
+            t = PHt[r, i]
             for k in range(i):
                 t -= L[i, k] * y[k]
             y[i] = t / L[i, i]
-        for i in range(n - 1, -1, -1):
+        for i in range(m - 1, -1, -1):
             t = y[i]
-            for k in range(i + 1, n):
-                t -= L[k, i] * X[k, c]
-            X[i, c] = t / L[i, i]
-    return X
+            for k in range(i + 1, m):
+                t -= L[k, i] * K[r, k]
+            K[r, i] = t / L[i, i]
+    return K
+
+
+@_jit
+def chol_solve(S, B):
+    """``S⁻¹ B`` for a symmetric positive definite ``S`` (n, n) by Cholesky, ``B`` (n, m).
+
+    Returns NaN entries if ``S`` is not positive definite (the caller checks).
+    """
+    return _gain(B.T.copy(), S).T.copy()
+
+
+@_jit
+def _mmT(A, B):
+    """``A @ B.T``."""
+    n, m = A.shape
+    p = B.shape[0]
+    C = np.zeros((n, p))
+    for i in range(n):
+        for j in range(p):
+            s = 0.0
+            for k in range(m):
+                s += A[i, k] * B[j, k]
+            C[i, j] = s
+    return C
 
 
 # --------------------------------------------------------------------------------- attitude (compiled twins)
@@ -326,42 +355,50 @@ def held_torque(A, dipole_b, B_o, N_w, omega_o, J):
 
 @_jit
 def omega_dot(w, h, tau, J, Jinv):
-    """Euler equation ``ω̇ = J⁻¹ (τ − ω × (J ω + h))`` (rad/s²)."""
-    H = _mv(J, w)
-    for j in range(3):
-        H[j] += h[j]
-    g = _cross(w, H)
-    r = np.empty(3)
-    for j in range(3):
-        r[j] = tau[j] - g[j]
-    return _mv(Jinv, r)
+    """Euler equation ``ω̇ = J⁻¹ (τ − ω × (J ω + h))`` (rad/s²), shape (3,)."""
+    a0, a1, a2 = _omega_dot3(w[0], w[1], w[2], h[0], h[1], h[2], tau, J, Jinv)
+    out = np.empty(3)
+    out[0], out[1], out[2] = a0, a1, a2
+    return out
+
+
+@_jit
+def _omega_dot3(w0, w1, w2, h0, h1, h2, tau, J, Jinv):
+    # scalar form of omega_dot (no allocation: it runs 4× per RK4 step)
+    H0 = J[0, 0] * w0 + J[0, 1] * w1 + J[0, 2] * w2 + h0
+    H1 = J[1, 0] * w0 + J[1, 1] * w1 + J[1, 2] * w2 + h1
+    H2 = J[2, 0] * w0 + J[2, 1] * w1 + J[2, 2] * w2 + h2
+    r0 = tau[0] - (w1 * H2 - w2 * H1)
+    r1 = tau[1] - (w2 * H0 - w0 * H2)
+    r2 = tau[2] - (w0 * H1 - w1 * H0)
+    return (Jinv[0, 0] * r0 + Jinv[0, 1] * r1 + Jinv[0, 2] * r2,
+            Jinv[1, 0] * r0 + Jinv[1, 1] * r1 + Jinv[1, 2] * r2,
+            Jinv[2, 0] * r0 + Jinv[2, 1] * r1 + Jinv[2, 2] * r2)
 
 
 @_jit
 def rk4_omega(w0, h0, N_w, tau, J, Jinv, dt, substeps):
     """ω after ``dt`` by RK4 (``substeps`` steps) of :func:`omega_dot` with ``h(t) = h₀ + N_w t``."""
     hs = dt / substeps
-    w = w0.copy()
-    h = np.empty(3)
-    wt = np.empty(3)
+    x0, x1, x2 = w0[0], w0[1], w0[2]
     for s in range(substeps):
         t0 = s * hs
-        for j in range(3):
-            h[j] = h0[j] + N_w[j] * t0
-        k1 = omega_dot(w, h, tau, J, Jinv)
-        for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k1[j]
-            h[j] = h0[j] + N_w[j] * (t0 + 0.5 * hs)
-        k2 = omega_dot(wt, h, tau, J, Jinv)
-        for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k2[j]
-        k3 = omega_dot(wt, h, tau, J, Jinv)
-        for j in range(3):
-            wt[j] = w[j] + hs * k3[j]
-            h[j] = h0[j] + N_w[j] * (t0 + hs)
-        k4 = omega_dot(wt, h, tau, J, Jinv)
-        for j in range(3):
-            w[j] += hs / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        tm = t0 + 0.5 * hs
+        te = t0 + hs
+        a0, a1, a2 = _omega_dot3(x0, x1, x2, h0[0] + N_w[0] * t0, h0[1] + N_w[1] * t0, h0[2] + N_w[2] * t0,
+                                 tau, J, Jinv)
+        hm0, hm1, hm2 = h0[0] + N_w[0] * tm, h0[1] + N_w[1] * tm, h0[2] + N_w[2] * tm
+        b0, b1, b2 = _omega_dot3(x0 + 0.5 * hs * a0, x1 + 0.5 * hs * a1, x2 + 0.5 * hs * a2, hm0, hm1, hm2,
+                                 tau, J, Jinv)
+        c0, c1, c2 = _omega_dot3(x0 + 0.5 * hs * b0, x1 + 0.5 * hs * b1, x2 + 0.5 * hs * b2, hm0, hm1, hm2,
+                                 tau, J, Jinv)
+        d0, d1, d2 = _omega_dot3(x0 + hs * c0, x1 + hs * c1, x2 + hs * c2, h0[0] + N_w[0] * te,
+                                 h0[1] + N_w[1] * te, h0[2] + N_w[2] * te, tau, J, Jinv)
+        x0 += hs / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+        x1 += hs / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        x2 += hs / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+    w = np.empty(3)
+    w[0], w[1], w[2] = x0, x1, x2
     return w
 
 
@@ -374,21 +411,40 @@ def orbit_rate_b(A, omega_o):
     return c
 
 
-@_jit
-def propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, kin_end):
-    """Mean propagation of ``(q_bo, ω_bi)`` over ``dt``: RK4 for ω, then Eq 4.5 for q.
+KIN_END = 0  # Eq 4.5 with the end-of-step rate (the thesis as printed)
+KIN_MEAN = 1  # Eq 4.5 with the mean of the start and end rates
+KIN_INERTIAL = 2  # q_bi = q_bo ⊗ q_oi propagated with the mean ω_bi, then q_bo = q_bi ⊗ q_oi⁻¹ (onboard A_oi)
 
-    ``kin_end`` selects the rate of the closed-form quaternion step: the end-of-step rate ``ω⁻_k`` (thesis
-    Eq 4.5 as printed) or, when false, the mean of the start and end rates (second order in dt).
-    ``ω_bo = ω_bi − A(q̂) [0, −ω_o, 0]`` with ``A`` of the step start. Returns ``(q, ω)``.
+
+@_jit
+def propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, substeps, kin, A_oi0, A_oi1):
+    """Mean propagation of ``(q_bo, ω_bi)`` over ``dt``: RK4 for ω, then a closed-form quaternion step.
+
+    ``kin`` selects the quaternion step: :data:`KIN_END` (thesis Eq 4.5 as printed: ``ω_bo`` from the
+    end-of-step rate ``ω⁻_k``), :data:`KIN_MEAN` (Eq 4.5 with the mean of the start and end rates), both with
+    ``ω_bo = ω_bi − A(q̂) [0, −ω_o, 0]`` and ``A`` of the step start; or :data:`KIN_INERTIAL`: the inertial
+    attitude ``q_bi = q_bo ⊗ q_oi`` (``q_oi`` of the onboard ``A_oi0`` of the step start) is propagated by
+    Eq 4.5 with the mean ``ω_bi`` and turned back with ``A_oi1`` of the step end — this removes the error
+    of holding the ORC rate's body components over the step (≈ ω_o²dt²/2 ≈ 6e-7 rad per step when
+    inertially pointing). ``tau_d`` (3,) is an extra body torque (N·m) held over the step (an estimated
+    disturbance; zeros otherwise). Returns ``(q, ω)``.
     """
     A = _dcm(q)
     tau = held_torque(A, dipole_b, B_o, N_w, omega_o, J)
-    w1 = rk4_omega(w, h0, N_w, tau, J, Jinv, dt, substeps)
-    c = orbit_rate_b(A, omega_o)
-    wk = np.empty(3)
     for j in range(3):
-        wk[j] = (w1[j] if kin_end else 0.5 * (w[j] + w1[j])) - c[j]
+        tau[j] += tau_d[j]
+    w1 = rk4_omega(w, h0, N_w, tau, J, Jinv, dt, substeps)
+    wk = np.empty(3)
+    if kin == KIN_INERTIAL:
+        for j in range(3):
+            wk[j] = 0.5 * (w[j] + w1[j])
+        q0 = _q_from_dcm(A_oi0)
+        q1 = _q_from_dcm(A_oi1)
+        q_bi = quat_propagate(_qmul(q, q0), wk, dt)
+        return quat_normalize(_qmul(q_bi, np.array([-q1[0], -q1[1], -q1[2], q1[3]]))), w1
+    c = orbit_rate_b(A, omega_o)
+    for j in range(3):
+        wk[j] = (w1[j] if kin == KIN_END else 0.5 * (w[j] + w1[j])) - c[j]
     return quat_propagate(q, wk, dt), w1
 
 
@@ -522,7 +578,7 @@ def discrete_q(F, Qc, dt):
     """
     n = F.shape[0]
     FQ = _mm(F, Qc)
-    FQF = _mm(FQ, F.T.copy())
+    FQF = _mmT(FQ, F)
     Qd = np.empty((n, n))
     for i in range(n):
         for j in range(n):
@@ -533,7 +589,7 @@ def discrete_q(F, Qc, dt):
 @_jit
 def propagate_cov(P, Phi, Qd):
     """``Φ P Φᵀ + Q_d`` (symmetrised)."""
-    Pn = _mm(_mm(Phi, P), Phi.T.copy())
+    Pn = _mmT(_mm(Phi, P), Phi)
     n = P.shape[0]
     for i in range(n):
         for j in range(n):
@@ -560,7 +616,7 @@ def torque_qc(Jinv, torque_psd, attitude_psd):
 # --------------------------------------------------------------------------------- MEKF
 @_jit
 def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
-                            torque_psd, attitude_psd, tau_c, tau_sigma):
+                            torque_psd, attitude_psd, tau_c, tau_sigma, tach_sigma, A_oi0, A_oi1):
     """Dynamics-form MEKF time update over ``dt``: returns ``(q, x2, P)``.
 
     ``x2 = ω̂`` (P 6×6) or ``x2 = [ω̂, τ̂_d]`` (P 9×9) with an unmodelled body torque ``τ_d`` (N·m) modelled
@@ -568,17 +624,20 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
     axis: ``τ̇_d = −τ_d/τ_c + w``, PSD of w ``2 σ²/τ_c``; its mean decays by ``exp(−dt/τ_c)``.
     F is evaluated at the step start; ``Φ = I + F dt + F² dt²/2`` (its truncation error, ``‖F dt‖³/6``, is
     below 2e-3 even at the wheels' momentum limit, where ``‖J⁻¹[h×]‖`` ≈ 0.2 rad/s; ~1e-7 at the few
-    mN·m·s of the thesis runs); ``Q_d`` from :func:`discrete_q`.
+    mN·m·s of the thesis runs); ``Q_d`` from :func:`discrete_q`, plus the effect of the tachometer noise on
+    the modelled gyroscopic torque: the measured wheel momentum is off by ``δh`` (σ ``tach_sigma`` per body
+    axis, white from step to step), so ``δω = −J⁻¹ (ω̂ × δh) dt`` and ``δθ ≈ δω dt/2`` each step:
+    ``Q_h = G (σ_h² I) Gᵀ`` with ``G = [−J⁻¹[ω̂×] dt²/2; −J⁻¹[ω̂×] dt]``.
     """
     n = P.shape[0]
     w = x2[:3].copy()
-    B_held = dipole_b
-    Nw = N_w.copy()
+    tau_d = np.zeros(3)
     if n == 9:
         for j in range(3):
-            Nw[j] -= x2[3 + j]  # the estimated disturbance acts like a negative wheel torque on the body
+            tau_d[j] = x2[3 + j]
     F6 = mekf_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
-    q1, w1 = propagate_state(q, w, dt, J, Jinv, B_held, B_o, Nw, h0, omega_o, substeps, False)
+    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, substeps, KIN_INERTIAL,
+                             A_oi0, A_oi1)
     Qc6 = torque_qc(Jinv, torque_psd, attitude_psd)
     if n == 6:
         F = F6
@@ -597,6 +656,18 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
             Qc[6 + i, 6 + i] = 2.0 * tau_sigma * tau_sigma / tau_c
     Phi = taylor_phi(F, dt)
     Qd = discrete_q(F, Qc, dt)
+    if tach_sigma > 0.0:
+        JW = _mm(Jinv, skew(w))
+        G = np.zeros((6, 3))
+        for i in range(3):
+            for j in range(3):
+                G[i, j] = -JW[i, j] * 0.5 * dt * dt
+                G[3 + i, j] = -JW[i, j] * dt
+        Qh = _mmT(G, G)
+        s2 = tach_sigma * tach_sigma
+        for i in range(6):
+            for j in range(6):
+                Qd[i, j] += s2 * Qh[i, j]
     x2n = x2.copy()
     for j in range(3):
         x2n[j] = w1[j]
@@ -608,24 +679,24 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
 
 
 @_jit
-def mekf_propagate_gyro(q, beta, P, dt, g_prev, g_now, omega_o, sigma_v, sigma_u):
+def mekf_propagate_gyro(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1):
     """Gyro-form MEKF time update (Markley & Crassidis §6.2.2) of ``q̂``, the bias ``β̂`` and ``P`` of
     ``[δθ, δβ]``.
 
-    ``ω̂ = ½(g_{k−1} + g_k) − β̂`` (trapezoid: the truth rate changes within the step), ``q̂`` by Eq 4.5
-    with ``ω̂_bo = ω̂ − A(q̂)[0, −ω_o, 0]``; ``F = [[−[ω̂×], −I], [0, 0]]``, ``Φ = I + F dt + F² dt²/2``;
+    ``ω̂ = ½(g_{k−1} + g_k) − β̂`` (trapezoid: the truth rate changes within the step), ``q̂`` through the
+    inertial attitude as in :func:`propagate_state` (:data:`KIN_INERTIAL`); ``F = [[−[ω̂×], −I], [0, 0]]``,
+    ``Φ = I + F dt + F² dt²/2``;
     ``Q_d = [[(σ_v² dt + σ_u² dt³/3) I, −σ_u² dt²/2 I], [−σ_u² dt²/2 I, σ_u² dt I]]`` (Farrenkopf) with
     ``σ_v² = σ_sample² dt`` for a gyro of white noise ``σ_sample`` (rad/s per sample), bias walk
     ``σ_u`` (rad/s/√s).
     """
-    A = _dcm(q)
-    c = orbit_rate_b(A, omega_o)
     w = np.empty(3)
-    wbo = np.empty(3)
     for j in range(3):
         w[j] = 0.5 * (g_prev[j] + g_now[j]) - beta[j]
-        wbo[j] = w[j] - c[j]
-    q1 = quat_propagate(q, wbo, dt)
+    q0 = _q_from_dcm(A_oi0)
+    qe = _q_from_dcm(A_oi1)
+    q_bi = quat_propagate(_qmul(q, q0), w, dt)
+    q1 = quat_normalize(_qmul(q_bi, np.array([-qe[0], -qe[1], -qe[2], qe[3]])))
     F = np.zeros((6, 6))
     Wx = skew(w)
     for i in range(3):
@@ -668,19 +739,30 @@ def _joseph_reset(q, x2, P, K, H, y, r_var):
     """Joseph update ``P⁺ = (I − KH) P (I − KH)ᵀ + r_var K Kᵀ``, state ``δx = K y`` and the
     multiplicative reset ``q ← δq(δθ) ⊗ q``, ``x₂ ← x₂ + δx₂``. Returns ``(q, x2, P)``."""
     n = P.shape[0]
+    m = H.shape[0]
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = 1.0 if i == j else 0.0
+            for k in range(m):
+                s -= K[i, k] * H[k, j]
+            M[i, j] = s
+    T = _mm(M, P)
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(n):
+                s += T[i, k] * M[j, k]
+            t = 0.0
+            for k in range(m):
+                t += K[i, k] * K[j, k]
+            Pn[i, j] = s + r_var * t
+    for i in range(n):
+        for j in range(i):
+            Pn[i, j] = Pn[j, i]
     dx = _mv(K, y)
-    IKH = _mm(K, H)
-    for i in range(n):
-        for j in range(n):
-            IKH[i, j] = (1.0 if i == j else 0.0) - IKH[i, j]
-    Pn = _mm(_mm(IKH, P), IKH.T.copy())
-    KKt = _mm(K, K.T.copy())
-    for i in range(n):
-        for j in range(n):
-            Pn[i, j] += r_var * KKt[i, j]
-    _symmetrize(Pn)
-    dth = dx[:3].copy()
-    qn = quat_normalize(_qmul(rotvec_to_quat(dth), q))
+    qn = quat_normalize(_qmul(rotvec_to_quat(dx[:3]), q))
     x2n = x2.copy()
     for j in range(n - 3):
         x2n[j] += dx[3 + j]
@@ -696,7 +778,7 @@ def _irls_gain(P, H, y, r_var, m, loss, gamma, max_iter):
     ``r = ‖ζ‖/√m`` is the residual per degree of freedom, so the weight is rotation invariant and reduces to
     the scalar case for m = 1. Returns ``(K, w, iterations)``; ``loss = LOSS_NONE`` gives the Kalman gain.
     """
-    PHt = _mm(P, H.T.copy())
+    PHt = _mmT(P, H)
     HPHt = _mm(H, PHt)
     w = 1.0
     it = 0
@@ -710,7 +792,7 @@ def _irls_gain(P, H, y, r_var, m, loss, gamma, max_iter):
         S = HPHt.copy()
         for i in range(m):
             S[i, i] += r_var / w
-        K = chol_solve(S, PHt.T.copy()).T.copy()
+        K = _gain(PHt, S)
         if loss == LOSS_NONE or it >= max_iter:
             break
         dx = _mv(K, y)
@@ -742,22 +824,28 @@ def direction_update(q, x2, P, v_b, v_o, sigma, loss, gamma, max_iter, innov, S3
     for j in range(3):
         innov[j] = v_b[j] - b[j]
     Bx = skew(b)
-    Ptt = P[:3, :3].copy()
-    S = _mm(_mm(Bx, Ptt), Bx.T.copy())
+    T = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                T[i, j] += Bx[i, k] * P[k, j]
     s2 = sigma * sigma
     for i in range(3):
         for j in range(3):
-            S3[i, j] = S[i, j] + (s2 if i == j else 0.0)
+            t = s2 if i == j else 0.0
+            for k in range(3):
+                t += T[i, k] * Bx[j, k]
+            S3[i, j] = t
     nis = tangent_nis(innov, S3, b)
     U = tangent_basis(b)
-    Ut = U.T.copy()
-    G = _mm(Ut, Bx)
     n = P.shape[0]
     H = np.zeros((2, n))
+    y = np.zeros(2)
     for i in range(2):
         for j in range(3):
-            H[i, j] = G[i, j]
-    y = _mv(Ut, innov)
+            y[i] += U[j, i] * innov[j]
+            for k in range(3):
+                H[i, j] += U[k, i] * Bx[k, j]
     K, w, it = _irls_gain(P, H, y, s2, 2, loss, gamma, max_iter)
     if w == 0.0:
         return q, x2, P, nis, w, it
@@ -789,37 +877,241 @@ def attitude_update(q, x2, P, q_meas, sigma, loss, gamma, max_iter, innov, S3):
 
 
 @_jit
+def joseph_update(x, P, z, H, hx, R):
+    """Additive EKF update in Joseph form (thesis Eq 4.9–4.11): returns ``(x⁺, P⁺, y, S, K)``.
+
+    ``y = z − h(x)``, ``S = H P Hᵀ + R``, ``K = P Hᵀ S⁻¹`` (Cholesky solve), ``x⁺ = x + K y``,
+    ``P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ`` (symmetrised).
+    """
+    n = P.shape[0]
+    m = H.shape[0]
+    PHt = _mmT(P, H)
+    S = _mm(H, PHt)
+    for i in range(m):
+        for j in range(m):
+            S[i, j] += R[i, j]
+    K = _gain(PHt, S)
+    y = np.empty(m)
+    for i in range(m):
+        y[i] = z[i] - hx[i]
+    xn = x + _mv(K, y)
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 1.0 if i == j else 0.0
+            for k in range(m):
+                t -= K[i, k] * H[k, j]
+            M[i, j] = t
+    KR = _mm(K, R)
+    Pn = _mmT(_mm(M, P), M)
+    KRK = _mmT(KR, K)
+    for i in range(n):
+        for j in range(n):
+            Pn[i, j] += KRK[i, j]
+    _symmetrize(Pn)
+    return xn, Pn, y, S, K
+
+
+@_jit
+def thesis_measurement(x, v_o):
+    """Thesis EKF measurement model of a direction sensor: ``(A(q) v_o (3,), H (3, 7))`` with
+    ``H = [∂(A(q) v_o)/∂q, 0]`` for the state ``x = [q, ω]``."""
+    q = x[:4].copy()
+    hx = _mv(_dcm(q), v_o)
+    D = dAv_dq(q, v_o)
+    H = np.zeros((3, 7))
+    for i in range(3):
+        for j in range(4):
+            H[i, j] = D[i, j]
+    return hx, H
+
+
+@_jit
+def thesis_error_map(q):
+    """``T`` (6, 7) mapping the thesis EKF's ``[δq, δω]`` to the common ``[δθ, δω]``.
+
+    ``T = blockdiag(2 Ξ(q̂)ᵀ, I₃)``: for ``q_true = q̂ + δq``, ``δq(δθ) = q_true ⊗ q̂⁻¹`` has the vector part
+    ``[q̂₄ I − [q̂_v×], −q̂_v] δq = Ξ(q̂)ᵀ δq`` (product of ``testbed.attitude.quat_mul``) and ``δθ ≈ 2 (·)_v``;
+    ``Ξ(q̂)ᵀ q̂ = 0``, so a change of the norm does not move the attitude.
+    """
+    X = xi(q)
+    T = np.zeros((6, 7))
+    for i in range(3):
+        for j in range(4):
+            T[i, j] = 2.0 * X[j, i]
+        T[3 + i, 4 + i] = 1.0
+    return T
+
+
+@_jit
+def thesis_covariance_6(q, P7):
+    """``T P₇ Tᵀ`` (6, 6) with ``T`` of :func:`thesis_error_map`."""
+    T = thesis_error_map(q)
+    P6 = _mmT(_mm(T, P7), T)
+    _symmetrize(P6)
+    return P6
+
+
+@_jit
 def star_to_q_bo(q_bi, A_oi):
     """``q_bo = q_bi ⊗ q_oi⁻¹`` with ``q_oi`` of the onboard ``A_oi`` (Shepperd)."""
     q_oi = _q_from_dcm(A_oi)
     return quat_normalize(_qmul(q_bi, np.array([-q_oi[0], -q_oi[1], -q_oi[2], q_oi[3]])))
 
 
-@_jit
-def mekf_step(q, x2, P, mode, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, torque_psd,
-              attitude_psd, tau_c, tau_sigma, g_prev, g_now, sigma_v, sigma_u, n_dir, V_b, V_o, sig, star_on, q_star,
-              A_oi, star_sigma, loss, gamma, max_iter, innov, S3, nis, wts, iters):
-    """One whole MEKF step (time update, then sequential updates): returns ``(q, x2, P)``.
+# status of a measurement row after :func:`mekf_step`
+ROW_UNUSED = 0  # not valid (or not present)
+ROW_USED = 1
+ROW_REJECTED = 2  # flagged valid but non-finite or zero: left out and counted (estimators._base policy)
+ROW_BAD_REFERENCE = 3  # the onboard reference vector is non-finite or zero (an onboard model error)
+ROW_BAD_SIGMA = 4  # σ not finite and positive
 
-    ``mode`` 0: dynamics form (``x2 = ω̂``); 1: gyro form (``x2 = β̂``). Direction measurements are the first
-    ``n_dir`` rows of ``V_b``, ``V_o`` (unit vectors) and ``sig``, already in the update order; the star
-    tracker (``star_on``) comes last in row ``n_dir`` of the outputs ``innov`` (·, 3), ``S3`` (·, 3, 3),
-    ``nis``, ``wts``, ``iters``.
+# bad onboard model inputs (the step is refused before anything changes)
+INPUT_OK = 0
+INPUT_NAMES = ("", "meas.omega_o_rad_s", "meas.mag_ref_o_T", "ctrl.wheel_torque_b", "ctrl.dipole_b",
+               "ctrl.wheel_h_b", "meas.A_oi", "meas.star_sigma")
+
+
+@_jit
+def _finite_sq(v, n):
+    """Sum of squares of the first n entries (NaN/Inf if any entry is)."""
+    s = 0.0
+    for j in range(n):
+        s += v[j] * v[j]
+    return s
+
+
+@_jit
+def _ok_sq(s):
+    return s > 0.0 and s < math.inf
+
+
+@_jit
+def _check_inputs(omega_o, mag_ref_o, N_w, dipole_b, h0, A_oi, star_on, star_sigma):
+    if not math.isfinite(omega_o):
+        return 1
+    if not math.isfinite(_finite_sq(mag_ref_o, 3)):
+        return 2
+    if not math.isfinite(_finite_sq(N_w, 3)):
+        return 3
+    if not math.isfinite(_finite_sq(dipole_b, 3)):
+        return 4
+    if not math.isfinite(_finite_sq(h0, 3)):
+        return 5
+    s = 0.0
+    for i in range(3):
+        for j in range(3):
+            s += A_oi[i, j] * A_oi[i, j]
+    if not math.isfinite(s):
+        return 6
+    if star_on and not (star_sigma > 0.0 and math.isfinite(star_sigma)):
+        return 7
+    return INPUT_OK
+
+
+@_jit
+def direction_row_status(valid, v_b, v_o, sigma):
+    """Row status of one direction measurement (the policy of ``estimators._base.usable_directions``)."""
+    if not valid:
+        return ROW_UNUSED
+    if not _ok_sq(_finite_sq(v_b, 3)):
+        return ROW_REJECTED
+    if not _ok_sq(_finite_sq(v_o, 3)):
+        return ROW_BAD_REFERENCE
+    if not (sigma > 0.0 and math.isfinite(sigma)):
+        return ROW_BAD_SIGMA
+    return ROW_USED
+
+
+@_jit
+def _unit(v):
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    u = np.empty(3)
+    for j in range(3):
+        u[j] = v[j] / n
+    return u
+
+
+@_jit
+def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, omega_o, A_oi0, A_oi1, g_prev, g_now,
+              mag_ref_now, omega_o_now, ok_mag, vb_mag, vo_mag, s_mag, ok_nad, vb_nad, vo_nad, s_nad,
+              ok_sf, vb_sf, vo_sf, s_sf, ok_sc, vb_sc, vo_sc, s_sc, star_on, q_star, star_sigma):
+    """One whole MEKF step: input checks, time update, sequential updates.
+
+    Configuration: ``iprm = [mode, substeps, loss, max_iter]`` (int) and ``prm = [torque_psd, attitude_psd,
+    tau_c, tau_sigma, tach_sigma, sigma_v, sigma_u, gamma]`` (float; see :func:`mekf_propagate_dynamics`,
+    :func:`mekf_propagate_gyro`, :func:`robust_weight`) — packed to keep the call cheap.
+
+    ``mode`` 0: dynamics form (``x2 = ω̂`` or ``[ω̂, τ̂_d]``); 1: gyro form (``x2 = β̂``). ``B_o``, ``omega_o``
+    and ``A_oi0`` are the previous step's onboard field, orbit rate and EIC → ORC matrix (held over the
+    step), ``A_oi1``, ``mag_ref_now`` and ``omega_o_now`` the current step's (checked here for the next
+    step). Direction sensors come in the update order mag, nadir, sun_fine, sun_coarse (``ok_*`` the valid
+    flag, ``vb_*`` measured, ``vo_*`` reference, ``s_*`` σ); the star tracker (``star_on``, ``q_star`` = the
+    measured ``q_bi``) last.
+
+    Returns
+    -------
+    q, x2, P : the new state
+    bad_input : int
+        Index into :data:`INPUT_NAMES` of the first non-finite onboard input (0: none; the state is then
+        returned unchanged and nothing else is meaningful).
+    status : ndarray (5,) of int
+        ``ROW_*`` per row (mag, nadir, sun_fine, sun_coarse, star); a ``ROW_BAD_*`` row stops the step
+        before the update (state unchanged).
+    innov (5, 3), S3 (5, 3, 3), nis (5,), wts (5,), iters (5,)
+        Per row; meaningful where ``status == ROW_USED``.
     """
+    mode, substeps, loss, max_iter = iprm[0], iprm[1], iprm[2], iprm[3]
+    torque_psd, attitude_psd, tau_c, tau_sigma = prm[0], prm[1], prm[2], prm[3]
+    tach_sigma, sigma_v, sigma_u, gamma = prm[4], prm[5], prm[6], prm[7]
+    innov = np.zeros((5, 3))
+    S3 = np.zeros((5, 3, 3))
+    nis = np.zeros(5)
+    wts = np.zeros(5)
+    iters = np.zeros(5, dtype=np.int64)
+    status = np.zeros(5, dtype=np.int64)
+    bad = _check_inputs(omega_o_now, mag_ref_now, N_w, dipole_b, h0, A_oi1, star_on, star_sigma)
+    if bad != INPUT_OK:
+        return q, x2, P, bad, status, innov, S3, nis, wts, iters
+    status[0] = direction_row_status(ok_mag, vb_mag, vo_mag, s_mag)
+    status[1] = direction_row_status(ok_nad, vb_nad, vo_nad, s_nad)
+    status[2] = direction_row_status(ok_sf, vb_sf, vo_sf, s_sf)
+    status[3] = direction_row_status(ok_sc, vb_sc, vo_sc, s_sc)
+    if star_on:
+        status[4] = ROW_USED if _ok_sq(_finite_sq(q_star, 4)) else ROW_REJECTED
+    for i in range(5):
+        if status[i] >= ROW_BAD_REFERENCE:
+            return q, x2, P, bad, status, innov, S3, nis, wts, iters
     if dt > 0.0:
         if mode == 0:
             q, x2, P = mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o,
-                                               substeps, torque_psd, attitude_psd, tau_c, tau_sigma)
+                                               substeps, torque_psd, attitude_psd, tau_c, tau_sigma,
+                                               tach_sigma, A_oi0, A_oi1)
         else:
-            q, P = mekf_propagate_gyro(q, x2, P, dt, g_prev, g_now, omega_o, sigma_v, sigma_u)
-    for i in range(n_dir):
-        q, x2, P, nis[i], wts[i], iters[i] = direction_update(q, x2, P, V_b[i], V_o[i], sig[i], loss, gamma,
-                                                              max_iter, innov[i], S3[i])
-    if star_on:
-        qm = star_to_q_bo(q_star, A_oi)
-        q, x2, P, nis[n_dir], wts[n_dir], iters[n_dir] = attitude_update(q, x2, P, qm, star_sigma, loss, gamma,
-                                                                         max_iter, innov[n_dir], S3[n_dir])
-    return q, x2, P
+            q, P = mekf_propagate_gyro(q, x2, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
+    Vb = np.empty((4, 3))
+    Vo = np.empty((4, 3))
+    sig = np.empty(4)
+    for j in range(3):
+        Vb[0, j], Vo[0, j] = vb_mag[j], vo_mag[j]
+        Vb[1, j], Vo[1, j] = vb_nad[j], vo_nad[j]
+        Vb[2, j], Vo[2, j] = vb_sf[j], vo_sf[j]
+        Vb[3, j], Vo[3, j] = vb_sc[j], vo_sc[j]
+    sig[0], sig[1], sig[2], sig[3] = s_mag, s_nad, s_sf, s_sc
+    for i in range(4):
+        if status[i] != ROW_USED:
+            continue
+        q, x2, P, nis[i], wts[i], iters[i] = direction_update(q, x2, P, _unit(Vb[i]), _unit(Vo[i]), sig[i], loss,
+                                                              gamma, max_iter, innov[i], S3[i])
+    if status[4] == ROW_USED:
+        nq = math.sqrt(_finite_sq(q_star, 4))
+        qs = np.empty(4)
+        for j in range(4):
+            qs[j] = q_star[j] / nq
+        qm = star_to_q_bo(qs, A_oi1)
+        q, x2, P, nis[4], wts[4], iters[4] = attitude_update(q, x2, P, qm, star_sigma, loss, gamma, max_iter,
+                                                             innov[4], S3[4])
+    return q, x2, P, bad, status, innov, S3, nis, wts, iters
 
 
 # --------------------------------------------------------------------------------- the pure-Python twin

@@ -5,9 +5,13 @@ Two forms, one class:
 * **dynamics form** (no gyro, the thesis preset): reference state ``(q̂_bo, ω̂_bi_b)``, error state
   ``[δθ, δω]`` (body-frame small angle ``q_true = δq(δθ) ⊗ q̂``, then the rate error). The time update uses
   the onboard dynamics model of :mod:`estimators._kernels` (commanded wheel torque, magnetorquer torque with
-  the onboard field, gravity gradient, gyroscopic coupling; RK4 for ω, Eq 4.5 closed form for q with the mean
-  of the start and end rates) and the analytic F (gravity-gradient, magnetic and gyroscopic Jacobians),
-  ``Φ = I + F dt + F² dt²/2``, ``Q_d`` from white torque noise (:func:`estimators._kernels.discrete_q`).
+  the onboard field, gravity gradient, gyroscopic coupling; RK4 for ω; the quaternion by the closed form of
+  Eq 4.5 applied to the inertial attitude ``q_bi = q_bo ⊗ q_oi`` with the mean rate of the step and the
+  onboard ``A_oi`` of both ends, :data:`estimators._kernels.KIN_INERTIAL`) and the analytic F
+  (gravity-gradient, magnetic and gyroscopic Jacobians), ``Φ = I + F dt + F² dt²/2``, ``Q_d`` from white
+  torque noise (:func:`estimators._kernels.discrete_q`). With ``disturbance_tau_s`` set, the error state is
+  ``[δθ, δω, δτ]`` with a first-order Gauss–Markov body torque τ_d (registry name ``mekf-gm``); the published
+  covariance is still the 6×6 marginal.
 * **gyro form** (when the telemetry has a rate gyro): error state ``[δθ, δβ]`` with the gyro bias β;
   the gyro replaces the dynamics model (Markley & Crassidis §6.2.2, Farrenkopf's Q).
 
@@ -24,7 +28,10 @@ The published covariance is the common 6×6 ``[δθ, δω]``. In the gyro form `
 Robust variants (:mod:`estimators.robust_mekf`) reweight each update by IRLS (``loss``).
 
 Tuning (the defaults; ``docs/estimators.md``): R from the sensors' σ; torque-noise PSD
-:data:`TORQUE_PSD_NM2S` for the unmodelled torques (aerodynamic, truth only); gyro noise from the preset.
+:data:`TORQUE_PSD_NM2S` = :func:`torque_psd_for` (:data:`THESIS_DISTURBANCE_RMS_NM`) for the unmodelled torques
+(aerodynamic, truth only), plus the tachometer noise's effect on the gyroscopic torque (exact, state
+dependent); optionally a Gauss–Markov disturbance-torque state (``disturbance_tau_s``); gyro noise from the
+preset.
 """
 
 from __future__ import annotations
@@ -35,17 +42,29 @@ from typing import Any
 import numpy as np
 
 from estimators import _kernels
-from estimators._base import EstimatorBase, check_controls, check_reset, inertia_of, usable_directions
+from estimators._base import UPDATE_ORDER, EstimatorBase, check_reset, inertia_of
 from testbed.interfaces import Controls, Estimate, Measurements
 
-__all__ = ["LOSSES", "MEKF", "TORQUE_PSD_NM2S"]
+__all__ = ["FILTER_MEMORY_S", "LOSSES", "MEKF", "THESIS_DISTURBANCE_RMS_NM", "TORQUE_PSD_NM2S", "torque_psd_for"]
 
-# White torque-noise PSD (N²·m²·s per axis) standing for the torques the onboard model lacks. Rationale
-# (docs/estimators.md): the largest is the aerodynamic torque, RMS σ_N ≈ 1.5e-7 N·m per axis in the thesis
-# orbit (≈ 3e-7 N·m magnitude, 7e-7 peak; a designer's flat-plate estimate ρv²·A·l gives the same order),
-# varying on the attitude-mode / quarter-orbit scale τ_c ≈ 1,000 s. A first-order Gauss–Markov torque of
-# variance σ_N² and time constant τ_c has the low-frequency PSD 2 σ_N² τ_c ≈ 4.5e-11.
-TORQUE_PSD_NM2S = 4.5e-11
+# Filter memory used to turn a slowly varying unmodelled torque into an equivalent white torque noise: a torque
+# bias σ_N held for T_f changes the rate by σ_N T_f / J, as white noise of PSD σ_N² T_f does over T_f.
+FILTER_MEMORY_S = 100.0
+# RMS per body axis of the torque the onboard model lacks in the thesis orbit: the aerodynamic torque
+# (≈ 2e-7 N·m: 1.1e-7 about x, 3.4e-7 about y, ~0 about z over the nominal orbit; a flat-plate estimate
+# ρ v² A l at 500 km gives the same order). The field-model (IGRF-10 vs 13) and gravity-gradient-coefficient
+# (ω_o² vs μ/r³) torque errors are ≲ 1e-9 N·m.
+THESIS_DISTURBANCE_RMS_NM = 2e-7
+
+
+def torque_psd_for(disturbance_rms_Nm: float, memory_s: float = FILTER_MEMORY_S) -> float:
+    """White torque-noise PSD (N²·m²·s) standing for an unmodelled torque of RMS ``disturbance_rms_Nm`` per axis
+    that varies slowly compared with the filter memory ``memory_s``: ``σ_N² T_f``."""
+    return float(disturbance_rms_Nm) ** 2 * float(memory_s)
+
+
+# default white torque-noise PSD of the dynamics form: 4e-12 N²·m²·s (docs/estimators.md, "Tuning")
+TORQUE_PSD_NM2S = torque_psd_for(THESIS_DISTURBANCE_RMS_NM)
 
 LOSSES = {"none": _kernels.LOSS_NONE, "huber": _kernels.LOSS_HUBER, "cauchy": _kernels.LOSS_CAUCHY,
           "tukey": _kernels.LOSS_TUKEY}
@@ -53,7 +72,13 @@ LOSSES = {"none": _kernels.LOSS_NONE, "huber": _kernels.LOSS_HUBER, "cauchy": _k
 # 1977), the values Karlgaard & Schaub use for Huber.
 DEFAULT_GAMMA = {"none": 0.0, "huber": 1.345, "cauchy": 2.3849, "tukey": 4.685}
 MODES = ("auto", "dynamics", "gyro")
-_MAX_ROWS = 5  # four direction sensors + the star tracker
+_ROW_NAMES = (*UPDATE_ORDER, "star")  # kernel rows: the update order (mag, nadir, sun_fine, sun_coarse), then star
+_NAN3 = np.full(3, np.nan)
+_Q_ID = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _finite3(v: Any) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
 class MEKF(EstimatorBase):
@@ -90,7 +115,8 @@ class MEKF(EstimatorBase):
                  gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
                  gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), loss: str = "none",
                  gamma: float | None = None, max_iter: int = 10, disturbance_tau_s: float | None = None,
-                 disturbance_sigma_Nm: float = 1.5e-7, backend: str = "numba") -> None:
+                 disturbance_sigma_Nm: float = 1.5e-7, tachometer_sigma_Nms: float = 1e-6,
+                 backend: str = "numba") -> None:
         self.inertia_kg_m2 = inertia_kg_m2
         self.torque_psd_Nm2s = torque_psd_Nm2s
         self.attitude_psd_rad2_s = attitude_psd_rad2_s
@@ -104,6 +130,7 @@ class MEKF(EstimatorBase):
         self.max_iter = max_iter
         self.disturbance_tau_s = disturbance_tau_s
         self.disturbance_sigma_Nm = disturbance_sigma_Nm
+        self.tachometer_sigma_Nms = tachometer_sigma_Nms
         self.backend = backend
 
     # ------------------------------------------------------------------------------------------ config
@@ -129,8 +156,29 @@ class MEKF(EstimatorBase):
         self.gamma_ = float(g)
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ValueError(f"max_iter: must be an integer >= 1, got {self.max_iter!r}")
+        if self.disturbance_tau_s is not None and not (
+                isinstance(self.disturbance_tau_s, int | float) and math.isfinite(self.disturbance_tau_s)
+                and self.disturbance_tau_s > 0.0):
+            raise ValueError(f"disturbance_tau_s: must be None or a finite number > 0, got {self.disturbance_tau_s!r}")
+        for name in ("disturbance_sigma_Nm", "tachometer_sigma_Nms"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+        if self.disturbance_tau_s is not None and self.disturbance_sigma_Nm <= 0.0:
+            raise ValueError("disturbance_sigma_Nm: must be > 0 with a disturbance state")
+        if self.backend not in ("numba", "python"):
+            raise ValueError(f"backend: must be 'numba' or 'python', got {self.backend!r}")
         self.kern_ = _kernels.backend(self.backend)
         self.loss_id_ = LOSSES[self.loss]
+        self.torque_psd_ = float(self.torque_psd_Nm2s)
+        self.attitude_psd_ = float(self.attitude_psd_rad2_s)
+        self.tau_c_ = float(self.disturbance_tau_s or 1.0)
+        self.tau_sigma_ = float(self.disturbance_sigma_Nm)
+        self.tach_sigma_ = float(self.tachometer_sigma_Nms)
+        self.gyro_sigma_ = float(self.gyro_sigma_rad_s)
+        self.gyro_walk_ = float(self.gyro_bias_walk_rad_s_sqrt_s)
+        self.prm_ = np.array([self.torque_psd_, self.attitude_psd_, self.tau_c_, self.tau_sigma_, self.tach_sigma_,
+                              self.gyro_sigma_, self.gyro_walk_, self.gamma_])
 
     # ------------------------------------------------------------------------------------------ protocol
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
@@ -153,22 +201,14 @@ class MEKF(EstimatorBase):
         self.B_o_ = np.zeros(3)
         self.omega_o_ = 0.0
         self.g_prev_ = np.zeros(3)
-        self.Vb_ = np.zeros((_MAX_ROWS, 3))
-        self.Vo_ = np.zeros((_MAX_ROWS, 3))
-        self.sig_ = np.zeros(_MAX_ROWS)
-        self.innov_ = np.zeros((_MAX_ROWS, 3))
-        self.S3_ = np.zeros((_MAX_ROWS, 3, 3))
-        self.nis_ = np.zeros(_MAX_ROWS)
-        self.w_ = np.zeros(_MAX_ROWS)
-        self.iters_ = np.zeros(_MAX_ROWS, dtype=np.int64)
-        self.star_q_ = np.array([0.0, 0.0, 0.0, 1.0])
-        self.A_oi_ = np.eye(3)
+        self.A_oi_ = np.eye(3)  # onboard EIC -> ORC of the previous step
 
     def _start(self, meas: Measurements) -> None:
         has_gyro = meas.gyro_rad_s is not None
         if self.model == "gyro" and not has_gyro:
             raise ValueError("model: 'gyro' needs a rate gyro (meas.gyro_rad_s is None)")
         self.mode_ = 1 if (self.model == "gyro" or (self.model == "auto" and has_gyro)) else 0
+        self.iprm_ = np.array([self.mode_, self.substeps, self.loss_id_, self.max_iter], dtype=np.int64)
         if self.mode_ == 1:
             P = np.zeros((6, 6))
             P[:3, :3] = self.P0_[:3, :3]
@@ -178,75 +218,82 @@ class MEKF(EstimatorBase):
             g = meas.gyro_rad_s
             if math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
                 self.g_prev_ = np.array(g, dtype=float)
-        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        self.B_o_ = meas.mag_ref_o_T
         self.omega_o_ = float(meas.omega_o_rad_s)
+        self.A_oi_ = meas.A_oi
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
-        """Propagate from the previous step to ``meas.t_s`` with ``ctrl`` (held), then update."""
+        """Propagate from the previous step to ``meas.t_s`` with ``ctrl`` (held), then update.
+
+        Bad input (``estimators._base``): a valid-flagged non-finite or zero measurement is left out and named
+        in ``extra["rejected"]``; a non-finite onboard model input raises ``ValueError`` naming it.
+        """
         if not hasattr(self, "q_"):
             raise RuntimeError("MEKF.step: call reset() first")
-        check_controls(meas, ctrl)
         if self.mode_ is None:
             self._start(meas)
-        dt = meas.t_s - self.t_
-        if dt < 0.0:
-            raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
-        used, rejected = usable_directions(meas)
+        t = meas.t_s
+        dt = t - self.t_
+        if not dt >= 0.0:
+            raise ValueError(f"meas.t_s: {t!r} is not finite or earlier than the previous step's {self.t_}")
+        rejected = []
         g_now = self.g_prev_
         if self.mode_ == 1:
             g = meas.gyro_rad_s
-            if g is not None and math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
-                g_now = np.array(g, dtype=float)
+            if g is not None and _finite3(g):
+                g_now = g
             else:
                 rejected.append("gyro")  # propagate with the last good reading
-        n = len(used)
-        for i, (_, v_b, v_o, s) in enumerate(used):
-            self.Vb_[i] = v_b
-            self.Vo_[i] = v_o
-            self.sig_[i] = s
-        star_on = False
-        if meas.star_q_bi is not None and meas.star_valid:
-            qs = meas.star_q_bi
-            if all(math.isfinite(x) for x in qs) and (qs[0] ** 2 + qs[1] ** 2 + qs[2] ** 2 + qs[3] ** 2) > 0.0:
-                star_on = True
-                self.star_q_ = np.array(qs, dtype=float) / math.sqrt(float(qs @ qs))
-                self.A_oi_ = np.ascontiguousarray(meas.A_oi, dtype=float)
-                if not (meas.star_sigma > 0.0 and math.isfinite(meas.star_sigma)):
-                    raise ValueError(f"meas.star_sigma: must be finite and > 0, got {meas.star_sigma!r}")
-            else:
-                rejected.append("star")
-        K = self.kern_
-        self.q_, self.x2_, self.P_ = K.mekf_step(
-            self.q_, self.x2_, self.P_, self.mode_, dt, self.J_, self.Jinv_,
-            np.asarray(ctrl.dipole_b, dtype=float), self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float),
-            np.asarray(ctrl.wheel_h_b, dtype=float), self.omega_o_, self.substeps, float(self.torque_psd_Nm2s),
-            float(self.attitude_psd_rad2_s), float(self.disturbance_tau_s or 1.0), float(self.disturbance_sigma_Nm),
-            self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
-            float(self.gyro_bias_walk_rad_s_sqrt_s), n, self.Vb_, self.Vo_, self.sig_, star_on, self.star_q_,
-            self.A_oi_, float(meas.star_sigma), self.loss_id_, self.gamma_, self.max_iter, self.innov_,
-            self.S3_, self.nis_, self.w_, self.iters_)
-        self.t_ = meas.t_s
-        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        vb, vo, ok, sg = meas.vectors_b, meas.refs_o, meas.valid, meas.sigma
+        star_on = meas.star_q_bi is not None and bool(meas.star_valid)
+        q_star = meas.star_q_bi if star_on else _Q_ID
+        (q, x2, P, bad, status, innov, S3, nis, wts, iters) = self.kern_.mekf_step(
+            self.q_, self.x2_, self.P_, self.iprm_, self.prm_, self.J_, self.Jinv_, dt, ctrl.dipole_b, self.B_o_,
+            ctrl.wheel_torque_b, ctrl.wheel_h_b, self.omega_o_, self.A_oi_, meas.A_oi, self.g_prev_, g_now,
+            meas.mag_ref_o_T, float(meas.omega_o_rad_s),
+            ok.get("mag", False), vb.get("mag", _NAN3), vo.get("mag", _NAN3), float(sg.get("mag", 0.0)),
+            ok.get("nadir", False), vb.get("nadir", _NAN3), vo.get("nadir", _NAN3), float(sg.get("nadir", 0.0)),
+            ok.get("sun_fine", False), vb.get("sun_fine", _NAN3), vo.get("sun_fine", _NAN3),
+            float(sg.get("sun_fine", 0.0)), ok.get("sun_coarse", False), vb.get("sun_coarse", _NAN3),
+            vo.get("sun_coarse", _NAN3), float(sg.get("sun_coarse", 0.0)), star_on, q_star,
+            float(meas.star_sigma))
+        if bad:
+            raise ValueError(f"{_kernels.INPUT_NAMES[bad]}: must be finite (and > 0 for a σ)")
+        names = []
+        rows = []
+        for i in range(5):
+            st = status[i]
+            if st == _kernels.ROW_USED:
+                names.append(_ROW_NAMES[i])
+                rows.append(i)
+            elif st == _kernels.ROW_REJECTED:
+                rejected.append(_ROW_NAMES[i])
+            elif st == _kernels.ROW_BAD_REFERENCE:
+                raise ValueError(f"meas.refs_o[{_ROW_NAMES[i]!r}]: reference vector must be finite and non-zero")
+            elif st == _kernels.ROW_BAD_SIGMA:
+                raise ValueError(f"meas.sigma[{_ROW_NAMES[i]!r}]: must be finite and > 0")
+        if not math.isfinite(q[0] + q[1] + q[2] + q[3] + P[0, 0] + P[2, 2] + P[4, 4]):
+            raise FloatingPointError(f"MEKF: non-finite state after step {k} (diverged or bad input)")
+        self.q_, self.x2_, self.P_ = q, x2, P
+        self.t_ = t
+        self.B_o_ = meas.mag_ref_o_T
         self.omega_o_ = float(meas.omega_o_rad_s)
+        self.A_oi_ = meas.A_oi
         self.g_prev_ = g_now
-        return self._estimate(used, star_on, rejected)
+        return self._estimate(names, rows, innov, S3, nis, wts, iters, rejected)
 
     # ------------------------------------------------------------------------------------------ output
-    def _estimate(self, used: list, star_on: bool, rejected: list[str]) -> Estimate:
-        names = [u[0] for u in used] + (["star"] if star_on else [])
-        innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
-        S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
-        nis = {nm: float(self.nis_[i]) for i, nm in enumerate(names)}
+    def _estimate(self, names: list[str], rows: list[int], innov: np.ndarray, S3: np.ndarray, nis: np.ndarray,
+                  wts: np.ndarray, iters: np.ndarray, rejected: list[str]) -> Estimate:
         robust = self.loss_id_ != _kernels.LOSS_NONE
-        weights = {nm: float(self.w_[i]) for i, nm in enumerate(names)} if robust else {}
         extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics"}
         if robust:
-            extra["iterations"] = {nm: int(self.iters_[i]) for i, nm in enumerate(names)}
+            extra["iterations"] = {nm: int(iters[i]) for nm, i in zip(names, rows, strict=True)}
         if self.mode_ == 1:
             P6 = self.P_.copy()
             P6[:3, 3:] *= -1.0
             P6[3:, :3] *= -1.0
-            P6[3:, 3:] += np.eye(3) * self.gyro_sigma_rad_s**2
+            P6[3:, 3:] += np.eye(3) * self.gyro_sigma_**2
             omega = self.g_prev_ - self.x2_
             extra["gyro_bias_rad_s"] = self.x2_.copy()
         else:
@@ -254,4 +301,11 @@ class MEKF(EstimatorBase):
             omega = self.x2_[:3].copy()
             if self.n_dist_:
                 extra["disturbance_torque_Nm"] = self.x2_[3:].copy()
-        return Estimate(self.q_.copy(), omega, P6, innovations, S, nis, weights, extra)
+        inn, S, ni, w = {}, {}, {}, {}
+        for nm, i in zip(names, rows, strict=True):
+            inn[nm] = innov[i]
+            S[nm] = S3[i]
+            ni[nm] = float(nis[i])
+            if robust:
+                w[nm] = float(wts[i])
+        return Estimate(self.q_.copy(), omega, P6, inn, S, ni, w, extra)

@@ -1,0 +1,1 @@
+"""Example estimators (``docs/plugging-in.md``); not registered in ``estimators.ESTIMATORS``."""
