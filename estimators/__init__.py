@@ -14,6 +14,11 @@ name                      what it is
 ``mekf-gm``               the MEKF with a Gauss–Markov disturbance-torque state ([δθ, δω, δτ])
 ``mekf-huber``            the MEKF with Huber IRLS measurement updates (robust weights published)
 ``mekf-cauchy``           the MEKF with Cauchy IRLS measurement updates
+``fg-l2``                 GTSAM sliding-window factor graph (iSAM2, lag 20 s), L2 measurement factors
+``fg-huber``              the factor graph with Huber measurement factors
+``fg-cauchy``             the factor graph with Cauchy measurement factors
+``fg-gnc``                the factor graph with graduated non-convexity (TLS surrogate) on the window
+``fg-batch-huber``        the factor graph on GTSAM's batch fixed-lag smoother (LM, full reweighting), Huber
 ========================  ============================================================================
 
 ``run(telemetry, estimator)`` (:mod:`estimators.run`) replays telemetry through one and returns an
@@ -60,6 +65,10 @@ ESTIMATORS: dict[str, Factory] = {
     "mekf-huber": (RobustMEKF, {"loss": "huber"}),
     "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
 }
+
+from estimators.factor_graph import FACTOR_GRAPH_CONFIGS  # noqa: E402 - after the filters it builds on
+
+ESTIMATORS.update(FACTOR_GRAPH_CONFIGS)
 
 
 def register(name: str, factory: Factory, replace: bool = False) -> None:

@@ -1,0 +1,680 @@
+"""Numba kernels of the factor graph: process factors with analytic Jacobians, innovations, the GNC solve.
+
+One source, two backends, as :mod:`estimators._kernels`: imported normally every function is compiled
+(``njit(cache=True)``); :func:`backend` ``("python")`` executes this file again without numba and on the
+pure-Python twin of :mod:`estimators._kernels`, for readability, debugging and the equality tests.
+
+The discrete process model is the MEKF's (:func:`estimators._kernels.propagate_state`, ``KIN_INERTIAL``):
+with ``A = R₁ᵀ`` the attitude matrix of the step start,
+
+* torque held over the step ``τ = m × (A B_o) − N_w + 3 ω_o² (n̂ × J n̂)``, ``n̂ = A e₃``
+  (:func:`estimators._kernels.held_torque`);
+* ``ω⁻ = RK4(ω₁; τ, h(t) = h₀ + N_w t)`` of ``J ω̇ = τ − ω × (J ω + h)`` (:func:`estimators._kernels.rk4_omega`);
+* the MEKF's inertial kinematics (``KIN_INERTIAL``): the inertial attitude ``q_bi = q_bo ⊗ q_oi`` turns by
+  the closed form of thesis Eq 4.5 with the mean rate, ``φ = dt ½(ω₁ + ω⁻)``, and is referred back to ORC
+  with the onboard ``A_oi`` of the step end. On ``R_ob = A_boᵀ`` (``q⁺ = δq(φ) ⊗ q ⇔ A⁺ = Exp(φ)ᵀ A``):
+  ``R⁻ = C R₁ Exp(φ)`` with the known ORC change ``C = A_oi,₁ A_oi,₀ᵀ``.
+
+Gyro form: ``R⁻ = C R₁ Exp(dt (ḡ − β₁))`` with the mean gyro reading ``ḡ`` of the step
+(:func:`estimators._kernels.mekf_propagate_gyro`).
+
+Residual of the factor between step 1 and step 2: ``e = [Log(R⁻ᵀ R₂), x₂ − x⁻]`` (6,), where ``x`` is the
+rate (dynamics form) or the gyro bias (gyro form, ``x⁻ = β₁``). Rot3 variables are perturbed on the right,
+``R ← R Exp(δ)`` (GTSAM's tangent space, equal to the project's body-frame δθ, see
+:mod:`estimators.rot3`), vectors additively. The Jacobians are exact derivatives of this discrete map: the
+RK4 is differentiated stage by stage (tangent-linear model), and
+
+* ``∂e_θ/∂δ₂ = J_r⁻¹(e_θ)``, ``∂e_θ/∂δ⁻ = −J_l⁻¹(e_θ) = −J_r⁻¹(e_θ) Exp(e_θ)ᵀ``;
+* ``δ⁻ = Exp(φ)ᵀ δ₁ + J_r(φ) δφ`` (right perturbation of ``R⁻``);
+* ``δφ = dt ½(δω₁ + δω⁻)`` (dynamics form), ``δφ = −dt δβ₁`` (gyro form); the left factor ``C`` is a constant;
+* ``δω⁻ = D_ω δω₁ + D_τ T_θ δ₁``, ``T_θ = [m×][b×] + ∂τ_gg/∂n̂ [n̂×]`` (as in :func:`estimators._kernels.mekf_F`;
+  ``A' = (I − [δ₁×]) A`` moves the body field ``b = A B_o`` and nadir ``n̂ = A e₃``).
+
+``tests/test_factor_graph.py`` checks every Jacobian against central differences on the manifold.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from types import ModuleType
+
+import numpy as np
+from numba import njit
+
+from estimators import _kernels as _ek
+
+_PURE = bool(globals().get("_PURE_PYTHON", False))
+_K = _ek.pure_python() if _PURE else _ek
+
+
+def _jit(fn):
+    return fn if _PURE else njit(cache=True)(fn)
+
+
+_mm = _K._mm
+_mv = _K._mv
+skew = _K.skew
+rotvec_to_quat = _K.rotvec_to_quat
+quat_to_rotvec = _K.quat_to_rotvec
+held_torque = _K.held_torque
+omega_dot = _K.omega_dot
+rk4_omega = _K.rk4_omega
+tangent_basis = _K.tangent_basis
+tangent_nis = _K.tangent_nis
+chol_solve = _K.chol_solve
+propagate_cov = _K.propagate_cov
+mekf_propagate_dynamics = _K.mekf_propagate_dynamics
+mekf_propagate_gyro = _K.mekf_propagate_gyro
+torque_jacobians = _K.torque_jacobians
+_dcm = _K._dcm
+_q_from_dcm = _K._q_from_dcm
+
+# Below this rotation angle (rad) the SO(3) Jacobians use their Taylor series (the closed forms lose
+# ~ε/θ² relative accuracy; at 1e-4 rad the series' first neglected term is ~1e-17).
+_SMALL_ANGLE = 1e-4
+
+
+# --------------------------------------------------------------------------------- SO(3) on R_ob
+@_jit
+def so3_exp(phi):
+    """``Exp(φ)`` (3, 3), the active rotation by the rotation vector ``φ`` (rad).
+
+    Written with the project's kernels: ``Exp(φ) = A(δq(φ))ᵀ`` (``A(δq(φ)) ≈ I − [φ×]``).
+    """
+    return _dcm(rotvec_to_quat(phi)).T.copy()
+
+
+@_jit
+def so3_log(M):
+    """``Log(M)`` (3,), rotation vector (rad, angle in [0, π]) of an active rotation matrix ``M``."""
+    return quat_to_rotvec(_q_from_dcm(M.T.copy()))
+
+
+@_jit
+def right_jacobian(phi):
+    """Right Jacobian of SO(3), ``Exp(φ + δ) ≈ Exp(φ) Exp(J_r(φ) δ)``, shape (3, 3).
+
+    ``J_r = I − (1 − cos θ)/θ² [φ×] + (θ − sin θ)/θ³ [φ×]²``.
+    """
+    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    t = math.sqrt(t2)
+    if t < _SMALL_ANGLE:
+        a = 0.5 - t2 / 24.0
+        b = 1.0 / 6.0 - t2 / 120.0
+    else:
+        a = (1.0 - math.cos(t)) / t2
+        b = (t - math.sin(t)) / (t2 * t)
+    S = skew(phi)
+    S2 = _mm(S, S)
+    Jr = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Jr[i, j] = (1.0 if i == j else 0.0) - a * S[i, j] + b * S2[i, j]
+    return Jr
+
+
+@_jit
+def right_jacobian_inv(phi):
+    """Inverse right Jacobian of SO(3), ``Log(Exp(φ) Exp(δ)) ≈ φ + J_r⁻¹(φ) δ``, shape (3, 3).
+
+    ``J_r⁻¹ = I + ½[φ×] + (1/θ² − (1 + cos θ)/(2 θ sin θ)) [φ×]²``.
+    """
+    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    t = math.sqrt(t2)
+    if t < _SMALL_ANGLE:
+        b = 1.0 / 12.0 + t2 / 720.0
+    else:
+        b = 1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))
+    S = skew(phi)
+    S2 = _mm(S, S)
+    Ji = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Ji[i, j] = (1.0 if i == j else 0.0) + 0.5 * S[i, j] + b * S2[i, j]
+    return Ji
+
+
+# --------------------------------------------------------------------------------- RK4 tangent-linear model
+@_jit
+def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
+    """:func:`estimators._kernels.rk4_omega` and its derivatives.
+
+    Returns ``(ω, D_ω, D_τ)``: the rate after ``dt`` (3,), ``∂ω/∂ω₀`` (3, 3) and ``∂ω/∂τ`` (3, 3) for the
+    held torque ``τ``; stage by stage, ``∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` and ``∂ω̇/∂τ = J⁻¹``.
+    """
+    hs = dt / substeps
+    w = w0.copy()
+    Dw = np.eye(3)
+    Dt = np.zeros((3, 3))
+    h = np.empty(3)
+    wt = np.empty(3)
+    zero = np.zeros(3)
+    eye = np.eye(3)
+    for s in range(substeps):
+        t0 = s * hs
+        # stage 1
+        for j in range(3):
+            h[j] = h0[j] + N_w[j] * t0
+        k1 = omega_dot(w, h, tau, J, Jinv)
+        M = _mm(Jinv, torque_jacobians(eye, w, h, zero, zero, 0.0, J)[2])
+        dk1w = _mm(M, Dw)
+        dk1t = _mm(M, Dt)
+        for i in range(3):
+            for j in range(3):
+                dk1t[i, j] += Jinv[i, j]
+        # stage 2
+        for j in range(3):
+            wt[j] = w[j] + 0.5 * hs * k1[j]
+            h[j] = h0[j] + N_w[j] * (t0 + 0.5 * hs)
+        k2 = omega_dot(wt, h, tau, J, Jinv)
+        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
+        dw = Dw + 0.5 * hs * dk1w
+        dt_ = Dt + 0.5 * hs * dk1t
+        dk2w = _mm(M, dw)
+        dk2t = _mm(M, dt_)
+        for i in range(3):
+            for j in range(3):
+                dk2t[i, j] += Jinv[i, j]
+        # stage 3
+        for j in range(3):
+            wt[j] = w[j] + 0.5 * hs * k2[j]
+        k3 = omega_dot(wt, h, tau, J, Jinv)
+        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
+        dw = Dw + 0.5 * hs * dk2w
+        dt_ = Dt + 0.5 * hs * dk2t
+        dk3w = _mm(M, dw)
+        dk3t = _mm(M, dt_)
+        for i in range(3):
+            for j in range(3):
+                dk3t[i, j] += Jinv[i, j]
+        # stage 4
+        for j in range(3):
+            wt[j] = w[j] + hs * k3[j]
+            h[j] = h0[j] + N_w[j] * (t0 + hs)
+        k4 = omega_dot(wt, h, tau, J, Jinv)
+        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
+        dw = Dw + hs * dk3w
+        dt_ = Dt + hs * dk3t
+        dk4w = _mm(M, dw)
+        dk4t = _mm(M, dt_)
+        for i in range(3):
+            for j in range(3):
+                dk4t[i, j] += Jinv[i, j]
+        for j in range(3):
+            w[j] += hs / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        Dw = Dw + hs / 6.0 * (dk1w + 2.0 * dk2w + 2.0 * dk3w + dk4w)
+        Dt = Dt + hs / 6.0 * (dk1t + 2.0 * dk2t + 2.0 * dk3t + dk4t)
+    return w, Dw, Dt
+
+
+# --------------------------------------------------------------------------------- dynamics form
+# Layout of the per-step constants array of the dynamics form (shape (24,)):
+#   [dt, ω_o, m (3), B_o (3), N_w (3), h₀ (3), substeps, C (9, row-major)]
+N_DYN_CONST = 24
+
+
+@_jit
+def dyn_constants(dt, omega_o, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1):
+    """Pack the constants of a dynamics-form process factor, shape (24,).
+
+    ``dt`` (s), ``omega_o`` (rad/s), commanded dipole ``dipole_b`` (A·m²), onboard field ``B_o`` (T, ORC),
+    commanded wheel torque ``N_w`` (N·m, body), measured wheel momentum ``h0`` (N·m·s, body), RK4
+    ``substeps``, and the onboard EIC→ORC matrices of the step start and end (for ``C = A_oi1 A_oi0ᵀ``).
+    """
+    c = np.empty(N_DYN_CONST)
+    c[0] = dt
+    c[1] = omega_o
+    for j in range(3):
+        c[2 + j] = dipole_b[j]
+        c[5 + j] = B_o[j]
+        c[8 + j] = N_w[j]
+        c[11 + j] = h0[j]
+    c[14] = substeps
+    C = _mm(A_oi1, A_oi0.T.copy())
+    for i in range(3):
+        for j in range(3):
+            c[15 + 3 * i + j] = C[i, j]
+    return c
+
+
+@_jit
+def _orc_change(c, off):
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = c[off + 3 * i + j]
+    return C
+
+
+@_jit
+def dyn_predict(R1, w1, c, J, Jinv):
+    """Mean prediction of the dynamics form and its Jacobian.
+
+    Parameters
+    ----------
+    R1 : ndarray (3, 3)
+        ``R_ob`` of the step start.
+    w1 : ndarray (3,)
+        ``ω_bi_b`` of the step start (rad/s).
+    c : ndarray (24,)
+        Constants of :func:`dyn_constants`.
+    J, Jinv : ndarray (3, 3)
+        Inertia (kg·m²) and its inverse.
+
+    Returns
+    -------
+    R_pred : ndarray (3, 3)
+    w_pred : ndarray (3,)
+    Phi : ndarray (6, 6)
+        ``∂[δ⁻, δω⁻]/∂[δ₁, δω₁]`` (right perturbation on the attitudes).
+    """
+    dt = c[0]
+    omega_o = c[1]
+    m = c[2:5].copy()
+    B_o = c[5:8].copy()
+    N_w = c[8:11].copy()
+    h0 = c[11:14].copy()
+    substeps = int(c[14])
+    C = _orc_change(c, 15)
+    A = R1.T.copy()
+    tau = held_torque(A, m, B_o, N_w, omega_o, J)
+    w_end, Dw, Dt = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
+    phi = np.empty(3)
+    for j in range(3):
+        phi[j] = dt * 0.5 * (w1[j] + w_end[j])
+    E = so3_exp(phi)
+    R_pred = _mm(_mm(C, R1), E)
+    # torque sensitivity to the attitude: T_θ = [m×][b×] + ∂τ_gg/∂n̂ [n̂×]
+    T_b, T_n, _ = torque_jacobians(A, w1, h0, m, B_o, omega_o, J)
+    b = _mv(A, B_o)
+    n = np.empty(3)
+    for j in range(3):
+        n[j] = A[j, 2]
+    Tth = _mm(T_b, skew(b)) + _mm(T_n, skew(n))
+    dwe_dth = _mm(Dt, Tth)
+    Jr = right_jacobian(phi)
+    dphi_dw = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            dphi_dw[i, j] = dt * 0.5 * ((1.0 if i == j else 0.0) + Dw[i, j])
+    JT = _mm(Jr, dwe_dth)
+    dp_dw = _mm(Jr, dphi_dw)
+    Phi = np.empty((6, 6))
+    for i in range(3):
+        for j in range(3):
+            Phi[i, j] = E[j, i] + 0.5 * dt * JT[i, j]
+            Phi[i, 3 + j] = dp_dw[i, j]
+            Phi[3 + i, j] = dwe_dth[i, j]
+            Phi[3 + i, 3 + j] = Dw[i, j]
+    return R_pred, w_end, Phi
+
+
+@_jit
+def between_residual(R_pred, x_pred, R2, x2, Phi):
+    """Residual ``[Log(R⁻ᵀ R₂), x₂ − x⁻]`` (6,) and its Jacobians for a prediction with Jacobian ``Phi``.
+
+    Returns ``(e, H_R1, H_x1, H_R2, H_x2)``, each H of shape (6, 3).
+    """
+    D = _mm(R_pred.T.copy(), R2)
+    e_th = so3_log(D)
+    Jri = right_jacobian_inv(e_th)
+    Jli = _mm(Jri, so3_exp(e_th).T.copy())
+    e = np.empty(6)
+    H1 = np.zeros((6, 3))
+    H2 = np.zeros((6, 3))
+    H3 = np.zeros((6, 3))
+    H4 = np.zeros((6, 3))
+    for j in range(3):
+        e[j] = e_th[j]
+        e[3 + j] = x2[j] - x_pred[j]
+    A1 = _mm(Jli, Phi[:3, :3].copy())
+    A2 = _mm(Jli, Phi[:3, 3:].copy())
+    for i in range(3):
+        for j in range(3):
+            H1[i, j] = -A1[i, j]
+            H2[i, j] = -A2[i, j]
+            H1[3 + i, j] = -Phi[3 + i, j]
+            H2[3 + i, j] = -Phi[3 + i, 3 + j]
+            H3[i, j] = Jri[i, j]
+        H4[3 + i, i] = 1.0
+    return e, H1, H2, H3, H4
+
+
+@_jit
+def dyn_factor(R1, w1, R2, w2, c, J, Jinv):
+    """Dynamics-form process residual (6,) and Jacobians (four (6, 3)) w.r.t. ``(R₁, ω₁, R₂, ω₂)``."""
+    R_pred, w_pred, Phi = dyn_predict(R1, w1, c, J, Jinv)
+    return between_residual(R_pred, w_pred, R2, w2, Phi)
+
+
+# --------------------------------------------------------------------------------- gyro form
+# Layout of the constants of the gyro form (shape (13,)): [dt, ḡ (3), C (9, row-major)]
+N_GYRO_CONST = 13
+
+
+@_jit
+def gyro_constants(dt, g_prev, g_now, A_oi0, A_oi1):
+    """Pack the constants of a gyro-form process factor, shape (13,): ``dt``, the mean gyro reading
+    ``ḡ = ½(g_prev + g_now)`` (rad/s) and ``C = A_oi1 A_oi0ᵀ``."""
+    c = np.empty(N_GYRO_CONST)
+    c[0] = dt
+    for j in range(3):
+        c[1 + j] = 0.5 * (g_prev[j] + g_now[j])
+    C = _mm(A_oi1, A_oi0.T.copy())
+    for i in range(3):
+        for j in range(3):
+            c[4 + 3 * i + j] = C[i, j]
+    return c
+
+
+@_jit
+def gyro_predict(R1, beta1, c):
+    """Gyro-form prediction ``R⁻ = C R₁ Exp(dt (ḡ − β₁))``, ``β⁻ = β₁``, and its Jacobian.
+
+    Returns ``(R_pred (3, 3), beta_pred (3,), Phi (6, 6))`` with ``Phi = ∂[δ⁻, δβ⁻]/∂[δ₁, δβ₁]``
+    ``= [[Exp(φ)ᵀ, −dt J_r(φ)], [0, I]]``.
+    """
+    dt = c[0]
+    C = _orc_change(c, 4)
+    phi = np.empty(3)
+    for j in range(3):
+        phi[j] = dt * (c[1 + j] - beta1[j])
+    E = so3_exp(phi)
+    R_pred = _mm(_mm(C, R1), E)
+    Jr = right_jacobian(phi)
+    Phi = np.zeros((6, 6))
+    for i in range(3):
+        for j in range(3):
+            Phi[i, j] = E[j, i]
+            Phi[i, 3 + j] = -dt * Jr[i, j]
+        Phi[3 + i, 3 + i] = 1.0
+    return R_pred, beta1.copy(), Phi
+
+
+@_jit
+def gyro_factor(R1, b1, R2, b2, c):
+    """Gyro-form process residual (6,) and Jacobians (four (6, 3)) w.r.t. ``(R₁, β₁, R₂, β₂)``."""
+    R_pred, b_pred, Phi = gyro_predict(R1, b1, c)
+    return between_residual(R_pred, b_pred, R2, b2, Phi)
+
+
+# --------------------------------------------------------------------------------- time update of a step
+@_jit
+def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, torque_psd, attitude_psd,
+                    tach_sigma, A_oi0, A_oi1):
+    """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c)``.
+
+    The prediction and its Jacobian Φ from :func:`dyn_predict`; the process noise ``Q_d`` (6, 6) is the MEKF's
+    (:func:`estimators._kernels.mekf_propagate_dynamics` applied to a zero covariance: white torque noise,
+    white attitude noise and the tachometer term); ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations;
+    ``c`` the factor constants of :func:`dyn_constants`.
+    """
+    c = dyn_constants(dt, omega_o, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
+    R_pred, w_pred, Phi = dyn_predict(_dcm(q).T.copy(), w, c, J, Jinv)
+    Qd = mekf_propagate_dynamics(q, w, np.zeros((6, 6)), dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
+                                 torque_psd, attitude_psd, 1.0, 0.0, tach_sigma, A_oi0, A_oi1)[2]
+    return _q_from_dcm(R_pred.T.copy()), w_pred, propagate_cov(P, Phi, Qd), Qd, c
+
+
+@_jit
+def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1):
+    """The gyro form's ``(q⁻, β⁻, P⁻, Q_d, c)``: prediction and Φ of :func:`gyro_predict`, Farrenkopf's ``Q_d``
+    of :func:`estimators._kernels.mekf_propagate_gyro` (applied to a zero covariance)."""
+    c = gyro_constants(dt, g_prev, g_now, A_oi0, A_oi1)
+    R_pred, b_pred, Phi = gyro_predict(_dcm(q).T.copy(), beta, c)
+    Qd = mekf_propagate_gyro(q, beta, np.zeros((6, 6)), dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)[1]
+    return _q_from_dcm(R_pred.T.copy()), b_pred, propagate_cov(P, Phi, Qd), Qd, c
+
+
+# --------------------------------------------------------------------------------- joint prior
+@_jit
+def prior_factor(R, x, R0, x0):
+    """Joint prior residual ``[Log(R₀ᵀ R), x − x₀]`` (6,) and Jacobians (two (6, 3)) w.r.t. ``(R, x)``."""
+    e_th = so3_log(_mm(R0.T.copy(), R))
+    Jri = right_jacobian_inv(e_th)
+    e = np.empty(6)
+    H1 = np.zeros((6, 3))
+    H2 = np.zeros((6, 3))
+    for i in range(3):
+        e[i] = e_th[i]
+        e[3 + i] = x[i] - x0[i]
+        for j in range(3):
+            H1[i, j] = Jri[i, j]
+        H2[3 + i, i] = 1.0
+    return e, H1, H2
+
+
+# --------------------------------------------------------------------------------- measurements
+@_jit
+def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
+    """Innovations of ``n`` direction measurements against a prediction, before they are added.
+
+    For each row ``i``: ``b = A v_o``, innovation ``v_b − b`` (3,), ``S₃ = [b×] P_θθ [b×]ᵀ + σ² I₃`` and the
+    tangent-plane NIS (2 dof, :func:`estimators._kernels.tangent_nis`) — the quantities the MEKF publishes
+    for its first update. Also the linearised tangent-plane model of the GNC solve, ``y = Uᵀ(v_b − b)`` (2,)
+    and ``H = Uᵀ [b×]`` (2, 3) (``v_b ≈ b + [b×] δθ``), written to rows ``2i, 2i+1`` of ``Y`` and ``H``.
+
+    Parameters
+    ----------
+    A : ndarray (3, 3)
+        Predicted attitude matrix ``A_bo``.
+    Ptt : ndarray (3, 3)
+        Predicted attitude covariance (rad²).
+    Vb, Vo : ndarray (m, 3)
+        Measured unit vectors (body) and reference unit vectors (ORC), first ``n`` rows used.
+    sig : ndarray (m,)
+        Noise σ per row.
+    innov, S3, nis, Y, H : ndarray (m, 3), (m, 3, 3), (m,), (2m,), (2m, 3)
+        Outputs, written in place.
+    """
+    for i in range(n):
+        b = _mv(A, Vo[i])
+        y = np.empty(3)
+        for j in range(3):
+            y[j] = Vb[i, j] - b[j]
+            innov[i, j] = y[j]
+        Bx = skew(b)
+        S = _mm(_mm(Bx, Ptt), Bx.T.copy())
+        s2 = sig[i] * sig[i]
+        for r in range(3):
+            for q in range(3):
+                S3[i, r, q] = S[r, q] + (s2 if r == q else 0.0)
+        nis[i] = tangent_nis(y, S3[i].copy(), b)
+        U = tangent_basis(b)
+        G = _mm(U.T.copy(), Bx)
+        for r in range(2):
+            s = 0.0
+            for j in range(3):
+                s += U[j, r] * y[j]
+                H[2 * i + r, j] = G[r, j]
+            Y[2 * i + r] = s
+
+
+@_jit
+def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
+    """Whitened residual norm ``‖ζ‖`` of the measurement factors in rows ``head … tail−1`` at the attitude of
+    their state.
+
+    Direction factor (``dof`` 2): ``‖ζ‖ = sin∠(v_b, A v_o)/σ`` with ``A = Rᵀ`` — the norm of the error of
+    ``gtsam.AttitudeFactorRot3`` (tangent-plane coordinates of ``R v_b`` at ``v_o``, ``Unit3.error``) over σ.
+    Star-tracker prior (``dof`` 3): ``‖Log(R_measᵀ R)‖/σ`` (``PriorFactorRot3``).
+
+    Parameters
+    ----------
+    R_win : ndarray (n, 3, 3)
+        ``R_ob`` of the window states, in the order of ``k_win``.
+    k_win : ndarray (n,) of int
+        Step index of each window state (increasing).
+    row_k, dof : ndarray (m,) of int
+        Step index of the row's state (non-decreasing over the rows), rows of the factor (2 or 3).
+    vb, vo : ndarray (m, 3)
+        Measured (body) and reference (ORC) unit vectors (direction rows).
+    Rm : ndarray (m, 3, 3)
+        Measured ``R_ob`` (star rows).
+    sig : ndarray (m,)
+        Noise σ of the row.
+    out : ndarray (m,)
+        Written in rows ``head … tail−1``.
+    """
+    j = 0
+    for i in range(head, tail):
+        while k_win[j] != row_k[i]:
+            j += 1
+        R = R_win[j]
+        if dof[i] == 2:
+            b = np.empty(3)
+            for r in range(3):
+                b[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
+            v = vb[i]
+            x = v[1] * b[2] - v[2] * b[1]
+            y = v[2] * b[0] - v[0] * b[2]
+            z = v[0] * b[1] - v[1] * b[0]
+            out[i] = math.sqrt(x * x + y * y + z * z) / sig[i]
+        else:
+            e = so3_log(_mm(Rm[i].T.copy(), R))
+            out[i] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / sig[i]
+
+
+# --------------------------------------------------------------------------------- GNC
+GNC_GM = 0
+GNC_TLS = 1
+
+
+@_jit
+def gnc_weight(r2, mu, cbar2, surrogate):
+    """Weight of one residual under the GNC surrogate at control parameter ``μ``.
+
+    Geman–McClure (Yang et al. 2020, Eq 16): ``w = (μ c̄² / (r² + μ c̄²))²``, ``μ`` from large (convex) down
+    to 1 (the Geman–McClure cost). Truncated least squares (Eq 13): ``w = 1`` for
+    ``r² ≤ μ/(μ+1) c̄²``, ``0`` for ``r² ≥ (μ+1)/μ c̄²``, else ``c̄ √(μ(μ+1))/r − μ``, ``μ`` from small
+    (convex) upwards (TLS as μ → ∞). ``r²`` is the squared whitened residual norm, ``c̄²`` the squared
+    inlier threshold on it.
+    """
+    if surrogate == GNC_GM:
+        d = r2 + mu * cbar2
+        return (mu * cbar2 / d) ** 2
+    if r2 <= mu / (mu + 1.0) * cbar2:
+        return 1.0
+    if r2 >= (mu + 1.0) / mu * cbar2:
+        return 0.0
+    return math.sqrt(cbar2 * mu * (mu + 1.0) / r2) - mu
+
+
+@_jit
+def _weighted_solve(Pinv, Y, H, grp, sig2, w, n_rows):
+    """``δ = (P⁻¹ + Σ w Hᵀ H/σ²)⁻¹ Σ w Hᵀ y/σ²`` (3,) over ``n_rows`` rows (row ``r`` in group ``grp[r]``)."""
+    info = Pinv.copy()
+    rhs = np.zeros(3)
+    for r in range(n_rows):
+        g = grp[r]
+        s = w[g] / sig2[g]
+        for i in range(3):
+            rhs[i] += s * H[r, i] * Y[r]
+            for j in range(3):
+                info[i, j] += s * H[r, i] * H[r, j]
+    return chol_solve(info, rhs.reshape((3, 1)))[:, 0].copy()
+
+
+@_jit
+def _group_r2(Y, H, grp, sig2, d, n_rows, n_grp):
+    r2 = np.zeros(n_grp)
+    for r in range(n_rows):
+        e = Y[r] - (H[r, 0] * d[0] + H[r, 1] * d[1] + H[r, 2] * d[2])
+        r2[grp[r]] += e * e / sig2[grp[r]]
+    return r2
+
+
+@_jit
+def gnc_solve(Pinv, Y, H, grp, sig2, cbar2, n_rows, n_grp, surrogate, mu_step, max_iter, w_tol):
+    """Graduated non-convexity on one state: the prediction prior plus the step's measurements.
+
+    Minimises ``½ δᵀ P⁻¹ δ + Σ_g ρ(r_g(δ))`` over the attitude correction ``δ`` (3,) of the prediction, with
+    the linearised measurement rows ``r_g² = Σ_{rows of g} (y − H δ)²/σ_g²`` and the robust ρ of
+    :func:`gnc_weight` (the prior is a known inlier). Black–Rangarajan alternation: a weighted least-squares
+    solve, then the weights, then ``μ`` moves one step (GM: ``μ ← μ/mu_step`` from ``μ₀ = 2 max r²/c̄²``
+    down to 1; TLS: ``μ ← μ·mu_step`` from ``μ₀ = c̄²/(2 max r² − c̄²)`` until the weights are binary).
+    ``μ₀`` uses the residuals of the least-squares solution (Yang et al. 2020, §V).
+
+    Returns ``(w (n_grp,), δ (3,), iterations)``.
+    """
+    w = np.ones(n_grp)
+    d = _weighted_solve(Pinv, Y, H, grp, sig2, w, n_rows)
+    r2 = _group_r2(Y, H, grp, sig2, d, n_rows, n_grp)
+    x_max = 0.0
+    for g in range(n_grp):
+        x = r2[g] / cbar2[g]
+        if x > x_max:
+            x_max = x
+    if x_max <= 1.0:
+        return w, d, 0
+    if surrogate == GNC_GM:
+        mu = 2.0 * x_max
+    else:
+        mu = 1.0 / (2.0 * x_max - 1.0)
+    it = 0
+    while it < max_iter:
+        it += 1
+        w_old = w.copy()
+        for g in range(n_grp):
+            w[g] = gnc_weight(r2[g], mu, cbar2[g], surrogate)
+        d = _weighted_solve(Pinv, Y, H, grp, sig2, w, n_rows)
+        r2 = _group_r2(Y, H, grp, sig2, d, n_rows, n_grp)
+        change = 0.0
+        for g in range(n_grp):
+            change = max(change, abs(w[g] - w_old[g]))
+        if surrogate == GNC_GM:
+            if mu <= 1.0 and change < w_tol:
+                break
+            mu = max(1.0, mu / mu_step)
+        else:
+            binary = 0.0
+            for g in range(n_grp):
+                binary += w[g] * (1.0 - w[g])
+            if binary < w_tol and change < w_tol:
+                break
+            mu *= mu_step
+    return w, d, it
+
+
+@_jit
+def gnc_final_weight(r2, cbar2, surrogate):
+    """Weight at the end of the GNC schedule: Geman–McClure at μ = 1, or TLS as μ → ∞ (1 if r² ≤ c̄², else 0)."""
+    if surrogate == GNC_GM:
+        return gnc_weight(r2, 1.0, cbar2, GNC_GM)
+    return 1.0 if r2 <= cbar2 else 0.0
+
+
+@_jit
+def gnc_reweight(r, dof, w, head, tail, gamma2, surrogate, tol, w_new):
+    """Final-cost weights of rows ``head … tail−1`` from their residual norms ``r``; returns the number of rows
+    whose weight moved by more than ``tol`` from ``w`` (``w_new`` holds every new weight). ``c̄² = γ² m``."""
+    n = 0
+    for i in range(head, tail):
+        w_new[i] = gnc_final_weight(r[i] * r[i], gamma2 * dof[i], surrogate)
+        if abs(w_new[i] - w[i]) > tol:
+            n += 1
+    return n
+
+
+# --------------------------------------------------------------------------------- the pure-Python twin
+_PURE_MODULE: ModuleType | None = None
+
+
+def backend(name: str) -> ModuleType:
+    """The kernel namespace of a backend: ``"numba"`` (compiled) or ``"python"`` (same source, no numba)."""
+    global _PURE_MODULE
+    if name == "numba":
+        return sys.modules[__name__]
+    if name != "python":
+        raise ValueError(f"backend: must be 'numba' or 'python', got {name!r}")
+    if _PURE:
+        return sys.modules[__name__]
+    if _PURE_MODULE is None:
+        spec = importlib.util.spec_from_file_location(__name__ + "_pure", __file__)
+        mod = importlib.util.module_from_spec(spec)
+        mod.__dict__["_PURE_PYTHON"] = True
+        spec.loader.exec_module(mod)
+        _PURE_MODULE = mod
+    return _PURE_MODULE

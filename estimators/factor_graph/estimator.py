@@ -1,0 +1,719 @@
+"""Sliding-window factor-graph attitude estimator (GTSAM fixed-lag smoother) with robust measurement factors.
+
+Graph (one step = one time ``t_k``; keys ``x k``, ``w k``/``b k`` built from the integer step index):
+
+* variables: attitude ``R_ob`` (``gtsam.Rot3``, :mod:`estimators.rot3` convention ``R_ob = A_boᵀ``) and the
+  body rate ``ω_bi_b`` (``Vector3``, dynamics form) or the gyro bias ``β`` (``Vector3``, gyro form);
+* prior on the first state: ``[Log(R₀ᵀ R), x − x₀]`` with the 6×6 covariance given to ``reset`` (propagated to
+  the first measurement time if that is later);
+* process factor between consecutive states: the MEKF's discrete model (``factor_graph/_kernels.py``), analytic
+  Jacobians, Gaussian noise ``Q_d`` — the MEKF's discretisation of the same continuous white-noise model
+  (torque noise PSD on ``J ω̇`` plus tachometer noise; Farrenkopf's model in the gyro form), computed once
+  when the factor is created (at the prediction);
+* one ``gtsam.AttitudeFactorRot3(x k, nRef = v_o, model, bMeasured = v_b)`` per valid direction sensor
+  (error: tangent-plane coordinates of ``R_ob v_b`` at ``v_o``, zero at the truth; 2 rows, σ from
+  ``meas.sigma``), and the star tracker as a ``PriorFactorRot3`` (``q_bo = q_bi ⊗ q_oi⁻¹``, 3 rows, σ_st);
+  robust noise models by name (:mod:`.robust`), or weights from the GNC loop.
+
+Sliding window: ``gtsam.IncrementalFixedLagSmoother`` (iSAM2; relinearisation threshold
+``relinearize_threshold``, ``relinearizeSkip = 1``, ``findUnusedFactorSlots = True``, QR) or
+``gtsam.BatchFixedLagSmoother`` (Levenberg–Marquardt over the whole window at every step: robust weights
+re-evaluated at every iteration); states older than ``t_k − lag_s`` are marginalised. With iSAM2 a step is two
+updates: the new factors with the marginalisation deferred (iSAM2 then orders the newest state into the root
+clique, which makes the update and the newest state's marginal cheap), then the marginalisation.
+
+Published each step: the newest state (the filtered estimate) with its joint 6×6 marginal covariance in the
+common convention (Rot3's right perturbation is the project's body-frame δθ); per sensor the innovation, its
+covariance ``S`` and NIS against the **prediction**, computed before the measurement is added (the
+quantities of the MEKF's first update, 2 dof per direction sensor); the robust weight of each measurement
+factor at the new estimate (robust losses only); in ``extra["smoothed"]`` the state that left the window at
+this step, ``(k_old, q_bo, ω_bi_b, P or None)``, with its last (smoothed) estimate.
+
+GNC (``loss="gnc"``): each step a graduated-non-convexity solve (GNC-GM or GNC-TLS, Yang et al. 2020) of the
+newest state's problem — the prediction (the window marginalised onto the newest state) as a known-inlier
+prior plus the step's measurements — gives the weights with which the new measurement factors enter the graph
+(``σ/√w``; a weight below :data:`W_MIN` leaves the factor out); then (iSAM2) every measurement factor in the
+window is re-weighted at μ = 1 (the final robust cost) at the smoothed estimate and replaced where its weight
+moved by more than ``gnc_weight_tol``. ``GncLMOptimizer`` itself refuses graphs with Python factors.
+See ``docs/factor_graph.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from estimators import _kernels as _mk
+from estimators._base import EstimatorBase, check_controls, check_reset, inertia_of, usable_directions
+from estimators.factor_graph import _kernels as _fk
+from estimators.factor_graph.robust import DEFAULT_GNC_THRESHOLD, DEFAULT_THRESHOLD, LOSSES, m_estimator, noise_model
+from estimators.mekf import TORQUE_PSD_NM2S
+from testbed import kernels as _tk
+from testbed.interfaces import Controls, Estimate, Measurements
+
+__all__ = ["SOLVERS", "W_MIN", "FactorGraphEstimator"]
+
+SOLVERS = ("isam2", "batch")
+MODES = ("auto", "dynamics", "gyro")
+GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
+# A GNC weight below this leaves the factor out of the graph (σ/√w would overflow the whitening).
+W_MIN = 1e-6
+_MAX_ROWS = 5  # four direction sensors + the star tracker
+# Smoother lag (s) while a step is added to the iSAM2 smoother (phase 1): long enough to marginalise nothing.
+_NO_MARGINALISATION_S = 1e12
+
+
+def _symbol(c: str, k: int) -> int:
+    return gtsam.symbol(c, k)
+
+
+def _R_of_q(q: np.ndarray) -> gtsam.Rot3:
+    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` — :func:`estimators.rot3.quat_to_rot3` on the compiled twin of the
+    attitude matrix (35 µs → 3 µs; ``tests/test_factor_graph.py`` checks the two agree)."""
+    return gtsam.Rot3(_tk.dcm_from_quat(q).T.copy())
+
+
+def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
+    """``q_bo`` (scalar last, ``q4 >= 0``) of a matrix ``R_ob`` — :func:`estimators.rot3.rot3_to_quat` on the
+    compiled twin of Shepperd's method (140 µs → 3 µs; checked against it in the tests)."""
+    return _tk.quat_from_dcm(R_ob.T.copy())
+
+
+class _State:
+    """One state of the window: its step index, time, keys and (gyro form) gyro reading."""
+
+    __slots__ = ("gyro", "k", "kv", "kx", "t")
+
+    def __init__(self, k: int, t: float, kx: int, kv: int, gyro: np.ndarray | None) -> None:
+        self.k = k
+        self.t = t
+        self.kx = kx
+        self.kv = kv
+        self.gyro = gyro  # gyro reading of the step (gyro form), for ω = g − β
+
+
+class _Rows:
+    """The measurement factors of the window, one row each, oldest first (a FIFO over arrays).
+
+    Per row: step index ``k`` of its state, ``dof`` (2 direction, 3 star tracker), sensor ``name``, measured
+    and reference unit vectors ``vb``/``vo`` (direction) or the measured ``R_ob`` ``Rm`` (star), ``sig``,
+    the weight ``w`` it entered the graph with (1 unless GNC) and its iSAM2 factor ``slot`` (−1: not in the
+    graph). Rows ``head … tail−1`` are live.
+    """
+
+    def __init__(self, cap: int = 64) -> None:
+        self.head = 0
+        self.tail = 0
+        self.names: list[str] = []
+        self._alloc(cap)
+
+    def _alloc(self, cap: int) -> None:
+        self.k = np.zeros(cap, dtype=np.int64)
+        self.dof = np.zeros(cap, dtype=np.int64)
+        self.vb = np.zeros((cap, 3))
+        self.vo = np.zeros((cap, 3))
+        self.Rm = np.zeros((cap, 3, 3))
+        self.sig = np.ones(cap)
+        self.w = np.ones(cap)
+        self.slot = np.full(cap, -1, dtype=np.int64)
+        self.r = np.zeros(cap)
+        self.w_new = np.ones(cap)
+
+    def _make_room(self) -> None:
+        n = self.tail - self.head
+        cap = self.k.shape[0]
+        old = (self.k, self.dof, self.vb, self.vo, self.Rm, self.sig, self.w, self.slot)
+        if n + _MAX_ROWS > cap // 2:
+            self._alloc(2 * cap)
+        else:
+            self._alloc(cap)
+        for dst, src in zip((self.k, self.dof, self.vb, self.vo, self.Rm, self.sig, self.w, self.slot), old,
+                            strict=True):
+            dst[:n] = src[self.head:self.tail]
+        self.names = self.names[self.head:self.tail]
+        self.head, self.tail = 0, n
+
+    def append(self, k: int, name: str, dof: int, sig: float, w: float, vb: np.ndarray | None = None,
+               vo: np.ndarray | None = None, Rm: np.ndarray | None = None) -> int:
+        if self.tail >= self.k.shape[0]:
+            self._make_room()
+        i = self.tail
+        self.k[i] = k
+        self.dof[i] = dof
+        self.sig[i] = sig
+        self.w[i] = w
+        self.slot[i] = -1
+        if dof == 2:
+            self.vb[i] = vb
+            self.vo[i] = vo
+        else:
+            self.Rm[i] = Rm
+        self.names.append(name)
+        self.tail += 1
+        return i
+
+    def drop_before(self, k: int) -> None:
+        """Forget the rows of states with a step index below ``k`` (they left the window)."""
+        while self.head < self.tail and self.k[self.head] < k:
+            self.head += 1
+
+    def name(self, i: int) -> str:
+        return self.names[i]
+
+
+class FactorGraphEstimator(EstimatorBase):
+    """GTSAM sliding-window factor graph (see the module docstring).
+
+    Parameters
+    ----------
+    inertia_kg_m2 : array_like (3, 3) or None
+        Onboard inertia (kg·m²); ``None``: the thesis spacecraft (``estimators.run`` fills in the telemetry's).
+    lag_s : float
+        Window length (s): states older than ``t_k − lag_s`` are marginalised.
+    solver : {"isam2", "batch"}
+        ``IncrementalFixedLagSmoother`` (default) or ``BatchFixedLagSmoother`` (Levenberg–Marquardt, reference).
+    loss : {"none", "huber", "cauchy", "tukey", "gm", "dcs", "gnc"}
+        Robust model of the measurement factors (:mod:`estimators.factor_graph.robust`).
+    threshold : float or None
+        Threshold of ``loss`` on the whitened residual per degree of freedom (``None``: the defaults of
+        :mod:`estimators.factor_graph.robust`).
+    relinearize_threshold : float
+        iSAM2 relinearises a variable when its update since its linearisation exceeds this (rad for
+        attitudes, rad/s for rates). The default, 0.01 rad (0.57°), keeps the linearisation error of a
+        direction factor (≈ δ²/2 ≤ 5e-5 rad) far below the best sensor's σ (1e-3) and, measured on the thesis
+        preset, relinearises no process factor after convergence (1e-3 relinearised ~4 per step).
+    wildfire_threshold : float
+        iSAM2 back-substitution stops below this change (rad; GTSAM's default 1e-3 would leave the smoothed
+        states of the window up to ~0.06° stale).
+    gnc_surrogate : {"tls", "gm"}
+        GNC surrogate: truncated least squares (binary weights: inliers keep the L2 accuracy) or Geman–McClure.
+    gnc_mu_step : float
+        GNC control-parameter factor per iteration (> 1).
+    gnc_max_iter : int
+        GNC iterations at most per step.
+    gnc_weight_tol : float
+        GNC convergence tolerance on the weights, and the weight change that replaces a window factor.
+    torque_psd_Nm2s, attitude_psd_rad2_s, tachometer_sigma_Nms : float
+        Continuous process noise of the dynamics form (as :class:`estimators.mekf.MEKF`): white torque PSD per
+        axis (N²·m²·s), white noise on δθ̇ (rad²/s), tachometer noise (N·m·s) entering the gyroscopic torque.
+    substeps : int
+        RK4 steps per time step for ω.
+    model : {"auto", "dynamics", "gyro"}
+        ``"auto"``: the gyro form when the first measurement carries a gyro reading.
+    gyro_sigma_rad_s, gyro_bias_walk_rad_s_sqrt_s, gyro_bias_sigma0_rad_s : float
+        Gyro white noise per sample (rad/s), bias random walk (rad/s/√s), initial bias σ per axis (rad/s).
+    batch_max_iterations : int
+        Levenberg–Marquardt iterations per step at most (batch solver).
+    smoothed_covariance : bool
+        Also compute the marginal covariance of the state leaving the window (costs a marginal per step).
+    """
+
+    def __init__(self, inertia_kg_m2: Any = None, lag_s: float = 20.0, solver: str = "isam2",
+                 loss: str = "none", threshold: float | None = None, relinearize_threshold: float = 1e-2,
+                 wildfire_threshold: float = 1e-6,
+                 gnc_surrogate: str = "tls", gnc_mu_step: float = 1.4, gnc_max_iter: int = 100,
+                 gnc_weight_tol: float = 0.05, torque_psd_Nm2s: float = TORQUE_PSD_NM2S,
+                 attitude_psd_rad2_s: float = 0.0, tachometer_sigma_Nms: float = 1e-6, substeps: int = 1,
+                 model: str = "auto", gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
+                 gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), batch_max_iterations: int = 10,
+                 smoothed_covariance: bool = False) -> None:
+        self.inertia_kg_m2 = inertia_kg_m2
+        self.lag_s = lag_s
+        self.solver = solver
+        self.loss = loss
+        self.threshold = threshold
+        self.relinearize_threshold = relinearize_threshold
+        self.wildfire_threshold = wildfire_threshold
+        self.gnc_surrogate = gnc_surrogate
+        self.gnc_mu_step = gnc_mu_step
+        self.gnc_max_iter = gnc_max_iter
+        self.gnc_weight_tol = gnc_weight_tol
+        self.torque_psd_Nm2s = torque_psd_Nm2s
+        self.attitude_psd_rad2_s = attitude_psd_rad2_s
+        self.tachometer_sigma_Nms = tachometer_sigma_Nms
+        self.substeps = substeps
+        self.model = model
+        self.gyro_sigma_rad_s = gyro_sigma_rad_s
+        self.gyro_bias_walk_rad_s_sqrt_s = gyro_bias_walk_rad_s_sqrt_s
+        self.gyro_bias_sigma0_rad_s = gyro_bias_sigma0_rad_s
+        self.batch_max_iterations = batch_max_iterations
+        self.smoothed_covariance = smoothed_covariance
+
+    # ------------------------------------------------------------------------------------------ config
+    def _validate(self) -> None:
+        self.J_ = inertia_of(self.inertia_kg_m2)
+        self.Jinv_ = np.linalg.inv(self.J_)
+
+        def positive(name: str, strict: bool = True) -> float:
+            v = getattr(self, name)
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or (v <= 0.0 if strict else v < 0.0):
+                raise ValueError(f"{name}: must be a finite number {'>' if strict else '>='} 0, got {v!r}")
+            return float(v)
+
+        positive("lag_s")
+        positive("relinearize_threshold")
+        positive("wildfire_threshold", strict=False)
+        for name in ("torque_psd_Nm2s", "attitude_psd_rad2_s", "tachometer_sigma_Nms", "gyro_sigma_rad_s",
+                     "gyro_bias_walk_rad_s_sqrt_s"):
+            positive(name, strict=False)
+        positive("gyro_bias_sigma0_rad_s")
+        positive("gnc_weight_tol")
+        if positive("gnc_mu_step") <= 1.0:
+            raise ValueError(f"gnc_mu_step: must be > 1, got {self.gnc_mu_step!r}")
+        for name in ("substeps", "gnc_max_iter", "batch_max_iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: must be one of {SOLVERS}, got {self.solver!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss: must be one of {LOSSES}, got {self.loss!r}")
+        if self.model not in MODES:
+            raise ValueError(f"model: must be one of {MODES}, got {self.model!r}")
+        if self.gnc_surrogate not in GNC_SURROGATES:
+            raise ValueError(f"gnc_surrogate: must be one of {tuple(GNC_SURROGATES)}, got {self.gnc_surrogate!r}")
+        if self.loss == "none":
+            self.gamma_ = 0.0
+        else:
+            default = DEFAULT_GNC_THRESHOLD[self.gnc_surrogate] if self.loss == "gnc" else DEFAULT_THRESHOLD[self.loss]
+            g = default if self.threshold is None else self.threshold
+            if not (isinstance(g, int | float) and math.isfinite(g) and g > 0.0):
+                raise ValueError(f"threshold: must be a finite number > 0, got {self.threshold!r}")
+            self.gamma_ = float(g)
+        self.robust_ = self.loss not in ("none",)
+        self.gnc_ = self.loss == "gnc"
+        self.mest_ = {m: m_estimator(self.loss, self.gamma_, m) for m in (2, 3)}
+        self.surrogate_ = GNC_SURROGATES[self.gnc_surrogate]
+
+    def _make_smoother(self) -> Any:
+        if self.solver == "isam2":
+            p = gtsam.ISAM2Params()
+            p.setRelinearizeThreshold(float(self.relinearize_threshold))
+            p.relinearizeSkip = 1
+            p.findUnusedFactorSlots = True
+            # QR: Cholesky declares the system indeterminate when a new state's only measurement factors carry
+            # a (near) zero robust weight next to the stiff process factor (Tukey, GM, DCS, GNC outliers)
+            p.setFactorization("QR")
+            p.enablePartialRelinearizationCheck = True
+            p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(float(self.wildfire_threshold)))
+            return gtsam.IncrementalFixedLagSmoother(float(self.lag_s), p)
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(self.batch_max_iterations)
+        return gtsam.BatchFixedLagSmoother(float(self.lag_s), lm)
+
+    # ------------------------------------------------------------------------------------------ protocol
+    def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
+        """Initialise at time ``t_s`` (s) with ``q_bo`` (4,), ``omega_bi_b`` (3,, rad/s) and the common 6×6
+        covariance ``P0`` of ``[δθ, δω]`` (rad², rad²/s²); ``ValueError`` names a bad field. In the gyro form
+        ``omega_bi_b`` is not used and the bias starts at 0 with σ ``gyro_bias_sigma0_rad_s``."""
+        self._validate()
+        self.t_, q0, self.omega0_, self.P0_ = check_reset(t_s, q_bo, omega_bi_b, P0)
+        self.q_ = np.ascontiguousarray(q0)
+        self.smoother_ = self._make_smoother()
+        self.window_: deque[_State] = deque()
+        self.mode_: int | None = None
+        self.x_ = self.omega0_.copy()  # ω (dynamics) or β (gyro) of the newest state
+        self.P_ = self.P0_.copy()  # joint marginal of the newest state ([δθ, δω] or [δθ, δβ])
+        self.newest_: _State | None = None
+        self.B_o_ = np.zeros(3)
+        self.omega_o_ = 0.0
+        self.A_oi_ = np.eye(3)
+        self.g_prev_ = np.zeros(3)
+        self.noise_: dict[tuple[float, int], Any] = {}
+        self.Vb_ = np.zeros((_MAX_ROWS, 3))
+        self.Vo_ = np.zeros((_MAX_ROWS, 3))
+        self.sig_ = np.zeros(_MAX_ROWS)
+        self.innov_ = np.zeros((_MAX_ROWS, 3))
+        self.S3_ = np.zeros((_MAX_ROWS, 3, 3))
+        self.nis_ = np.zeros(_MAX_ROWS)
+        self.Y_ = np.zeros(2 * _MAX_ROWS + 1)
+        self.H_ = np.zeros((2 * _MAX_ROWS + 1, 3))
+        self.rows_ = _Rows()
+        self.Rwin_ = np.zeros((64, 3, 3))
+        self.kwin_ = np.zeros(64, dtype=np.int64)
+
+    def _start(self, meas: Measurements) -> None:
+        has_gyro = meas.gyro_rad_s is not None
+        if self.model == "gyro" and not has_gyro:
+            raise ValueError("model: 'gyro' needs a rate gyro (meas.gyro_rad_s is None)")
+        self.mode_ = 1 if (self.model == "gyro" or (self.model == "auto" and has_gyro)) else 0
+        if self.mode_ == 1:
+            P = np.zeros((6, 6))
+            P[:3, :3] = self.P0_[:3, :3]
+            P[3:, 3:] = np.eye(3) * self.gyro_bias_sigma0_rad_s**2
+            self.P_ = P
+            self.x_ = np.zeros(3)
+            g = meas.gyro_rad_s
+            if math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
+                self.g_prev_ = np.array(g, dtype=float)
+        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.A_oi_ = np.ascontiguousarray(meas.A_oi, dtype=float)
+
+    # ------------------------------------------------------------------------------------------ pieces
+    def _noise(self, sigma: float, dof: int) -> Any:
+        """Cached (robust) isotropic noise model of a measurement factor."""
+        key = (sigma, dof)
+        nm = self.noise_.get(key)
+        if nm is None:
+            nm = noise_model(sigma, dof, self.mest_[dof])
+            self.noise_[key] = nm
+        return nm
+
+    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's) and the factor constants over
+        ``dt`` (:func:`estimators.factor_graph._kernels.dyn_time_update` / ``gyro_time_update``)."""
+        if self.mode_ == 0:
+            return _fk.dyn_time_update(
+                self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
+                self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
+                self.omega_o_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
+                float(self.tachometer_sigma_Nms), self.A_oi_, A_oi)
+        return _fk.gyro_time_update(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
+                                    float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi)
+
+    def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray) -> gtsam.CustomFactor:
+        kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
+        J, Jinv = self.J_, self.Jinv_
+        if self.mode_ == 0:
+            fac = _fk.dyn_factor
+
+            def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
+                                        v.atVector(kv1), c, J, Jinv)
+                if H is not None:
+                    H[0] = H1
+                    H[1] = H2
+                    H[2] = H3
+                    H[3] = H4
+                return e
+        else:
+            fac = _fk.gyro_factor
+
+            def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
+                                        v.atVector(kv1), c)
+                if H is not None:
+                    H[0] = H1
+                    H[1] = H2
+                    H[2] = H3
+                    H[3] = H4
+                return e
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(Qd), [kx0, kv0, kx1, kv1], error)
+
+    @staticmethod
+    def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray) -> gtsam.CustomFactor:
+        R0 = _tk.dcm_from_quat(q).T.copy()
+        x0 = np.array(x, dtype=float)
+        kx, kv = st.kx, st.kv
+        fac = _fk.prior_factor
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            e, H1, H2 = fac(v.atRot3(kx).matrix(), v.atVector(kv), R0, x0)
+            if H is not None:
+                H[0] = H1
+                H[1] = H2
+            return e
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(P), [kx, kv], error)
+
+    def _estimate_of(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
+        """Current ``(R_ob matrix, x)`` of a window state."""
+        sm = self.smoother_
+        return sm.calculateEstimateRot3(st.kx).matrix(), sm.calculateEstimateVector(st.kv)
+
+    def _marginal(self, st: _State) -> np.ndarray:
+        """Joint marginal covariance (6, 6) of ``(R, x)`` of a window state, right perturbation on R."""
+        keys = [st.kx, st.kv]
+        if self.solver == "isam2":
+            P = self.smoother_.getISAM2().jointMarginalCovariance(keys).fullMatrix()
+        else:
+            sm = self.smoother_
+            P = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate()).jointMarginalCovariance(keys).fullMatrix()
+        return 0.5 * (P + P.T)
+
+    def _omega_of(self, st: _State, x: np.ndarray) -> np.ndarray:
+        return x.copy() if self.mode_ == 0 else st.gyro - x
+
+    def _common_P(self, P: np.ndarray) -> np.ndarray:
+        """Common 6×6 ``[δθ, δω]`` of a marginal: identity in the dynamics form; in the gyro form
+        ``δω = −δβ − η_v`` gives ``[[P_θθ, −P_θβ], [−P_βθ, P_ββ + σ_g² I]]`` (as :class:`~estimators.mekf.MEKF`)."""
+        if self.mode_ == 0:
+            return P.copy()
+        P6 = P.copy()
+        P6[:3, 3:] *= -1.0
+        P6[3:, :3] *= -1.0
+        P6[3:, 3:] += np.eye(3) * self.gyro_sigma_rad_s**2
+        return P6
+
+    # ------------------------------------------------------------------------------------------ step
+    def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
+        """Add step ``k`` (prediction with ``ctrl`` held since the previous step, measurements), update the
+        window, publish the newest state."""
+        if not hasattr(self, "smoother_"):
+            raise RuntimeError("FactorGraphEstimator.step: call reset() first")
+        check_controls(meas, ctrl)
+        first = self.mode_ is None
+        if first:
+            self._start(meas)
+        t = float(meas.t_s)
+        dt = t - self.t_
+        if dt < 0.0:
+            raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
+        A_oi = np.ascontiguousarray(meas.A_oi, dtype=float)
+        if not np.all(np.isfinite(A_oi)):
+            raise ValueError("meas.A_oi: must be finite")
+        used, rejected = usable_directions(meas)
+        g_now = self.g_prev_
+        if self.mode_ == 1:
+            g = meas.gyro_rad_s
+            if g is not None and math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
+                g_now = np.array(g, dtype=float)
+            else:
+                rejected.append("gyro")  # propagate with the last good reading
+        star_q = None
+        if meas.star_q_bi is not None and meas.star_valid:
+            qs = np.asarray(meas.star_q_bi, dtype=float)
+            nq = float(qs @ qs)
+            if np.all(np.isfinite(qs)) and nq > 0.0:
+                if not (meas.star_sigma > 0.0 and math.isfinite(meas.star_sigma)):
+                    raise ValueError(f"meas.star_sigma: must be finite and > 0, got {meas.star_sigma!r}")
+                star_q = _mk.star_to_q_bo(qs / math.sqrt(nq), A_oi)
+            else:
+                rejected.append("star")
+
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {}
+        # ---------------------------------------------------------------- prediction and the new state
+        new_state = first or dt > 0.0
+        if new_state:
+            if dt > 0.0:
+                q_pred, x_pred, P_pred, Qd, c = self._predict(dt, ctrl, A_oi, g_now)
+            else:
+                q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
+            st = _State(int(k), t, _symbol("x", k), _symbol("w" if self.mode_ == 0 else "b", k),
+                        g_now if self.mode_ == 1 else None)
+            if first:
+                graph.add(self._prior_factor(st, q_pred, x_pred, P_pred))
+            else:
+                graph.add(self._process_factor(self.newest_, st, Qd, c))
+            values.insert(st.kx, _R_of_q(q_pred))
+            values.insert(st.kv, np.ascontiguousarray(x_pred))
+            stamps[st.kx] = t
+            stamps[st.kv] = t
+            self.window_.append(st)
+            self.newest_ = st
+        else:  # a second measurement epoch at the same time: the same state
+            st = self.newest_
+            q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
+        # ---------------------------------------------------------------- innovations, before adding
+        n = len(used)
+        names = [u[0] for u in used]
+        for i, (_, v_b, v_o, s) in enumerate(used):
+            self.Vb_[i] = v_b
+            self.Vo_[i] = v_o
+            self.sig_[i] = s
+        _fk.predicted_innovations(_tk.dcm_from_quat(q_pred), np.ascontiguousarray(P_pred[:3, :3]), self.Vb_,
+                                  self.Vo_, self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
+        innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
+        S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
+        nis = {nm: float(self.nis_[i]) for i, nm in enumerate(names)}
+        star_sigma = float(meas.star_sigma)
+        if star_q is not None:
+            q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
+            y = _mk.quat_to_rotvec(_tk.quat_product(star_q, q_conj))
+            S_st = P_pred[:3, :3] + np.eye(3) * star_sigma**2
+            innovations["star"] = y
+            S["star"] = S_st
+            nis["star"] = float(y @ np.linalg.solve(S_st, y))
+            names.append("star")
+        # ---------------------------------------------------------------- measurement factors
+        w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
+            else np.ones(len(names))
+        rows = self.rows_
+        first_row = rows.tail
+        for i, (nm, v_b, v_o, s) in enumerate(used):
+            j = rows.append(st.k, nm, 2, s, float(w_new[i]), vb=v_b, vo=v_o)
+            if w_new[i] >= W_MIN:
+                graph.add(self._row_factor(j, st.kx))
+        if star_q is not None:
+            j = rows.append(st.k, "star", 3, star_sigma, float(w_new[n]), Rm=_tk.dcm_from_quat(star_q).T.copy())
+            if w_new[n] >= W_MIN:
+                graph.add(self._row_factor(j, st.kx))
+        # ---------------------------------------------------------------- update
+        cutoff = t - float(self.lag_s)
+        smoothed: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        sm = self.smoother_
+        if self.solver == "isam2":
+            # phase 1: add the step with the marginalisation deferred, so that iSAM2 orders the variables of
+            # the new factors last (the newest state lands in the root clique: its marginal is cheap)
+            sm.setSmootherLag(_NO_MARGINALISATION_S)
+            sm.update(graph, values, stamps)
+            slots = sm.getISAM2Result().getNewFactorsIndices()
+            j = 1 if new_state else 0  # slot 0: the process (or prior) factor
+            for i in range(first_row, rows.tail):
+                if rows.w[i] >= W_MIN:
+                    rows.slot[i] = slots[j]
+                    j += 1
+            R_k, x_k = self._estimate_of(st)
+            P_k = self._marginal(st)
+            # the states leaving the window, with their last (smoothed) estimate
+            while self.window_ and self.window_[0].t < cutoff:
+                smoothed.append(self._smoothed(self.window_.popleft()))
+            rows.drop_before(self.window_[0].k)
+            # phase 2: marginalise them (GNC: with the re-weighted window factors)
+            regraph, remove, changed = self._gnc_window() if self.gnc_ else (gtsam.NonlinearFactorGraph(), [], [])
+            sm.setSmootherLag(float(self.lag_s))
+            sm.update(regraph, gtsam.Values(), {}, remove)
+            if remove or changed:
+                slots = sm.getISAM2Result().getNewFactorsIndices()
+                for i, slot in zip(changed, slots, strict=True):
+                    rows.slot[i] = slot
+                R_k, x_k = self._estimate_of(st)
+                P_k = self._marginal(st)
+        else:
+            while self.window_ and self.window_[0].t < cutoff:
+                smoothed.append(self._smoothed(self.window_.popleft()))
+            rows.drop_before(self.window_[0].k)
+            sm.update(graph, values, stamps)
+            R_k, x_k = self._estimate_of(st)
+            P_k = self._marginal(st)
+        # ---------------------------------------------------------------- publish
+        self.q_ = _q_of_M(R_k)
+        self.x_ = np.ascontiguousarray(x_k)
+        self.P_ = P_k
+        self.t_ = t
+        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.A_oi_ = A_oi
+        self.g_prev_ = g_now
+        weights: dict[str, float] = {}
+        if self.robust_:
+            weights = self._weights(first_row, R_k)
+        extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics"}
+        if smoothed:
+            extra["smoothed"] = smoothed[-1]
+            if len(smoothed) > 1:
+                extra["smoothed_all"] = smoothed
+        if self.mode_ == 1:
+            extra["gyro_bias_rad_s"] = x_k.copy()
+        return Estimate(self.q_.copy(), self._omega_of(st, x_k), self._common_P(P_k), innovations, S, nis,
+                        weights, extra)
+
+    # ------------------------------------------------------------------------------------------ factors
+    def _row_factor(self, i: int, kx: int) -> Any:
+        """The GTSAM factor of measurement row ``i`` on the attitude key ``kx``: ``AttitudeFactorRot3``
+        (``nRef = v_o``, ``bMeasured = v_b``) or the star tracker's ``PriorFactorRot3``; GNC rows with σ/√w."""
+        rows = self.rows_
+        dof = int(rows.dof[i])
+        s = float(rows.sig[i])
+        nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i])) if self.gnc_ else self._noise(s, dof)
+        if dof == 2:
+            return gtsam.AttitudeFactorRot3(kx, gtsam.Unit3(rows.vo[i]), nm, gtsam.Unit3(rows.vb[i]))
+        return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
+
+    def _weights(self, first_row: int, R: np.ndarray) -> dict[str, float]:
+        """Robust weight of each measurement factor of the newest state (rows ``first_row …``) at ``R``."""
+        rows = self.rows_
+        if self.gnc_:
+            return {rows.name(i): float(rows.w[i]) for i in range(first_row, rows.tail)}
+        Rw = R.reshape((1, 3, 3))
+        kw = rows.k[first_row:first_row + 1].copy()
+        _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
+                           rows.r)
+        return {rows.name(i): float(self.mest_[int(rows.dof[i])].weight(float(rows.r[i])))
+                for i in range(first_row, rows.tail)}
+
+    # ------------------------------------------------------------------------------------------ GNC
+    def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
+                  star_innov: np.ndarray | None) -> np.ndarray:
+        """GNC weights of the step's measurements on the newest state (see the module docstring)."""
+        n_grp = n + (1 if star else 0)
+        if n_grp == 0:
+            return np.ones(0)
+        rows = 2 * n + (3 if star else 0)
+        Y = np.empty(rows)
+        H = np.zeros((rows, 3))
+        Y[:2 * n] = self.Y_[:2 * n]
+        H[:2 * n] = self.H_[:2 * n]
+        grp = np.repeat(np.arange(n, dtype=np.int64), 2)
+        sig2 = np.empty(n_grp)
+        sig2[:n] = self.sig_[:n] ** 2
+        dof = np.full(n_grp, 2.0)
+        if star:
+            Y[2 * n:] = star_innov
+            H[2 * n:] = np.eye(3)
+            grp = np.concatenate([grp, np.full(3, n, dtype=np.int64)])
+            sig2[n] = star_sigma**2
+            dof[n] = 3.0
+        cbar2 = self.gamma_**2 * dof
+        Pinv = np.linalg.inv(P_pred[:3, :3])
+        w, _, _ = _fk.gnc_solve(0.5 * (Pinv + Pinv.T), Y, H, grp, sig2, cbar2, rows, n_grp, self.surrogate_,
+                                float(self.gnc_mu_step), self.gnc_max_iter, float(self.gnc_weight_tol))
+        return w
+
+    def _gnc_window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int], list[int]]:
+        """Re-weight every measurement factor of the window at the smoothed estimate with the final GNC cost
+        (μ = 1): returns the factors whose weight moved by more than ``gnc_weight_tol`` re-made with the new
+        weight, the slots of the factors they replace, and their rows (all go into the next iSAM2 update)."""
+        rows = self.rows_
+        graph = gtsam.NonlinearFactorGraph()
+        if rows.tail == rows.head:
+            return graph, [], []
+        nw = len(self.window_)
+        if self.Rwin_.shape[0] < nw:
+            self.Rwin_ = np.zeros((2 * nw, 3, 3))
+            self.kwin_ = np.zeros(2 * nw, dtype=np.int64)
+        sm = self.smoother_
+        for i, st in enumerate(self.window_):
+            self.Rwin_[i] = sm.calculateEstimateRot3(st.kx).matrix()
+            self.kwin_[i] = st.k
+        _fk.residual_norms(self.Rwin_, self.kwin_, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig,
+                           rows.head, rows.tail, rows.r)
+        n_changed = _fk.gnc_reweight(rows.r, rows.dof, rows.w, rows.head, rows.tail, self.gamma_**2,
+                                     self.surrogate_, float(self.gnc_weight_tol), rows.w_new)
+        if n_changed == 0:
+            return graph, [], []
+        remove: list[int] = []
+        changed: list[int] = []
+        tol = float(self.gnc_weight_tol)
+        for i in range(rows.head, rows.tail):
+            w = float(rows.w_new[i])
+            if abs(w - rows.w[i]) <= tol:
+                continue
+            if rows.slot[i] >= 0:
+                remove.append(int(rows.slot[i]))
+            rows.w[i] = w
+            rows.slot[i] = -1
+            if w >= W_MIN:
+                graph.add(self._row_factor(i, _symbol("x", int(rows.k[i]))))
+                changed.append(i)
+        return graph, remove, changed
+
+    def _smoothed(self, old: _State) -> tuple[int, np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(k, q_bo, ω_bi_b, P or None)`` of a state about to be marginalised (its last estimate)."""
+        R, x = self._estimate_of(old)
+        P = self._common_P(self._marginal(old)) if self.smoothed_covariance else None
+        return old.k, _q_of_M(R), self._omega_of(old, x), P
+
+    # ------------------------------------------------------------------------------------------ offline
+    def window_estimates(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Current (smoothed) estimates ``(k, q_bo (4,), ω_bi_b (3,))`` of every state in the window, oldest
+        first — with the ``extra["smoothed"]`` of the steps run, the smoothed track of a whole run."""
+        out = []
+        for st in self.window_:
+            R, x = self._estimate_of(st)
+            out.append((st.k, _q_of_M(R), self._omega_of(st, x)))
+        return out
+
+    def n_factors(self) -> int:
+        """Number of factor slots held by the smoother (bounded when ``findUnusedFactorSlots`` reuses them)."""
+        return int(self.smoother_.getFactors().size())
