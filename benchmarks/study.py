@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     import estimators
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--orbits", type=float, default=0.5)
+    ap.add_argument("--orbits", type=float, default=1.0)
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--anomalies", default=None)
     ap.add_argument("--estimators", default=None)

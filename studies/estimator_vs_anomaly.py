@@ -56,10 +56,21 @@ BURN_IN_S = 300.0  # convergence from the 5° initial error is excluded from the
 SEED_OFFSET = 0  # evaluation seeds 0..N-1; FDIR training data uses disjoint seeds (fdir.build_dataset)
 
 
-def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | None = None) -> list[Cell]:
-    """Truth cells: one per (case, seed); generic faults scheduled over the middle third of the run."""
+def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | None = None,
+                start_s: float = 0.0) -> list[Cell]:
+    """Truth cells: one per (case, seed); generic faults scheduled over the middle third of the run.
+
+    ``start_s`` moves the start of the runs that many seconds after the TLE epoch (e.g. 4700 s puts the
+    thesis orbit's sunrise, and with it the reflection, into a short run).
+    """
     base = base or Scenario()
-    base = base.replace(time=dataclasses.replace(base.time, n_orbits=orbits, duration_s=None))
+    start_jd = None
+    if start_s:
+        from testbed.environment import start_time
+
+        jd, fr = start_time(base)
+        start_jd = jd + fr + start_s / 86400.0
+    base = base.replace(time=dataclasses.replace(base.time, n_orbits=orbits, duration_s=None, start_jd=start_jd))
     from testbed.environment import n_steps
 
     length_s = n_steps(base) * base.time.dt_s
@@ -275,17 +286,18 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     import estimators
 
     ap = argparse.ArgumentParser(description="Estimator × anomaly tables on identical telemetry.")
-    ap.add_argument("--orbits", type=float, default=None, help="run length in orbits (default 0.5; --full: 30)")
+    ap.add_argument("--orbits", type=float, default=None, help="run length in orbits (default 1; --full: 30)")
     ap.add_argument("--seeds", type=int, default=None, help="Monte-Carlo seeds per cell (default 2; --full: 20)")
     ap.add_argument("--jobs", type=int, default=2, help="local worker processes")
     ap.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
     ap.add_argument("--estimators", default=None, help="comma-separated registry names")
     ap.add_argument("--anomalies", default=None, help="comma-separated case names")
+    ap.add_argument("--start-s", type=float, default=0.0, help="start of the runs after the TLE epoch (s)")
     ap.add_argument("--out", type=Path, default=Path("out/estimator_vs_anomaly"))
     ap.add_argument("--full", action="store_true", help="thesis scale: 30 orbits, 20 seeds")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    orbits = args.orbits if args.orbits is not None else (30.0 if args.full else 0.5)
+    orbits = args.orbits if args.orbits is not None else (30.0 if args.full else 1.0)
     seeds = args.seeds if args.seeds is not None else (20 if args.full else 2)
     try:
         if seeds < 1:
@@ -299,7 +311,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         cases = parse_list(args.anomalies, list(CASES), "anomalies")
     except StudyError as exc:
         ap.error(str(exc))
-    cells = build_cells(cases, seeds, orbits)
+    cells = build_cells(cases, seeds, orbits, start_s=args.start_s)
     pipelines = [PipelineSpec(p, {"estimator": p, **estimators.make(p).get_params()}) for p in pipes]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
