@@ -17,11 +17,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 
 from studies import estimator_vs_anomaly as study
 from testbed.runner import PipelineSpec, run_study
 from testbed.telemetry import Telemetry
+
+
+def _rss_bytes() -> int:
+    """Current resident set size of this process (Linux /proc)."""
+    pages = int(Path("/proc/self/statm").read_text().split()[1])
+    return pages * resource.getpagesize()
 
 
 class _MemoryProbe:
@@ -33,7 +38,7 @@ class _MemoryProbe:
 
     def __call__(self, cell, pipeline, tel):
         row = self.inner(cell, pipeline, tel)
-        self.rss.append(psutil.Process().memory_info().rss)
+        self.rss.append(_rss_bytes())
         return row
 
 

@@ -1,0 +1,437 @@
+"""Isolators: which sensor or actuator is faulty (scikit-learn API; classes are target names).
+
+Every isolator has ``fit(X, y)`` (``y`` the per-step target class, :func:`fdir.labels.step_labels`),
+``predict(X)`` -> array of target names and the online ``update(x, k) -> str | None``. A pipeline asks an
+isolator only on the steps its detector flags. Learned isolators train on the anomalous rows only (a
+detector decides whether something is wrong; the isolator, which).
+
+==========================  ===========================================================================
+isolator                    method
+==========================  ===========================================================================
+``DecisionTreeIsolator``    CART multi-class tree on the features (thesis ch. 9)
+``RandomForestIsolator``    random forest (Breiman 2001)
+``SVMIsolator``             RBF SVC on standardised features (one-vs-one)
+``LargestNIS``              model-based: the direction sensor with the most significant windowed NIS
+                            (smallest ``P(χ²_dof > NIS_w)``)
+``SolutionSeparation``      model-based, RAIM-style (Brown 1992; Blanch et al. 2012 for solution separation):
+                            per step, the one-step attitude solution from the prior and all used sensors
+                            versus the solutions with each sensor left out; the isolated sensor is the one
+                            whose exclusion leaves the most consistent set (smallest joint NIS of the
+                            rest, χ² with 2(m−1) dof; :func:`fdir._kernels.subset_nis_kernel`)
+``SimulatedIsolator``       reads the true target and reports it with probability ``accuracy``
+``PerfectIsolator``         reads the true target (oracle; reference cases only)
+==========================  ===========================================================================
+
+The model-based isolators see direction sensors only; an actuator fault (a failed wheel) is isolated by the
+learned or reference isolators.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+
+from fdir._base import FdirComponent
+from fdir._chi2 import chi2_logsf, chi2_logsf_scalar
+from fdir.detectors import _steps_of, _subsample
+from fdir.features import FeatureMismatchError
+from fdir.labels import NOMINAL
+from testbed.interfaces import DIRECTION_SENSORS
+
+__all__ = [
+    "DecisionTreeIsolator",
+    "Isolator",
+    "LargestNIS",
+    "PerfectIsolator",
+    "RandomForestIsolator",
+    "SVMIsolator",
+    "SimulatedIsolator",
+    "SolutionSeparation",
+]
+
+
+class Isolator(FdirComponent):
+    """Base class of the isolators."""
+
+    kind: ClassVar[str] = "isolator"
+
+    def predict(self, X: Any) -> np.ndarray:
+        """Target name per row, shape (n,) of object."""
+        raise NotImplementedError
+
+    def update(self, x: np.ndarray, k: int) -> str | None:
+        t = self.predict(np.asarray(x, dtype=float)[None])[0]
+        return None if t == NOMINAL else str(t)
+
+
+# ============================================================================================== learned
+class _LearnedIsolator(Isolator):
+    def _make(self) -> Any:
+        raise NotImplementedError
+
+    def fit(self, X: Any, y: Any = None) -> _LearnedIsolator:
+        if y is None:
+            raise ValueError(f"{type(self).__name__}.fit: needs target classes y")
+        Z = self._resolve_columns(X)
+        yy = np.asarray(y).astype(str)
+        if yy.shape != (len(Z),):
+            raise ValueError(f"{type(self).__name__}.fit: y must have shape ({len(Z)},), got {yy.shape}")
+        keep = yy != NOMINAL
+        if not keep.any():
+            raise ValueError(f"{type(self).__name__}.fit: no anomalous rows (every y is 'nominal')")
+        Z, yy = Z[keep], yy[keep]
+        rng = np.random.default_rng(self.random_state)
+        idx = _subsample(yy, self.max_train, rng)
+        self.model_ = self._make()
+        if len(np.unique(yy[idx])) == 1:
+            self.single_class_ = str(yy[idx][0])  # one target only: nothing to learn
+        else:
+            self.single_class_ = None
+            self.model_.fit(Z[idx], yy[idx])
+        self.classes_ = np.unique(yy[idx]).astype(object)
+        self._compile()
+        return self
+
+    def _compile(self) -> None:
+        self.compiled_ = None
+
+    def predict(self, X: Any) -> np.ndarray:
+        Z = self._select(X)
+        if self.single_class_ is not None:
+            return np.full(len(Z), self.single_class_, dtype=object)
+        return np.asarray(self.model_.predict(Z), dtype=object)
+
+    def predict_proba(self, X: Any) -> np.ndarray:
+        """Class probabilities (n, n_classes) in the order of ``classes_``."""
+        Z = self._select(X)
+        if self.single_class_ is not None:
+            return np.ones((len(Z), 1))
+        return self.model_.predict_proba(Z)
+
+    def update(self, x: np.ndarray, k: int) -> str | None:
+        if self.single_class_ is not None:
+            return self.single_class_
+        if self.compiled_ is not None:
+            p = self.compiled_.proba(np.asarray(x, dtype=float)[self.columns_idx_])
+            return str(self.compiled_.classes[int(np.argmax(p))])
+        return super().update(x, k)
+
+
+class _TreeIsolator(_LearnedIsolator):
+    def _compile(self) -> None:
+        from fdir._trees import CompiledForest
+
+        self.compiled_ = None if self.single_class_ is not None else CompiledForest.from_sklearn(self.model_)
+
+
+class DecisionTreeIsolator(_TreeIsolator):
+    """CART multi-class decision tree.
+
+    Parameters
+    ----------
+    max_depth : int or None
+    class_weight : sklearn ``class_weight``
+    max_train : int
+        Anomalous rows used at most (class-stratified seeded subsample).
+    random_state : int
+    columns : names / patterns or None
+    """
+
+    def __init__(self, max_depth: int | None = 10, class_weight: Any = None, max_train: int = 1_000_000,
+                 random_state: int = 0, columns: Any = None) -> None:
+        self.max_depth = max_depth
+        self.class_weight = class_weight
+        self.max_train = max_train
+        self.random_state = random_state
+        self.columns = columns
+
+    def _make(self) -> Any:
+        from sklearn.tree import DecisionTreeClassifier
+
+        return DecisionTreeClassifier(max_depth=self.max_depth, class_weight=self.class_weight,
+                                      random_state=self.random_state)
+
+
+class RandomForestIsolator(_TreeIsolator):
+    """Random-forest multi-class isolator.
+
+    Parameters
+    ----------
+    n_estimators, max_depth, min_samples_leaf, class_weight : sklearn ``RandomForestClassifier`` parameters.
+    max_train, random_state, columns : as :class:`DecisionTreeIsolator`.
+    n_jobs : int
+        Threads for fitting and batch prediction (results do not depend on it).
+    """
+
+    def __init__(self, n_estimators: int = 100, max_depth: int | None = None, min_samples_leaf: int = 1,
+                 class_weight: Any = None, max_train: int = 200_000, random_state: int = 0,
+                 columns: Any = None, n_jobs: int = 1) -> None:
+        self.n_estimators = n_estimators
+        self.max_depth = max_depth
+        self.min_samples_leaf = min_samples_leaf
+        self.class_weight = class_weight
+        self.max_train = max_train
+        self.random_state = random_state
+        self.columns = columns
+        self.n_jobs = n_jobs
+
+    def _make(self) -> Any:
+        from sklearn.ensemble import RandomForestClassifier
+
+        return RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
+                                      min_samples_leaf=self.min_samples_leaf, class_weight=self.class_weight,
+                                      random_state=self.random_state, n_jobs=self.n_jobs)
+
+
+class SVMIsolator(_LearnedIsolator):
+    """RBF support-vector multi-class isolator on standardised features.
+
+    Parameters
+    ----------
+    C, gamma, class_weight : sklearn ``SVC`` parameters.
+    max_train : int
+        Anomalous rows used at most (the fit is quadratic in it).
+    random_state, columns : as :class:`DecisionTreeIsolator`.
+    """
+
+    def __init__(self, C: float = 1.0, gamma: Any = "scale", class_weight: Any = None, max_train: int = 5_000,
+                 random_state: int = 0, columns: Any = None) -> None:
+        self.C = C
+        self.gamma = gamma
+        self.class_weight = class_weight
+        self.max_train = max_train
+        self.random_state = random_state
+        self.columns = columns
+
+    def _make(self) -> Any:
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+        from sklearn.svm import SVC
+
+        return make_pipeline(StandardScaler(), SVC(C=self.C, gamma=self.gamma, class_weight=self.class_weight,
+                                                   random_state=self.random_state))
+
+    def predict_proba(self, X: Any) -> np.ndarray:
+        raise AttributeError("SVMIsolator has no predict_proba (SVC without probability calibration)")
+
+
+# ============================================================================================== model-based
+class LargestNIS(Isolator):
+    """The direction sensor whose windowed NIS is most significant (smallest χ² tail probability).
+
+    Parameters
+    ----------
+    window : int
+        Window of the NIS sums (features ``nis_wN_*``, ``dof_wN_*``; 1: the instantaneous NIS).
+    sensors : tuple of str or None
+        Candidate sensors (default all direction sensors).
+    """
+
+    def __init__(self, window: int = 20, sensors: tuple[str, ...] | None = None, columns: Any = None) -> None:
+        self.window = window
+        self.sensors = sensors
+        self.columns = columns
+
+    def _sens(self) -> tuple[str, ...]:
+        return tuple(self.sensors) if self.sensors is not None else DIRECTION_SENSORS
+
+    def _default_columns(self) -> Sequence[str]:
+        s = self._sens()
+        if self.window == 1:
+            return [f"nis_{x}" for x in s] + [f"used_{x}" for x in s]
+        return [f"nis_w{self.window}_{x}" for x in s] + [f"dof_w{self.window}_{x}" for x in s]
+
+    def fit(self, X: Any, y: Any = None) -> LargestNIS:
+        if not (isinstance(self.window, int) and self.window >= 1):
+            raise ValueError(f"LargestNIS.window: must be an integer >= 1, got {self.window!r}")
+        self._resolve_columns(X)
+        if len(self.columns_in_) != 2 * len(self._sens()):
+            raise FeatureMismatchError("LargestNIS: expected one NIS and one dof column per sensor")
+        self.classes_ = np.asarray(self._sens(), dtype=object)
+        return self
+
+    def scores(self, X: Any) -> np.ndarray:
+        """Per sensor significance ``−ln P(χ²_dof > NIS)`` (n, n_sensors); 0 where a sensor has no data."""
+        Z = self._select(X)
+        m = len(self._sens())
+        nis = Z[:, :m]
+        dof = Z[:, m:] * (2.0 if self.window == 1 else 1.0)
+        return -chi2_logsf(nis, dof)
+
+    def predict(self, X: Any) -> np.ndarray:
+        sc = self.scores(X)
+        best = np.argmax(sc, axis=1)
+        names = np.asarray(self._sens(), dtype=object)
+        return np.where(sc.max(axis=1) > 0, names[best], NOMINAL).astype(object)
+
+    def update(self, x: np.ndarray, k: int) -> str | None:
+        m = len(self._sens())
+        z = np.asarray(x, dtype=float)[self.columns_idx_]
+        f = 2.0 if self.window == 1 else 1.0
+        best, best_s = None, 0.0
+        for i, name in enumerate(self._sens()):
+            dof = int(round(z[m + i] * f))
+            if dof <= 0:
+                continue
+            s = -chi2_logsf_scalar(float(z[i]), dof)
+            if s > best_s:
+                best, best_s = name, s
+        return best
+
+
+
+class SolutionSeparation(Isolator):
+    """RAIM-style leave-one-sensor-out consistency test on the prior innovations.
+
+    Uses the ``pred_*``, ``innov_*``, ``sigma_*``, ``used_*`` and ``Ptt_*`` columns of
+    :class:`fdir.features.Innovations`. Per step: the joint NIS of every leave-one-out subset; the isolated
+    sensor is the one whose exclusion gives the smallest (equal dof for every subset). With one sensor used,
+    that sensor is isolated (it disagrees with the propagated prior).
+
+    Parameters
+    ----------
+    sensors : tuple of str or None
+        Candidate sensors (default all direction sensors).
+    """
+
+    def __init__(self, sensors: tuple[str, ...] | None = None, columns: Any = None) -> None:
+        self.sensors = sensors
+        self.columns = columns
+
+    def _sens(self) -> tuple[str, ...]:
+        return tuple(self.sensors) if self.sensors is not None else DIRECTION_SENSORS
+
+    def _default_columns(self) -> Sequence[str]:
+        cols: list[str] = []
+        for s in self._sens():
+            cols += [f"pred_{s}_{j}" for j in range(3)] + [f"innov_{s}_{j}" for j in range(3)]
+            cols += [f"sigma_{s}", f"used_{s}"]
+        return cols + [f"Ptt_{i}{j}" for i in range(3) for j in range(i, 3)]
+
+    def fit(self, X: Any, y: Any = None) -> SolutionSeparation:
+        self._resolve_columns(X)
+        if len(self.columns_in_) != 8 * len(self._sens()) + 6:
+            raise FeatureMismatchError("SolutionSeparation: expected pred/innov/sigma/used per sensor and Ptt")
+        self.classes_ = np.asarray(self._sens(), dtype=object)
+        return self
+
+    def subset_nis(self, X: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Joint NIS with each sensor left out (n, S) (NaN: sensor not used) and of all used sensors (n,)."""
+        from fdir._kernels import subset_nis_kernel
+
+        Z = self._select(X)
+        n = len(Z)
+        S = len(self._sens())
+        per = Z[:, : 8 * S].reshape(n, S, 8)
+        pred = np.ascontiguousarray(per[:, :, 0:3])
+        innov = np.ascontiguousarray(per[:, :, 3:6])
+        sig = np.ascontiguousarray(per[:, :, 6])
+        used = np.ascontiguousarray(per[:, :, 7] > 0.5)
+        p6 = Z[:, 8 * S:]
+        Ptt = np.empty((n, 3, 3))
+        for c, (i, j) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
+            Ptt[:, i, j] = p6[:, c]
+            Ptt[:, j, i] = p6[:, c]
+        out = np.empty((n, S + 1))
+        subset_nis_kernel(pred, innov, sig, used, Ptt, out)
+        return out[:, :S], out[:, S]
+
+    def predict(self, X: Any) -> np.ndarray:
+        loo, _ = self.subset_nis(X)
+        names = np.asarray(self._sens(), dtype=object)
+        ok = np.isfinite(loo)
+        filled = np.where(ok, loo, np.inf)
+        best = np.argmin(filled, axis=1)
+        return np.where(ok.any(axis=1), names[best], NOMINAL).astype(object)
+
+
+# ============================================================================================== references
+class _ReferenceIsolator(Isolator):
+    is_oracle: ClassVar[bool] = True
+
+    def _targets(self) -> np.ndarray:
+        t = np.asarray(self.targets, dtype=object)
+        if t.ndim != 1:
+            raise ValueError(f"{type(self).__name__}.targets: must be a 1-D array of the run's step targets")
+        return t
+
+    def fit(self, X: Any, y: Any = None) -> _ReferenceIsolator:
+        self._resolve_columns(X)
+        self._prepare()
+        return self
+
+    def _prepare(self) -> None:
+        self.decisions_ = self._targets()
+
+    def _ensure(self) -> None:
+        if not hasattr(self, "decisions_"):
+            self._prepare()
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "columns_idx_"):
+            self.columns_idx_ = np.zeros(0, dtype=np.intp)
+            self.feature_names_in_ = np.zeros(0, dtype=object)
+            self.columns_in_ = np.zeros(0, dtype=object)
+            self.n_features_in_ = 0
+            self._positional_ = False
+
+    def predict(self, X: Any) -> np.ndarray:
+        self._ensure()
+        return self.decisions_[_steps_of(X, len(self.decisions_), type(self).__name__)]
+
+    def update(self, x: np.ndarray, k: int) -> str | None:
+        self._ensure()
+        t = self.decisions_[k]
+        return None if t == NOMINAL else str(t)
+
+
+class PerfectIsolator(_ReferenceIsolator):
+    """The perfect oracle: the true target of each step.
+
+    Parameters
+    ----------
+    targets : array_like (N,) of str
+        The run's per-step target classes (:func:`fdir.labels.step_labels`); required.
+    """
+
+    def __init__(self, targets: Any) -> None:
+        self.targets = targets
+
+
+class SimulatedIsolator(_ReferenceIsolator):
+    """An isolator of given accuracy: the true target with probability ``accuracy``, else a uniformly drawn
+    other candidate (seeded; independent per step). Nominal steps stay nominal.
+
+    Parameters
+    ----------
+    targets : array_like (N,) of str
+        The run's per-step target classes (required).
+    accuracy : float
+    candidates : tuple of str
+        What a wrong answer is drawn from.
+    random_state : int
+    """
+
+    def __init__(self, targets: Any, accuracy: float = 0.9,
+                 candidates: tuple[str, ...] = (*DIRECTION_SENSORS, "wheel_x", "wheel_y", "wheel_z"),
+                 random_state: int = 0) -> None:
+        self.targets = targets
+        self.accuracy = accuracy
+        self.candidates = candidates
+        self.random_state = random_state
+
+    def _prepare(self) -> None:
+        a = self.accuracy
+        if not (isinstance(a, int | float) and 0.0 <= a <= 1.0):
+            raise ValueError(f"SimulatedIsolator.accuracy: must be in [0, 1], got {a!r}")
+        t = self._targets()
+        rng = np.random.default_rng(self.random_state)
+        wrong = rng.random(len(t)) >= a
+        pick = rng.random(len(t))
+        out = t.copy()
+        for i in np.flatnonzero(wrong & (t != NOMINAL)):
+            others = [c for c in self.candidates if c != t[i]]
+            out[i] = others[int(pick[i] * len(others))]
+        self.decisions_ = out
