@@ -414,6 +414,20 @@ def orbit_rate_b(A, omega_o):
 KIN_END = 0  # Eq 4.5 with the end-of-step rate (the thesis as printed)
 KIN_MEAN = 1  # Eq 4.5 with the mean of the start and end rates
 KIN_INERTIAL = 2  # q_bi = q_bo ⊗ q_oi propagated with the mean ω_bi, then q_bo = q_bi ⊗ q_oi⁻¹ (onboard A_oi)
+KIN_INERTIAL_GG_MEAN = 3  # KIN_INERTIAL with the gravity-gradient torque averaged over the step (the MEKF's)
+
+
+@_jit
+def _inertial_step(q, w, w1, dt, A_oi0, A_oi1):
+    """``q_bo`` after ``dt``: ``q_bi = q_bo ⊗ q_oi`` (``A_oi0``) turned by Eq 4.5 with the mean of ``w`` and
+    ``w1``, then ``q_bo = q_bi ⊗ q_oi⁻¹`` with ``A_oi1`` (:data:`KIN_INERTIAL`)."""
+    wk = np.empty(3)
+    for j in range(3):
+        wk[j] = 0.5 * (w[j] + w1[j])
+    q0 = _q_from_dcm(A_oi0)
+    q1 = _q_from_dcm(A_oi1)
+    q_bi = quat_propagate(_qmul(q, q0), wk, dt)
+    return quat_normalize(_qmul(q_bi, np.array([-q1[0], -q1[1], -q1[2], q1[3]])))
 
 
 @_jit
@@ -426,22 +440,37 @@ def propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, s
     attitude ``q_bi = q_bo ⊗ q_oi`` (``q_oi`` of the onboard ``A_oi0`` of the step start) is propagated by
     Eq 4.5 with the mean ``ω_bi`` and turned back with ``A_oi1`` of the step end — this removes the error
     of holding the ORC rate's body components over the step (≈ ω_o²dt²/2 ≈ 6e-7 rad per step when
-    inertially pointing). ``tau_d`` (3,) is an extra body torque (N·m) held over the step (an estimated
-    disturbance; zeros otherwise). Returns ``(q, ω)``.
+    inertially pointing). :data:`KIN_INERTIAL_GG_MEAN` (the MEKF's) is :data:`KIN_INERTIAL` with the
+    gravity-gradient torque of the step taken as the mean of its values at the step-start attitude and at the
+    predicted step-end attitude (trapezoid; a second RK4 pass), instead of held at the step start: nadir
+    turns in body at the ORC rate when inertially pointing, and the held value is off by half the torque's
+    change over the step (measured ≈ 1e-9 rad/s per step in the thesis run's sun-following, 4e-10 N·m, of
+    one sign for minutes; with the mean, the one-step prediction from the true state matches the truth's
+    RK4 to 2e-11 rad/s at most, given μ/r³ for ω_o²). The magnetic torque
+    stays held: the truth holds it too (dipole and field of the step start). ``tau_d`` (3,) is an extra
+    body torque (N·m) held over the step (an estimated disturbance; zeros otherwise). Returns ``(q, ω)``.
     """
     A = _dcm(q)
     tau = held_torque(A, dipole_b, B_o, N_w, omega_o, J)
     for j in range(3):
         tau[j] += tau_d[j]
     w1 = rk4_omega(w, h0, N_w, tau, J, Jinv, dt, substeps)
-    wk = np.empty(3)
     if kin == KIN_INERTIAL:
+        return _inertial_step(q, w, w1, dt, A_oi0, A_oi1), w1
+    if kin == KIN_INERTIAL_GG_MEAN:
+        A1 = _dcm(_inertial_step(q, w, w1, dt, A_oi0, A_oi1))
+        n0 = np.empty(3)
+        n1 = np.empty(3)
         for j in range(3):
-            wk[j] = 0.5 * (w[j] + w1[j])
-        q0 = _q_from_dcm(A_oi0)
-        q1 = _q_from_dcm(A_oi1)
-        q_bi = quat_propagate(_qmul(q, q0), wk, dt)
-        return quat_normalize(_qmul(q_bi, np.array([-q1[0], -q1[1], -q1[2], q1[3]]))), w1
+            n0[j] = A[j, 2]
+            n1[j] = A1[j, 2]
+        g0 = gravity_gradient(n0, J, omega_o)
+        g1 = gravity_gradient(n1, J, omega_o)
+        for j in range(3):
+            tau[j] += 0.5 * (g1[j] - g0[j])
+        w1 = rk4_omega(w, h0, N_w, tau, J, Jinv, dt, substeps)
+        return _inertial_step(q, w, w1, dt, A_oi0, A_oi1), w1
+    wk = np.empty(3)
     c = orbit_rate_b(A, omega_o)
     for j in range(3):
         wk[j] = (w1[j] if kin == KIN_END else 0.5 * (w[j] + w1[j])) - c[j]
@@ -622,11 +651,12 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
     ``x2 = ω̂`` (P 6×6) or ``x2 = [ω̂, τ̂_d]`` (P 9×9) with an unmodelled body torque ``τ_d`` (N·m) modelled
     as a first-order Gauss–Markov process of time constant ``tau_c`` (s) and stationary σ ``tau_sigma`` per
     axis: ``τ̇_d = −τ_d/τ_c + w``, PSD of w ``2 σ²/τ_c``; its mean decays by ``exp(−dt/τ_c)``.
-    F is evaluated at the step start; ``Φ = I + F dt + F² dt²/2`` (its truncation error, ``‖F dt‖³/6``, is
-    below 2e-3 even at the wheels' momentum limit, where ``‖J⁻¹[h×]‖`` ≈ 0.2 rad/s; ~1e-7 at the few
-    mN·m·s of the thesis runs); ``Q_d`` from :func:`discrete_q`, plus the effect of the tachometer noise on
-    the modelled gyroscopic torque: the measured wheel momentum is off by ``δh`` (σ ``tach_sigma`` per body
-    axis, white from step to step), so ``δω = −J⁻¹ (ω̂ × δh) dt`` and ``δθ ≈ δω dt/2`` each step:
+    The mean by :func:`propagate_state` with :data:`KIN_INERTIAL_GG_MEAN`. F is evaluated at the step start;
+    ``Φ = I + F dt + F² dt²/2`` (its truncation error, ``‖F dt‖³/6``, is below 2e-3 even at the wheels'
+    momentum limit, where ``‖J⁻¹[h×]‖`` ≈ 0.2 rad/s; ~1e-7 at the few mN·m·s of the thesis runs); ``Q_d``
+    from :func:`discrete_q`, plus the effect of the tachometer noise on the modelled gyroscopic torque: the
+    measured wheel momentum is off by ``δh`` (σ ``tach_sigma`` per body axis, white from step to step), so
+    ``δω = −J⁻¹ (ω̂ × δh) dt`` and ``δθ ≈ δω dt/2`` each step:
     ``Q_h = G (σ_h² I) Gᵀ`` with ``G = [−J⁻¹[ω̂×] dt²/2; −J⁻¹[ω̂×] dt]``.
     """
     n = P.shape[0]
@@ -636,8 +666,8 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
         for j in range(3):
             tau_d[j] = x2[3 + j]
     F6 = mekf_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
-    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, substeps, KIN_INERTIAL,
-                             A_oi0, A_oi1)
+    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, substeps,
+                             KIN_INERTIAL_GG_MEAN, A_oi0, A_oi1)
     Qc6 = torque_qc(Jinv, torque_psd, attitude_psd)
     if n == 6:
         F = F6

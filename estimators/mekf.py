@@ -7,7 +7,8 @@ Two forms, one class:
   the onboard dynamics model of :mod:`estimators._kernels` (commanded wheel torque, magnetorquer torque with
   the onboard field, gravity gradient, gyroscopic coupling; RK4 for ω; the quaternion by the closed form of
   Eq 4.5 applied to the inertial attitude ``q_bi = q_bo ⊗ q_oi`` with the mean rate of the step and the
-  onboard ``A_oi`` of both ends, :data:`estimators._kernels.KIN_INERTIAL`) and the analytic F
+  onboard ``A_oi`` of both ends; the gravity-gradient torque as the mean of its step-start and predicted
+  step-end values, :data:`estimators._kernels.KIN_INERTIAL_GG_MEAN`) and the analytic F
   (gravity-gradient, magnetic and gyroscopic Jacobians), ``Φ = I + F dt + F² dt²/2``, ``Q_d`` from white
   torque noise (:func:`estimators._kernels.discrete_q`). With ``disturbance_tau_s`` set, the error state is
   ``[δθ, δω, δτ]`` with a first-order Gauss–Markov body torque τ_d (registry name ``mekf-gm``); the published

@@ -4,7 +4,8 @@ gyro + star-tracker variant), and the pure-Python backend against the compiled o
 Figures measured when these bounds were set (5 seeds, one orbit, thesis preset; docs/estimators.md):
 MEKF attitude error RMS (after 120 s) 0.13–0.19° sunlit and 0.30–0.41° in eclipse per seed; NEES band
 fraction 0.54 (below 0.46, above 0.00), ANEES 0.61; NIS in band 0.95 for every sensor; MEKF-GM band 0.74,
-ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1.
+ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1. Matched model (aerodynamics off,
+onboard IGRF degree 13, isotropic inertia; 10 seeds) with honest Q: NEES band fraction 0.96, ANEES 0.90.
 """
 
 import dataclasses
@@ -15,6 +16,7 @@ import pytest
 from estimators import MEKF, ThesisEKF, make, run
 from estimators.mekf import torque_psd_for
 from testbed import metrics as M
+from testbed.environment import precompute
 from testbed.scenario import OrbitConfig, Scenario
 from testbed.simulator import simulate
 
@@ -85,6 +87,47 @@ def test_mekf_gm_disturbance_state_is_more_consistent(thesis_runs):
     band = M.nees_band_fraction(nees, mask=mask)
     assert band["fraction"] >= 0.65 and band["above"] <= 0.10, band  # measured 0.74 / 0.03
     assert 0.6 <= M.anees(nees[:, mask]) <= 1.2
+
+
+# Matched model: the truth has no torque the onboard model lacks (aerodynamics off, onboard IGRF = the truth's
+# degree 13) and an isotropic inertia, so the gravity gradient vanishes on both sides: with the thesis inertia the
+# onboard coefficient ω_o² differs from the truth's μ/r³ by −0.30…+0.07% over the orbit (≈1.2e-10 N·m about
+# pitch, slowly varying), which the onboard software cannot remove (it is given no |r|) and which is enough to
+# make a filter with honest Q over-confident (ANEES ≈ 10). What is left is the tachometer noise acting through
+# ω × h, white and carried exactly by the MEKF's Q: "honest Q" is that term alone (torque PSD 0).
+N_MATCHED_SEEDS = 10
+
+
+@pytest.fixture(scope="module")
+def matched_runs():
+    s = Scenario()
+    s = s.replace(time=dataclasses.replace(s.time, n_orbits=1.0),
+                  disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
+                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13),
+                  spacecraft=dataclasses.replace(s.spacecraft, inertia_kg_m2=((0.4, 0.0, 0.0), (0.0, 0.4, 0.0),
+                                                                              (0.0, 0.0, 0.4))))
+    env = precompute(s)  # the seed moves only the sensor noise (no external field): one environment
+    return [simulate(s.replace(seed=i), env=env) for i in range(N_MATCHED_SEEDS)]
+
+
+def test_mekf_consistent_when_the_model_matches_the_truth(matched_runs):
+    """DESIGN.md's criterion: ≥ 90% of steps inside the two-sided 95% χ² band of the seed-averaged NEES (M·6 dof).
+
+    Measured (1 orbit, after 600 s): 10 seeds 0.96 in band (0.04 below), ANEES 0.90; 20 seeds 1.00, ANEES 0.98.
+    A white torque PSD above the truth's makes the covariance conservative, the more so the longer the filter's
+    memory: PSD 1e-16 gives ANEES ≈ 0.5 and no step in the band (below), as does the default 4e-12.
+    """
+    hs = [run(tel, MEKF(torque_psd_Nm2s=0.0), rng=np.random.default_rng(100 + i))
+          for i, tel in enumerate(matched_runs)]
+    nees = np.array([M.nees(t["q_bo"], t["omega_bi_b"], h.q_bo, h.omega_bi_b, h.P)
+                     for t, h in zip(matched_runs, hs, strict=True)])
+    mask = _after(matched_runs[0], CONSISTENCY_FROM_S)
+    band = M.nees_band_fraction(nees, mask=mask)
+    assert band["fraction"] >= 0.90 and band["above"] <= 0.05, band
+    assert 0.8 <= M.anees(nees[:, mask]) <= 1.2, M.anees(nees[:, mask])
+    for sensor in ("mag", "nadir", "sun_fine", "sun_coarse"):
+        r = M.nis_band_fraction(np.array([h.nis[sensor] for h in hs]), dof=2, mask=mask)
+        assert r["fraction"] >= 0.90, (sensor, r)
 
 
 def test_thesis_ekf_estimation_metric(thesis_runs):

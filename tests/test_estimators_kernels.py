@@ -1,6 +1,8 @@
 """Oracle checks of the estimators' kernels: analytic Jacobians against numerical derivatives, compiled twins
 against the testbed formulas, the Joseph update against filterpy's, the pure-Python backend against numba."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
@@ -10,7 +12,10 @@ from estimators._base import usable_directions
 from testbed import attitude as att
 from testbed.disturbances import gravity_gradient_torque
 from testbed.dynamics import MU_EARTH_M3_S2
+from testbed.environment import precompute
 from testbed.interfaces import Measurements
+from testbed.scenario import Scenario
+from testbed.simulator import simulate
 
 J = np.array([[0.4, 0.01, 0.0], [0.01, 0.45, -0.02], [0.0, -0.02, 0.3]])
 JINV = np.linalg.inv(J)
@@ -52,7 +57,8 @@ def _orc_pair(tau):
 
 def _flow_mekf(q, w, tau):
     A0, A1 = _orc_pair(tau)
-    return K.propagate_state(q, w, tau, J, JINV, DIP, B_O, NW, H0, OMEGA_O, ZERO3, 1, K.KIN_INERTIAL, A0, A1)
+    return K.propagate_state(q, w, tau, J, JINV, DIP, B_O, NW, H0, OMEGA_O, ZERO3, 1, K.KIN_INERTIAL_GG_MEAN,
+                             A0, A1)
 
 
 def _numerical_F(flow, n_eps):
@@ -229,6 +235,41 @@ def test_compiled_twins_match_testbed():
         np.testing.assert_allclose(K.xi(q) @ w, att.omega_matrix(w) @ q, atol=1e-16)  # Ω(ω) q = Ξ(q) ω
         np.testing.assert_allclose(K.omega_dot(w, H0, v * 1e-3, J, JINV),
                                    JINV @ (v * 1e-3 - np.cross(w, J @ w + H0)), rtol=1e-12)
+
+
+def test_mekf_one_step_prediction_matches_the_truth_integrator():
+    """From the true state, the MEKF's time update reproduces the truth's next step (RK4, 10 substeps, gravity
+    gradient at every stage) when fed what the truth used: the true wheel momentum and μ/r³ for ω_o².
+
+    With the gravity-gradient torque held at the step-start attitude (``KIN_INERTIAL``) the prediction is off by
+    ~1e-9 rad/s per step in sun-following (nadir turns in body at the ORC rate); the step mean of the MEKF's
+    ``KIN_INERTIAL_GG_MEAN`` leaves ~1e-11 (measured max 1.9e-11 over a whole orbit).
+    """
+    s = Scenario()
+    s = s.replace(time=dataclasses.replace(s.time, duration_s=300.0),
+                  disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
+                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13))
+    env = precompute(s)
+    tel = simulate(s, env=env)
+    Jt = np.asarray(s.spacecraft.inertia_kg_m2, dtype=float)
+    Jt_inv = np.linalg.inv(Jt)
+    axes = np.asarray(tel.meta["wheel_axes_b"], dtype=float)
+    omega_gg = np.sqrt(MU_EARTH_M3_S2 / np.linalg.norm(env.r_i_m, axis=1) ** 3)
+    err = {}
+    for kin in (K.KIN_INERTIAL, K.KIN_INERTIAL_GG_MEAN):
+        e = []
+        for k in range(0, tel.n_steps - 1, 3):
+            c = tel.controls(k)
+            q1, w1 = K.propagate_state(tel["q_bo"][k], tel["omega_bi_b"][k], tel.dt_s, Jt, Jt_inv, c.dipole_b,
+                                       tel["mag_ref_o_T"][k], c.wheel_torque_b, tel["h_w"][k] @ axes,
+                                       float(omega_gg[k]), ZERO3, 1, kin, tel["A_oi_ref"][k], tel["A_oi_ref"][k + 1])
+            e.append(np.concatenate([tel["omega_bi_b"][k + 1] - w1, att.attitude_error(tel["q_bo"][k + 1], q1)]))
+        err[kin] = np.abs(np.array(e))
+    assert tel["mode"][0] == 1  # sun-following: nadir turns in body at the ORC rate
+    assert err[K.KIN_INERTIAL_GG_MEAN][:, :3].max() < 1e-10, err[K.KIN_INERTIAL_GG_MEAN][:, :3].max()
+    assert err[K.KIN_INERTIAL][:, :3].max() > 10 * err[K.KIN_INERTIAL_GG_MEAN][:, :3].max()
+    # the attitude step (Eq 4.5 with the mean rate) agrees to ~1e-8 rad while the controller slews (measured 1.4e-8)
+    assert err[K.KIN_INERTIAL_GG_MEAN][:, 3:].max() < 5e-8
 
 
 def test_tangent_nis_is_the_projected_two_dof_form():
