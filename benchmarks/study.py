@@ -30,7 +30,8 @@ def _rss_bytes() -> int:
 
 
 class _MemoryProbe:
-    """Evaluate wrapper that records the process RSS after each run (in-process run only)."""
+    """Evaluate wrapper: records the process RSS after each run (kept here for the in-process run) and puts the
+    worker's peak RSS into the row (so the worker processes report theirs too)."""
 
     def __init__(self, inner) -> None:
         self.inner = inner
@@ -39,6 +40,7 @@ class _MemoryProbe:
     def __call__(self, cell, pipeline, tel):
         row = self.inner(cell, pipeline, tel)
         self.rss.append(_rss_bytes())
+        row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return row
 
 
@@ -77,11 +79,11 @@ def main(argv: list[str] | None = None) -> None:
     walls = {}
     for jobs in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
-            ev = _MemoryProbe(study._Evaluate(Path(tmp) / "series")) if jobs == 1 else study._Evaluate(
-                Path(tmp) / "series")
+            ev = _MemoryProbe(study._Evaluate(Path(tmp) / "series"))
             t0 = time.perf_counter()
             df = run_study(cells, pipelines, study.simulate_cell, ev, tmp, jobs=jobs, progress=False)
             walls[jobs] = time.perf_counter() - t0
+            peak_rows = float(df["peak_rss_mb"].max())
             if jobs == 1:
                 replay_s = float(df["wall_s"].sum()) - n_runs * t_read
                 rss = np.asarray(ev.rss, dtype=float)
@@ -93,7 +95,6 @@ def main(argv: list[str] | None = None) -> None:
     io_total = (t_write + t_read) * len(cells) + t_read * n_runs
     total = sim_total + replay_s + io_total
     peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    peak_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"{'workers':>8} {'wall s':>8} {'runs/min':>9}")
     for jobs, w in walls.items():
         print(f"{jobs:8d} {w:8.1f} {60 * n_runs / w:9.1f}")
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"time shares (1 worker): simulation {100 * sim_total / total:.0f} %, replay {100 * replay_s / total:.0f} %, "
           f"telemetry I/O {100 * io_total / total:.0f} %  (simulate {t_sim:.2f} s, write {t_write:.3f} s, "
           f"read {t_read:.3f} s per cell)")
-    print(f"peak RSS: main process {peak_self:.0f} MB, largest worker {peak_children:.0f} MB; "
+    print(f"peak RSS: main process {peak_self:.0f} MB, largest worker of the 2-worker run {peak_rows:.0f} MB; "
           f"in-process growth from first to last quarter of runs: {growth_mb:+.1f} MB")
 
 
