@@ -1,0 +1,528 @@
+"""Shared machinery of the FDIR studies: trained models, pipeline construction, one evaluation row per run.
+
+The FDIR studies (:mod:`studies.exclusion_vs_robust`, :mod:`studies.thesis_results`,
+:mod:`studies.generic_vs_practical`, :mod:`studies.closed_loop`) run on the same runner as
+:mod:`studies.estimator_vs_anomaly` and reuse its grid (``CASES``, ``build_cells``, ``simulate_cell``) and table
+helpers. This module adds:
+
+* **models** — a labelled database built with :func:`fdir.dataset.build` (training seeds 10,000 + i, disjoint
+  from the evaluation seeds 0, 1, …) and components fitted with :func:`fdir.train.fit_component` on a subset
+  of its runs (by anomaly family), cached on disk (``joblib``) so every worker process and every later run
+  reads the same fitted models;
+* **pipelines** — a :class:`testbed.runner.PipelineSpec` whose ``params`` name an estimator and, optionally, a
+  detector, isolator and recovery policy (``fdir.registry`` names) and the model file;
+* **evaluation** — estimation errors (RMS, p95, during and after the anomaly), thesis estimation metric,
+  detection metrics for both families (exclusion: the pipeline's decisions; robust cost: the robust weights as
+  scores, ``score = 1 − w`` of the target sensor), isolation accuracy, wrong exclusions, CPU per step; the error
+  series for figures and the time to recover (computed after the study from the nominal RMS of the same
+  pipeline, :func:`add_time_to_recover`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from studies.estimator_vs_anomaly import BURN_IN_S, _window
+from testbed import metrics
+from testbed.runner import Cell, PipelineSpec, StudyError
+from testbed.scenario import Scenario
+from testbed.telemetry import Telemetry
+
+__all__ = [
+    "DIRECTION_SENSORS",
+    "GENERIC",
+    "PRACTICAL",
+    "ROBUST_THRESHOLD",
+    "add_time_to_recover",
+    "build_pipeline",
+    "evaluate_run",
+    "family_of_case",
+    "iqr_overlap",
+    "load_models",
+    "make_spec",
+    "train_models",
+]
+
+DIRECTION_SENSORS = ("sun_fine", "sun_coarse", "nadir", "mag")
+#: A robust-cost estimator "flags" a step when the weight of a sensor falls below this (w < 0.5: the
+#: residual is more than twice the loss's threshold for Huber).
+ROBUST_THRESHOLD = 0.5
+
+
+def _families() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    import anomalies
+
+    prac = tuple(n for n, c in anomalies.ANOMALIES.items() if c.kind == "physical")
+    gen = tuple(n for n, c in anomalies.ANOMALIES.items() if c.kind != "physical")
+    return prac, gen
+
+
+#: Practical (physical) and generic anomaly registry names.
+PRACTICAL, GENERIC = _families()
+
+
+def family_of_case(cell_or_specs: Any) -> str:
+    """``"nominal"``, ``"practical"`` or ``"generic"`` for a cell (by its scenario's anomaly names)."""
+    specs = cell_or_specs.scenario.anomalies if isinstance(cell_or_specs, Cell) else cell_or_specs
+    names = [a.name for a in specs]
+    if not names:
+        return "nominal"
+    return "practical" if names[0] in PRACTICAL else "generic"
+
+
+# ---------------------------------------------------------------------------------------------- models
+def _base_scenario(start_s: float) -> Scenario:
+    base = Scenario()
+    if start_s:
+        from testbed.environment import start_time
+
+        jd, fr = start_time(base)
+        base = base.replace(time=dataclasses.replace(base.time, start_jd=jd + fr + start_s / 86400.0))
+    return base
+
+
+def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detectors: Sequence[str],
+                 isolators: Sequence[str], seeds: Sequence[int] = (0,), n_orbits: float = 1.0,
+                 duration_s: float | None = None, start_s: float = 0.0, max_rows: int = 20_000,
+                 n_jobs: int = 2) -> dict[str, Path]:
+    """Build (or reuse) the training database and fit the named components on each run subset.
+
+    Parameters
+    ----------
+    out_dir : path
+        ``out_dir/dataset`` holds the database (resumed by :func:`fdir.dataset.build`), ``out_dir/models-<tag>``
+        the fitted components of each subset.
+    subsets : dict
+        Tag -> anomaly registry names whose runs train the models (``None``: every run). The nominal run is
+        always included.
+    detectors, isolators : sequences of str
+        Learned component names of ``fdir.registry`` (the model-based ones need no training here).
+    seeds : sequence of int
+        Training seed indices (scenario seeds ``10,000 + i``, disjoint from the evaluation seeds).
+    n_orbits, duration_s, start_s : run length and start of the training runs.
+    max_rows : int
+        Training rows per model at most (class-stratified subsample).
+    n_jobs : int
+        Workers for the database build.
+
+    Returns
+    -------
+    dict
+        Tag -> path of the ``joblib`` file holding ``{"detector:<name>": model, "isolator:<name>": model}``.
+    """
+    import joblib
+
+    from fdir.dataset import build, load
+    from fdir.features import thesis_extractor
+    from fdir.train import fit_component
+
+    out_dir = Path(out_dir)
+    data_dir = out_dir / "dataset"
+    wanted: set[str] | None = set()
+    for names in subsets.values():
+        if names is None:
+            wanted = None
+            break
+        wanted |= set(names)
+    names_arg = None if wanted is None else sorted(wanted | {"nominal"})
+    paths: dict[str, Path] = {}
+    todo = {}
+    for tag, names in subsets.items():
+        key = json.dumps({"names": sorted(names) if names is not None else None, "det": list(detectors),
+                          "iso": list(isolators), "seeds": list(seeds), "orbits": n_orbits, "dur": duration_s,
+                          "start": start_s, "rows": max_rows}, sort_keys=True)
+        import hashlib
+
+        h = hashlib.sha256(key.encode()).hexdigest()[:10]
+        p = out_dir / f"models-{tag}-{h}.joblib"
+        paths[tag] = p
+        if not p.exists():
+            todo[tag] = names
+    if not todo:
+        return paths
+    # the estimator-independent thesis features (raw vectors, DMD, LOF): any estimator can run them
+    build(data_dir, seeds=seeds, n_orbits=n_orbits, names=names_arg, extractor=thesis_extractor(innovations=False),
+          base=_base_scenario(start_s), n_jobs=n_jobs, duration_s=duration_s)
+    ds = load(data_dir, seeds=[10_000 + int(s) for s in seeds])
+    run_anom = {r["run_id"]: r["anomaly"] for r in ds.manifest["runs"]}
+    frame_anom = ds.frame["run_id"].map(run_anom).to_numpy(dtype=object)
+    for tag, names in todo.items():
+        allowed = set(run_anom.values()) if names is None else set(names) | {"nominal"}
+        rows = np.isin(frame_anom, list(allowed))
+        if not rows.any():
+            raise StudyError(f"training subset {tag!r}: no runs of {sorted(allowed)} in the database")
+        models: dict[str, Any] = {"extractor": ds.extractor, "names": sorted(allowed),
+                                  "n_rows": int(rows.sum()), "fit_s": {}}
+        for d in detectors:
+            m, dt = fit_component("detector", d, ds, rows, "independent", max_rows, 0, n_jobs)
+            models[f"detector:{d}"], models["fit_s"][f"detector:{d}"] = m, dt
+        for i in isolators:
+            m, dt = fit_component("isolator", i, ds, rows & (ds.frame["label"] == 1).to_numpy(), "independent",
+                                  max_rows, 0, n_jobs)
+            models[f"isolator:{i}"], models["fit_s"][f"isolator:{i}"] = m, dt
+        tmp = paths[tag].with_suffix(".tmp")
+        joblib.dump(models, tmp)
+        tmp.replace(paths[tag])
+    return paths
+
+
+_MODEL_CACHE: dict[str, dict[str, Any]] = {}
+
+
+def load_models(path: str | Path) -> dict[str, Any]:
+    """The fitted components of :func:`train_models` (cached per process)."""
+    import joblib
+
+    key = str(path)
+    if key not in _MODEL_CACHE:
+        _MODEL_CACHE[key] = joblib.load(path)
+    return _MODEL_CACHE[key]
+
+
+# ---------------------------------------------------------------------------------------------- pipelines
+def make_spec(name: str, estimator: str, detector: str | None = None, isolator: str | None = None,
+              recovery: str | None = None, models: Path | str | None = None, accuracy: float | None = None,
+              **extra: Any) -> PipelineSpec:
+    """A pipeline specification (``params`` recorded in every result row)."""
+    p: dict[str, Any] = {"estimator": estimator, "detector": detector, "isolator": isolator,
+                         "recovery": recovery, "models": str(models) if models else None, "accuracy": accuracy}
+    p.update(extra)
+    return PipelineSpec(name, p)
+
+
+def family_of_spec(params: dict[str, Any]) -> str:
+    """``none`` (bare L2 estimator), ``robust``, ``exclusion`` or ``both``."""
+    robust = any(s in params["estimator"] for s in ("huber", "cauchy", "gnc"))
+    excl = params.get("detector") is not None
+    return {(False, False): "none", (True, False): "robust", (False, True): "exclusion",
+            (True, True): "both"}[(robust, excl)]
+
+
+def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) -> Any:
+    """The estimator, or an :class:`fdir.Pipeline` around it, of a pipeline specification.
+
+    The oracles (``perfect``, ``simulated``) read this run's labels; a simulated component draws its errors
+    from ``rng_seed``.
+    """
+    import estimators
+    import fdir
+    from fdir.features import default_extractor
+    from fdir.registry import DETECTORS, ISOLATORS, RECOVERY_POLICIES, REFERENCE
+
+    est = estimators.make(params["estimator"])
+    det_name, iso_name = params.get("detector"), params.get("isolator")
+    if det_name is None:
+        return est
+    lab, tgt, _ = fdir.step_labels(tel)
+    models = load_models(params["models"]) if params.get("models") else {}
+    features = None
+    reference = False
+
+    def component(kind: str, name: str | None) -> Any:
+        nonlocal features, reference
+        if name is None:
+            return None
+        reg = DETECTORS if kind == "detector" else ISOLATORS
+        if name in REFERENCE:
+            reference = True
+            truth = {"labels": lab} if kind == "detector" else {"targets": tgt}
+            kw: dict[str, Any] = {}
+            if name == "simulated":
+                kw = {"accuracy": float(params.get("accuracy") or 0.9), "random_state": int(rng_seed)}
+            return reg[name](**truth, **kw)
+        if name in ("chi2", "chi2-window", "largest-nis", "solution-separation"):
+            features = features or default_extractor()
+            fx = features
+            X = pd.DataFrame(np.zeros((1, len(fx.names_))), columns=fx.names_)
+            return reg[name]().fit(X)
+        key = f"{kind}:{name}"
+        if key not in models:
+            raise StudyError(f"pipeline: {kind} {name!r} is not among the trained models {params.get('models')}")
+        features = models["extractor"]
+        return models[key]
+
+    det = component("detector", det_name)
+    iso = component("isolator", iso_name)
+    rec = RECOVERY_POLICIES[params.get("recovery") or "ignore"]()
+    return fdir.Pipeline(det, iso, rec, est, features=features, reference=reference)
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+def _target_of_run(tel: Telemetry) -> str | None:
+    info = tel.meta.get("labels", {})
+    for name in tel.label_names:
+        t = info.get(name, {}).get("target")
+        if t:
+            return str(t)
+    return None
+
+
+def _robust_decisions(weights: dict[str, np.ndarray], target: str | None) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
+    """Score (1 − w of the target sensor, or max over sensors), flags and the sensor of lowest weight."""
+    from fdir.metrics import SUN_BOTH, robust_weight_score
+
+    names = [s for s in DIRECTION_SENSORS if s in weights]
+    if not names:
+        raise StudyError("robust estimator: no per-sensor weights in the history")
+    if target in names:
+        sc = np.where(np.isfinite(weights[target]), 1.0 - np.asarray(weights[target], float), 0.0)
+    elif target == "sun_both":
+        sc = robust_weight_score({s: weights[s] for s in SUN_BOTH if s in weights})
+    else:
+        sc = robust_weight_score({s: weights[s] for s in names})
+    W = np.stack([np.where(np.isfinite(weights[s]), weights[s], 1.0) for s in names])
+    lowest = np.asarray(names, dtype=object)[np.argmin(W, axis=0)]
+    flag_any = np.min(W, axis=0) < ROBUST_THRESHOLD
+    iso = np.where(flag_any, lowest, None)
+    return sc, sc > (1.0 - ROBUST_THRESHOLD), iso
+
+
+def evaluate_run(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Path | None = None,
+                 hist_override: Any = None) -> dict[str, Any]:
+    """Replay one pipeline on one telemetry; one result row (errors, detection, isolation, cost).
+
+    The initial estimate is drawn from ``default_rng([seed, 0x5EED])`` as in
+    :func:`studies.estimator_vs_anomaly.evaluate`, so every pipeline of a cell starts from the same state.
+    """
+    import estimators
+    import fdir
+    from fdir import metrics as fm
+
+    params = pipeline.params
+    rng = np.random.default_rng([cell.seed, 0x5EED])
+    obj = build_pipeline(params, tel, rng_seed=cell.seed)
+    t0 = time.perf_counter()
+    fh = None
+    if hist_override is not None:
+        hist = hist_override
+    elif isinstance(obj, fdir.Pipeline):
+        hist, fh = fdir.run(tel, obj, rng)
+    else:
+        hist = estimators.run(tel, obj, rng=rng)
+    wall = time.perf_counter() - t0
+    t = np.asarray(tel["t_s"], dtype=float)
+    N = len(t)
+    err = metrics.attitude_error_deg(tel["q_bo"], hist.q_bo)
+    lab, tgt, _ = fdir.step_labels(tel)
+    after_burn = t >= BURN_IN_S
+    row: dict[str, Any] = {"family": family_of_spec(params), "anomaly_family": family_of_case(cell)}
+    for key, mask in (("", after_burn), ("during_", after_burn & lab)):
+        s = metrics.summary(err, mask)
+        row[f"{key}rms_deg"], row[f"{key}p95_deg"], row[f"{key}max_deg"] = s["rms"], s["p95"], s["max"]
+    win = _window(cell)
+    end_s = win[1] if win is not None else (float(t[np.flatnonzero(lab)[-1]]) + tel.dt_s if lab.any() else None)
+    row["anomaly_end_s"] = end_s if end_s is not None else float("nan")
+    if end_s is not None:
+        s = metrics.summary(err, after_burn & (t >= end_s) & ~lab)
+        row["after_rms_deg"] = s["rms"]
+    row["active_fraction"] = float(lab.mean())
+    row["estimation_metric_mean_deg"] = float(np.mean(metrics.estimation_metric_deg(tel["q_bo"], hist.q_bo)))
+    row["diverged"] = bool(metrics.diverged(err, tel.dt_s, hist.q_bo, hist.omega_bi_b))
+    row["cpu_us_per_step"] = float(np.median(hist.cpu_s) * 1e6)
+    row["wall_us_per_step"] = float(wall / N * 1e6)  # includes the batch scoring of fdir.run's prepare()
+    # ---- detection and isolation, both families on the same metrics
+    target = _target_of_run(tel)
+    if fh is not None:
+        pred, score, iso = fh.detected, fh.score, fh.target
+        row["wrong_exclusion_rate"] = fm.wrong_exclusion_rate(fh.excluded, list(tgt))
+        row["resets"] = int(fh.reset.sum())
+    elif hist.weights and any(np.isfinite(np.asarray(w, float)).any() for w in hist.weights.values()):
+        score, pred, iso = _robust_decisions(hist.weights, target)
+    else:
+        pred = score = iso = None
+    if pred is not None:
+        rep = fm.detection_report(lab, pred, score if score is not None and np.isfinite(score).all() else None,
+                                  tel.dt_s)
+        for k in ("f05_e", "precision_e", "recall_e", "f1", "auc_pr", "false_alarms_per_h", "delay_median_s"):
+            row[k] = rep[k]
+        row["flagged_fraction"] = float(np.mean(pred))
+        row["accuracy"] = float(np.mean(np.asarray(pred, bool) == lab))
+        if lab.any():
+            row["isolation_accuracy"] = fm.isolation_accuracy(list(tgt[lab]), list(iso[lab]))
+    if series_dir is not None:
+        series_dir.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", t_s=t, err_deg=err.astype(np.float32),
+                            eclipse=tel["eclipse"], active=lab)
+    return row
+
+
+class Evaluate:
+    """Picklable evaluation bound to a study's series folder."""
+
+    def __init__(self, series_dir: Path) -> None:
+        self.series_dir = Path(series_dir)
+
+    def __call__(self, cell: Cell, pipeline: PipelineSpec, tel: Telemetry) -> dict[str, Any]:
+        return evaluate_run(cell, pipeline, tel, self.series_dir)
+
+
+def add_time_to_recover(df: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """Add ``time_to_recover_s``: from the anomaly's end until the error stays below 3× the nominal RMS of the
+    same pipeline (its median over the nominal case's seeds) for 60 s (:func:`testbed.metrics.time_to_recover_s`).
+
+    NaN where the study has no nominal case or the run has no anomaly; ``inf`` where it never recovers.
+    """
+    df = df.copy()
+    df["time_to_recover_s"] = np.nan
+    if "rms_deg" not in df.columns:
+        return df
+    ok = df["status"] == "ok"
+    nominal = df[ok & (df["case"] == "nominal")].groupby("pipeline")["rms_deg"].median()
+    for i in df.index[ok]:
+        r = df.loc[i]
+        end = r.get("anomaly_end_s")
+        if r["case"] == "nominal" or r["pipeline"] not in nominal or not np.isfinite(end if end is not None
+                                                                                      else np.nan):
+            continue
+        f = out / "series" / f"{r['cell_key']}__{r['pipeline']}.npz"
+        if not f.exists():
+            continue
+        d = np.load(f)
+        df.loc[i, "time_to_recover_s"] = metrics.time_to_recover_s(d["err_deg"], d["t_s"], float(end),
+                                                                   float(nominal[r["pipeline"]]))
+    return df
+
+
+def iqr_overlap(a: pd.Series, b: pd.Series) -> bool:
+    """True when the interquartile ranges of two samples overlap (the difference is within the seed spread)."""
+    a, b = a.dropna().astype(float), b.dropna().astype(float)
+    if a.empty or b.empty:
+        return True
+    a1, a3 = np.percentile(a, [25, 75])
+    b1, b3 = np.percentile(b, [25, 75])
+    return bool(a1 <= b3 and b1 <= a3)
+
+
+def write_outputs(df: pd.DataFrame, out: Path, text: str) -> None:
+    """``runs.csv``, ``runs.parquet`` and ``tables.md`` of a study."""
+    df.to_csv(out / "runs.csv", index=False)
+    df.astype({c: str for c in df.columns if df[c].dtype == object}).to_parquet(out / "runs.parquet")
+    (out / "tables.md").write_text(text)
+
+
+# ---------------------------------------------------------------------------------------------- grid and CLI
+def build_cells(cases: dict[str, tuple[list[dict[str, Any]], bool]], names: Sequence[str], seeds: int,
+                orbits: float, start_s: float = 0.0) -> list[Cell]:
+    """Truth cells of ``names`` from a case table in the format of ``estimator_vs_anomaly.CASES``.
+
+    Cases of :data:`studies.estimator_vs_anomaly.CASES` are built by its :func:`build_cells`; the others on the
+    same base scenario, a windowed case acting over the middle third of the run as there.
+    """
+    from studies import estimator_vs_anomaly as eva
+    from testbed.environment import n_steps
+    from testbed.scenario import AnomalySpec
+
+    out: list[Cell] = []
+    base = eva.build_cells(["nominal"], 1, orbits, start_s=start_s)[0].scenario
+    length_s = n_steps(base) * base.time.dt_s
+    for case in names:
+        if case in eva.CASES and eva.CASES[case] == cases[case]:
+            out.extend(eva.build_cells([case], seeds, orbits, start_s=start_s))
+            continue
+        specs, windowed = cases[case]
+        tables = []
+        for spec in specs:
+            spec = dict(spec)
+            if windowed:
+                spec.setdefault("onset_s", round(length_s / 3.0))
+                spec.setdefault("duration_s", round(length_s / 3.0))
+            tables.append(AnomalySpec.from_mapping(spec))
+        sc = base.replace(anomalies=tuple(tables))
+        out.extend(Cell(case, sc, eva.SEED_OFFSET + s) for s in range(seeds))
+    return out
+
+
+def add_common_args(ap: Any, default_out: str, default_seeds: int, default_orbits: float) -> None:
+    """The options every FDIR study shares (as in :mod:`studies.estimator_vs_anomaly`)."""
+    from pathlib import Path as _P
+
+    ap.add_argument("--orbits", type=float, default=None,
+                    help=f"run length in orbits (default {default_orbits:g}; --full: 30)")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help=f"Monte-Carlo seeds per cell (default {default_seeds}; --full: 20)")
+    ap.add_argument("--jobs", type=int, default=2, help="local worker processes")
+    ap.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    ap.add_argument("--anomalies", default=None, help="comma-separated case names")
+    ap.add_argument("--pipelines", default=None, help="comma-separated pipeline names")
+    ap.add_argument("--start-s", type=float, default=0.0, help="start of the runs after the TLE epoch (s)")
+    ap.add_argument("--train-seeds", type=int, default=None, help="training seeds (indices; scenario seed "
+                    "10,000 + i; default 1)")
+    ap.add_argument("--train-duration-s", type=float, default=None,
+                    help="length of each training run (s; default: the evaluation run length)")
+    ap.add_argument("--train-rows", type=int, default=20_000, help="training rows per model at most")
+    ap.add_argument("--models-dir", type=_P, default=None,
+                    help="where the training database and models live (default OUT/models)")
+    ap.add_argument("--out", type=_P, default=_P(default_out))
+    ap.add_argument("--full", action="store_true", help="thesis scale: 30 orbits, 20 seeds, 5 training seeds")
+    ap.add_argument("--no-progress", action="store_true")
+
+
+def resolve_sizes(args: Any, default_seeds: int, default_orbits: float) -> tuple[int, float, int]:
+    """Seeds, orbits and training seeds from the options (``StudyError`` naming a bad one)."""
+    orbits = args.orbits if args.orbits is not None else (30.0 if args.full else default_orbits)
+    seeds = args.seeds if args.seeds is not None else (20 if args.full else default_seeds)
+    train_seeds = args.train_seeds if args.train_seeds is not None else (5 if args.full else 1)
+    if seeds < 1:
+        raise StudyError(f"--seeds: must be >= 1, got {seeds}")
+    if not orbits > 0:
+        raise StudyError(f"--orbits: must be > 0, got {orbits}")
+    if train_seeds < 1:
+        raise StudyError(f"--train-seeds: must be >= 1, got {train_seeds}")
+    if args.jobs < 1:
+        raise StudyError(f"--jobs: must be >= 1, got {args.jobs}")
+    return seeds, orbits, train_seeds
+
+
+def train_length(args: Any, orbits: float) -> tuple[float, float | None]:
+    """(n_orbits, duration_s) of the training runs: the evaluation length unless ``--train-duration-s``;
+    capped at one orbit per run (more seeds rather than longer runs)."""
+    if args.train_duration_s is not None:
+        if not args.train_duration_s > 0:
+            raise StudyError(f"--train-duration-s: must be > 0, got {args.train_duration_s}")
+        return 1.0, float(args.train_duration_s)
+    return min(orbits, 1.0), None
+
+
+def sections(df: pd.DataFrame, cases: list[str], pipes: list[str], spec: Sequence[tuple[str, str, int]]) -> str:
+    """Markdown sections, one case × pipeline table (median [IQR] over seeds) per metric present."""
+    from studies.estimator_vs_anomaly import table, to_markdown
+
+    parts = []
+    for col, title, digits in spec:
+        if col not in df.columns or df[col].isna().all():
+            continue
+        parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, pipes, digits)))
+    errors = df[df["status"] != "ok"]
+    if not errors.empty:
+        parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]],
+                                                            index=False))
+    return "\n".join(parts) + "\n"
+
+
+def select(text: str | None, known: list[str], what: str) -> list[str]:
+    """A comma-separated selection from ``known`` (all when ``None``)."""
+    from studies.estimator_vs_anomaly import parse_list
+
+    return parse_list(text, known, what)
+
+
+def versions_line() -> str:
+    """Versions of the testbed and its main dependencies, for a study header."""
+    import platform
+
+    import scipy
+    import sklearn
+
+    from testbed import __version__
+
+    return (f"testbed {__version__}, numpy {np.__version__}, scipy {scipy.__version__}, scikit-learn "
+            f"{sklearn.__version__}, Python {platform.python_version()}")
