@@ -88,7 +88,9 @@ THESIS: list[tuple[str, str, str, str, str]] = [
      "a re-initialisation with P = I at each change: 2 per orbit here versus many in the author's geometry, so "
      "the testbed's reset is worse than ignore but not catastrophic"),
     ("panel_dipole", "perfect+dt", "estimation_metric_mean_deg", "2.78",
-     "excluding the magnetometer while the panels are lit leaves sun + nadir; the dipole is small here (SI units)"),
+     "excluding the magnetometer while the panels are lit leaves only the sun sensors (the earth sensor is blinded "
+     "by the sun in sun following): one vector, the rotation about the sun line is unobserved for the whole sunlit "
+     "arc; the dipole itself is small here (SI units), so exclusion costs more than it saves"),
     ("all anomalous", "dt+dt", "accuracy", "0.84–0.85",
      "per-step detection accuracy over the evaluation runs (one orbit per case and seed); the thesis: 30 orbits "
      "of its own anomalies and geometry"),
