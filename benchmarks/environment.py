@@ -16,18 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.docs_section import write_section
 from testbed.environment import precompute
 from testbed.scenario import thesis
 
 COMPONENTS = ("sgp4", "frames", "sun", "moon", "eclipse", "igrf_truth", "igrf_onboard", "density")
 HEADING = "## Environment precompute"
 DOC = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
-INTRO = (
-    "# Benchmarks\n\n"
-    "Speed and scaling measurements of the testbed, one section per component; each section is written by\n"
-    "its benchmark script (`python -m benchmarks.NAME`). Figures are wall times on the machine named in the\n"
-    "section; re-run the script to refresh them.\n"
-)
 
 
 def measure(n_orbits: float, repeats: int) -> tuple[int, dict[str, float], float]:
@@ -58,22 +53,6 @@ def table(results: list[tuple[float, int, dict[str, float], float]]) -> str:
     return "\n".join(lines)
 
 
-def write_section(body: str, path: Path = DOC) -> None:
-    """Replace (or append) the "## Environment precompute" section of ``docs/benchmarks.md``."""
-    text = path.read_text() if path.exists() else INTRO
-    section = f"{HEADING}\n\n{body.strip()}\n"
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == HEADING), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + section + ("\n" + tail if tail else "")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(new)
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="runs of the 1-orbit case (median)")
@@ -102,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     print(tab)
     print(f"\n30/1 ratio {ratio:.1f}; one orbit {results[0][3]:.3f} s (target < 0.5 s)")
     if not args.no_write:
-        write_section(body)
+        write_section(HEADING, body, DOC)
         print(f"written to {DOC}")
 
 

@@ -18,12 +18,12 @@ import argparse
 import dataclasses
 import os
 import platform
-import re
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.docs_section import write_section
 from estimators import ESTIMATORS, make, run
 from testbed.scenario import Scenario
 from testbed.simulator import simulate
@@ -65,18 +65,6 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    """Replace (or append) the ``## Estimators`` section of docs/benchmarks.md, leaving the rest alone."""
-    doc = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
-    section = f"{HEADING}\n\n{text.strip()}\n"
-    pattern = re.compile(rf"^{re.escape(HEADING)}\n.*?(?=^## |\Z)", flags=re.M | re.S)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _m: section + "\n", doc, count=1).rstrip() + "\n"
-    else:
-        doc = doc.rstrip() + "\n\n" + section
-    DOC.write_text(doc)
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--orbits", type=float, default=1.0)
@@ -97,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
                 "the history (≈ 4 µs). CPU times, so other load on a shared machine does not enter. Targets "
                 "(DESIGN.md \"Budget\"): MEKF family ≥ 20,000×, thesis EKF ≥ 5,000× real time, judged on "
                 "*step*.\n\n" + tab)
-        write_section(text)
+        write_section(HEADING, text, DOC)
         print(f"written to {DOC.relative_to(ROOT)}")
 
 

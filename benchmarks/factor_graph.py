@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.docs_section import write_section
 from estimators.factor_graph import FACTOR_GRAPH_CONFIGS, FactorGraphEstimator
 from estimators.mekf import MEKF
 from estimators.run import run
@@ -102,22 +103,6 @@ def table(rows: list[dict[str, object]], n_steps: int) -> str:
     return "\n".join(lines)
 
 
-def write_section(body: str, path: Path = DOC) -> None:
-    """Replace (or append) the "## Factor graph" section of ``docs/benchmarks.md``."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = f"{HEADING}\n\n{body.strip()}\n"
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == HEADING), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + section + ("\n" + tail if tail else "")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(new)
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500, help="steps (seconds) of telemetry")
@@ -128,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print(body)
     if not args.no_write:
-        write_section(body)
+        write_section(HEADING, body, DOC)
 
 
 if __name__ == "__main__":

@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from benchmarks.docs_section import write_section
 
 N_ONLINE = 2000  # rows timed one by one per component
 DOC = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
@@ -173,7 +174,7 @@ def _table(df: pd.DataFrame, cols: list[str], fmt: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
-def write_section(comp: pd.DataFrame, feat: pd.DataFrame, pipe: pd.DataFrame, ds, path: Path = DOC) -> None:
+def write_fdir_section(comp: pd.DataFrame, feat: pd.DataFrame, pipe: pd.DataFrame, ds, path: Path = DOC) -> None:
     """Replace (or append) the ``## FDIR`` section of docs/benchmarks.md."""
     import numpy
     import sklearn
@@ -194,7 +195,7 @@ def write_section(comp: pd.DataFrame, feat: pd.DataFrame, pipe: pd.DataFrame, ds
     if "note" in comp.columns:
         cols.append("note")
     body = [
-        "## FDIR", "", head, "",
+        head, "",
         _table(comp.rename(columns={}), cols,
                {"fit_s": ".2f", "online_us_per_step": ".1f", "batch_us_per_row": ".2f"}), "",
         "Feature blocks online, per step (median over one orbit; the last row: the batch transform of all blocks, "
@@ -206,14 +207,7 @@ def write_section(comp: pd.DataFrame, feat: pd.DataFrame, pipe: pd.DataFrame, ds
         _table(pipe, ["pipeline", "replay_s_per_orbit", "fdir_us_per_step", "step_us"],
                {"replay_s_per_orbit": ".2f", "fdir_us_per_step": ".1f", "step_us": ".1f"}), "",
     ]
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = "\n".join(body)
-    pat = re.compile(r"^## FDIR\n.*?(?=^## |\Z)", re.S | re.M)
-    if pat.search(text):
-        text = pat.sub(section + "\n", text)
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    path.write_text(text.rstrip("\n") + "\n")
+    write_section("## FDIR", "\n".join(body), path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -231,7 +225,7 @@ def main(argv: list[str] | None = None) -> None:
     feat = feature_costs(ds)
     pipe = pipeline_costs(ds)
     if not a.no_write:
-        write_section(comp, feat, pipe, ds)
+        write_fdir_section(comp, feat, pipe, ds)
         print(f"wrote the FDIR section of {DOC}")
 
 
