@@ -24,6 +24,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -439,6 +440,42 @@ def build_cells(cases: dict[str, tuple[list[dict[str, Any]], bool]], names: Sequ
         sc = base.replace(anomalies=tuple(tables))
         out.extend(Cell(case, sc, eva.SEED_OFFSET + s) for s in range(seeds))
     return out
+
+
+@dataclass(frozen=True)
+class StudyArgs:
+    """Parsed and checked command line of an FDIR study."""
+
+    args: Any
+    seeds: int
+    orbits: float
+    train_seeds: int
+    cases: list[str]
+    pipelines: list[str]
+    train_orbits: float
+    train_duration_s: float | None
+
+
+def parse_study_args(description: str, default_out: str, cases: list[str], pipelines: list[str],
+                     argv: list[str] | None, default_pipelines: list[str] | None = None) -> StudyArgs:
+    """The common command line of the FDIR studies, checked (bad values end in ``ArgumentParser.error``)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=description)
+    add_common_args(ap, default_out, 2, 1.0)
+    args = ap.parse_args(argv)
+    try:
+        seeds, orbits, train_seeds = resolve_sizes(args, 2, 1.0)
+        sel_cases = select(args.anomalies, cases, "anomalies")
+        if args.pipelines or default_pipelines is None:
+            sel_pipes = select(args.pipelines, pipelines, "pipelines")
+        else:
+            sel_pipes = list(default_pipelines)
+        t_orbits, t_dur = train_length(args, orbits)
+    except StudyError as exc:
+        ap.error(str(exc))
+    args.out.mkdir(parents=True, exist_ok=True)
+    return StudyArgs(args, seeds, orbits, train_seeds, sel_cases, sel_pipes, t_orbits, t_dur)
 
 
 def add_common_args(ap: Any, default_out: str, default_seeds: int, default_orbits: float) -> None:

@@ -18,7 +18,6 @@ forests trained on the study's database), ``mekf-huber`` and ``fg-huber`` (robus
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ from testbed.actuators import ReactionWheels
 from testbed.controller import Controller
 from testbed.interfaces import Commands, Controls, Measurements
 from testbed.replay import initial_estimate
-from testbed.runner import Cell, PipelineSpec, StudyError, run_study
+from testbed.runner import Cell, PipelineSpec, run_study
 from testbed.scenario import Scenario
 from testbed.telemetry import Telemetry
 
@@ -168,17 +167,11 @@ class _Evaluate:
 
 
 def main(argv: list[str] | None = None) -> pd.DataFrame:
-    ap = argparse.ArgumentParser(description="Closed loop: the estimate drives the controller.")
-    fc.add_common_args(ap, "out/closed_loop", 2, 1.0)
-    args = ap.parse_args(argv)
-    try:
-        seeds, orbits, train_seeds = fc.resolve_sizes(args, 2, 1.0)
-        cases = fc.select(args.anomalies, list(CASES), "anomalies")
-        pipes = fc.select(args.pipelines, list(PIPELINES), "pipelines")
-        t_orbits, t_dur = fc.train_length(args, orbits)
-    except StudyError as exc:
-        ap.error(str(exc))
-    args.out.mkdir(parents=True, exist_ok=True)
+    sa = fc.parse_study_args(
+        "Closed loop: the estimate drives the controller.", "out/closed_loop",
+        list(CASES), list(PIPELINES), argv)
+    args, seeds, orbits, train_seeds = sa.args, sa.seeds, sa.orbits, sa.train_seeds
+    cases, pipes, t_orbits, t_dur = sa.cases, sa.pipelines, sa.train_orbits, sa.train_duration_s
     t0 = time.perf_counter()
     models = None
     if any("rf" in PIPELINES[p][1:3] for p in pipes):

@@ -21,7 +21,6 @@ whether the best exclusion and best robust pipelines differ by more than the see
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -32,7 +31,7 @@ import pandas as pd
 from studies import _fdir_common as fc
 from studies.estimator_vs_anomaly import CASES as EVA_CASES
 from studies.estimator_vs_anomaly import figures, simulate_cell, to_markdown
-from testbed.runner import PipelineSpec, StudyError, run_study
+from testbed.runner import PipelineSpec, run_study
 
 #: Anomaly cases (format of ``estimator_vs_anomaly.CASES``): practical from the first step, generic windowed.
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
@@ -139,18 +138,12 @@ def summary(df: pd.DataFrame, cases: list[str], pipes: list[str]) -> pd.DataFram
 
 
 def main(argv: list[str] | None = None) -> pd.DataFrame:
-    ap = argparse.ArgumentParser(description="Exclusion versus robust-cost rejection on identical telemetry.")
-    fc.add_common_args(ap, "out/exclusion_vs_robust", 2, 1.0)
-    args = ap.parse_args(argv)
-    try:
-        seeds, orbits, train_seeds = fc.resolve_sizes(args, 2, 1.0)
-        cases = fc.select(args.anomalies, list(CASES), "anomalies")
-        pipes = (fc.select(args.pipelines, list(PIPELINES), "pipelines") if args.pipelines
-                 else list(DEFAULT_PIPELINES))
-        t_orbits, t_dur = fc.train_length(args, orbits)
-    except StudyError as exc:
-        ap.error(str(exc))
-    args.out.mkdir(parents=True, exist_ok=True)
+    sa = fc.parse_study_args(
+        "Exclusion versus robust-cost rejection on identical telemetry.", "out/exclusion_vs_robust",
+        list(CASES), list(PIPELINES), argv,
+        default_pipelines=list(DEFAULT_PIPELINES))
+    args, seeds, orbits, train_seeds = sa.args, sa.seeds, sa.orbits, sa.train_seeds
+    cases, pipes, t_orbits, t_dur = sa.cases, sa.pipelines, sa.train_orbits, sa.train_duration_s
     t0 = time.perf_counter()
     models = None
     if any("rf" in (PIPELINES[p][1], PIPELINES[p][2]) for p in pipes):

@@ -16,7 +16,6 @@ family's cases and seeds), with the MEKF without FDIR and the perfect oracle as 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from typing import Any
@@ -27,7 +26,7 @@ import pandas as pd
 from studies import _fdir_common as fc
 from studies.estimator_vs_anomaly import CASES as EVA_CASES
 from studies.estimator_vs_anomaly import _fmt, figures, simulate_cell, to_markdown
-from testbed.runner import StudyError, run_study
+from testbed.runner import run_study
 
 PRACTICAL_CASES = ("reflection", "moon_horizon", "panel_dipole", "wheel_failure")
 GENERIC_CASES = ("bias_mag", "drift_sun_fine", "noise_x5_nadir", "stuck_mag", "dropout_sun_fine", "spikes_sun_fine")
@@ -65,17 +64,11 @@ def transfer(df: pd.DataFrame, column: str, pipes: list[str], digits: int = 2) -
 
 
 def main(argv: list[str] | None = None) -> pd.DataFrame:
-    ap = argparse.ArgumentParser(description="Detectors trained on generic / practical / both anomaly families.")
-    fc.add_common_args(ap, "out/generic_vs_practical", 2, 1.0)
-    args = ap.parse_args(argv)
-    try:
-        seeds, orbits, train_seeds = fc.resolve_sizes(args, 2, 1.0)
-        cases = fc.select(args.anomalies, list(CASES), "anomalies")
-        pipes = fc.select(args.pipelines, list(PIPELINES), "pipelines")
-        t_orbits, t_dur = fc.train_length(args, orbits)
-    except StudyError as exc:
-        ap.error(str(exc))
-    args.out.mkdir(parents=True, exist_ok=True)
+    sa = fc.parse_study_args(
+        "Detectors trained on generic / practical / both anomaly families.", "out/generic_vs_practical",
+        list(CASES), list(PIPELINES), argv)
+    args, seeds, orbits, train_seeds = sa.args, sa.seeds, sa.orbits, sa.train_seeds
+    cases, pipes, t_orbits, t_dur = sa.cases, sa.pipelines, sa.train_orbits, sa.train_duration_s
     t0 = time.perf_counter()
     used = sorted({PIPELINES[p][1] for p in pipes if PIPELINES[p][1]})
     dets = sorted({PIPELINES[p][0] for p in pipes if PIPELINES[p][1]})

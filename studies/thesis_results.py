@@ -23,7 +23,6 @@ they differ.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from typing import Any
@@ -34,7 +33,7 @@ import pandas as pd
 from studies import _fdir_common as fc
 from studies.estimator_vs_anomaly import CASES as EVA_CASES
 from studies.estimator_vs_anomaly import figures, simulate_cell, to_markdown
-from testbed.runner import StudyError, run_study
+from testbed.runner import run_study
 
 #: Thesis convention: every anomaly on from the first step (its label follows its physical condition).
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
@@ -134,17 +133,11 @@ def comparison(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def main(argv: list[str] | None = None) -> pd.DataFrame:
-    ap = argparse.ArgumentParser(description="The thesis's results chapter beside its published figures.")
-    fc.add_common_args(ap, "out/thesis_results", 2, 1.0)
-    args = ap.parse_args(argv)
-    try:
-        seeds, orbits, train_seeds = fc.resolve_sizes(args, 2, 1.0)
-        cases = fc.select(args.anomalies, list(CASES), "anomalies")
-        pipes = fc.select(args.pipelines, list(PIPELINES), "pipelines")
-        t_orbits, t_dur = fc.train_length(args, orbits)
-    except StudyError as exc:
-        ap.error(str(exc))
-    args.out.mkdir(parents=True, exist_ok=True)
+    sa = fc.parse_study_args(
+        "The thesis's results chapter beside its published figures.", "out/thesis_results",
+        list(CASES), list(PIPELINES), argv)
+    args, seeds, orbits, train_seeds = sa.args, sa.seeds, sa.orbits, sa.train_seeds
+    cases, pipes, t_orbits, t_dur = sa.cases, sa.pipelines, sa.train_orbits, sa.train_duration_s
     t0 = time.perf_counter()
     learned = [p for p in pipes if any(c in (*LEARNED_DETECTORS, *LEARNED_ISOLATORS) and c != "perfect"
                                        for c in PIPELINES[p][:2] if c)]
