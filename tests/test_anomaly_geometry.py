@@ -475,7 +475,8 @@ def test_moon_bad_input():
 def test_dipole_field_falls_off_as_inverse_cube(r, m, d):
     B1 = dipole_field_T(d * r, m)
     B2 = dipole_field_T(2 * d * r, m)
-    np.testing.assert_allclose(B2, B1 / 8.0, rtol=1e-12, atol=0.0)
+    # relative to the field's magnitude: a component that is zero up to rounding (even a subnormal) has no rtol
+    np.testing.assert_allclose(B2, B1 / 8.0, rtol=1e-12, atol=1e-12 * np.abs(B1).max() / 8.0)
 
 
 def test_dipole_on_axis_and_equatorial_fields():
