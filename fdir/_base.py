@@ -19,6 +19,7 @@ argument and a :class:`fdir.pipeline.Pipeline` refuses them unless built with ``
 
 from __future__ import annotations
 
+import abc
 import fnmatch
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -42,7 +43,7 @@ def _names_of(X: Any) -> list[str] | None:
     return None
 
 
-class FdirComponent(BaseEstimator):
+class FdirComponent(BaseEstimator, abc.ABC):
     """Base of detectors and isolators (see the module docstring).
 
     Class attributes: ``is_oracle`` (reads ground truth), ``kind`` ("detector" / "isolator").
@@ -119,9 +120,9 @@ class FdirComponent(BaseEstimator):
         return int(hits[0])
 
     # ------------------------------------------------------------------------------------------ online
+    @abc.abstractmethod
     def update(self, x: np.ndarray, k: int) -> Any:
         """Decision for one feature vector (d,) at step ``k`` (default: the batch method on one row)."""
-        raise NotImplementedError
 
 
 class Online:

@@ -33,6 +33,7 @@ inputs first.
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -89,9 +90,9 @@ class Detector(FdirComponent):
 
     kind: ClassVar[str] = "detector"
 
+    @abc.abstractmethod
     def score_samples(self, X: Any) -> np.ndarray:
         """Anomaly score per row (higher = more anomalous), shape (n,)."""
-        raise NotImplementedError
 
     def decision_function(self, X: Any) -> np.ndarray:
         """``score_samples(X) − threshold_``: positive flags an anomaly, shape (n,)."""
@@ -185,12 +186,13 @@ class Chi2Gate(Detector):
 class _NoveltyDetector(Detector):
     """Fits on nominal rows, one model per phase, threshold from held-out nominal scores."""
 
+    @abc.abstractmethod
     def _make(self, seed: int) -> Any:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
+    @abc.abstractmethod
     def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
         """Raw anomaly score of the model (higher = more anomalous)."""
-        raise NotImplementedError
 
     def _phase_of(self, X: Any) -> np.ndarray | None:
         if not self.split_phase:
@@ -442,8 +444,9 @@ def _subsample(y: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarra
 class _SupervisedDetector(Detector):
     """A binary classifier; score = probability of the anomalous class (threshold 0.5)."""
 
+    @abc.abstractmethod
     def _make(self) -> Any:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
     def fit(self, X: Any, y: Any = None) -> _SupervisedDetector:
         if y is None:

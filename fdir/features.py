@@ -46,6 +46,7 @@ in one batch call; ``Innovations`` depends on the pipeline's own estimates and r
 
 from __future__ import annotations
 
+import abc
 import copy
 import hashlib
 import json
@@ -177,7 +178,7 @@ def _digest(obj: Any) -> str:
     return h.hexdigest()[:16]
 
 
-class FeatureBlock(BaseEstimator):
+class FeatureBlock(BaseEstimator, abc.ABC):
     """Base of a feature block (sklearn-style parameters; fitted state ends in ``_``).
 
     Subclasses set ``name``, ``estimator_dependent``, ``needs_fit`` and implement ``columns``, ``reset``,
@@ -188,8 +189,9 @@ class FeatureBlock(BaseEstimator):
     estimator_dependent: ClassVar[bool] = False
     needs_fit: ClassVar[bool] = False
 
+    @abc.abstractmethod
     def columns(self) -> list[str]:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
     def fit(self, runs: Sequence[RunData], upstream: Sequence[np.ndarray]) -> FeatureBlock:
         """Fit on nominal runs (``upstream``: the preceding blocks' batch features of each run)."""
@@ -202,11 +204,13 @@ class FeatureBlock(BaseEstimator):
     def reset(self) -> None:
         """Clear the online state before a run."""
 
+    @abc.abstractmethod
     def update(self, inputs: StepInputs, upstream: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
+    @abc.abstractmethod
     def transform(self, run: RunData, upstream: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
     def is_dependent(self, blocks: Sequence[FeatureBlock]) -> bool:
         """Whether this block's output depends on the estimator (``blocks``: the preceding blocks)."""

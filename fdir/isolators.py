@@ -28,6 +28,7 @@ learned or reference isolators.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -57,9 +58,9 @@ class Isolator(FdirComponent):
 
     kind: ClassVar[str] = "isolator"
 
+    @abc.abstractmethod
     def predict(self, X: Any) -> np.ndarray:
         """Target name per row, shape (n,) of object."""
-        raise NotImplementedError
 
     def update(self, x: np.ndarray, k: int) -> str | None:
         t = self.predict(np.asarray(x, dtype=float)[None])[0]
@@ -68,8 +69,9 @@ class Isolator(FdirComponent):
 
 # ============================================================================================== learned
 class _LearnedIsolator(Isolator):
+    @abc.abstractmethod
     def _make(self) -> Any:
-        raise NotImplementedError
+        """Implemented by every concrete subclass."""
 
     def fit(self, X: Any, y: Any = None) -> _LearnedIsolator:
         if y is None:

@@ -198,7 +198,7 @@ class Pipeline:
                     try:
                         Z = X if ad.map_ is None else X[:, ad.map_]
                         prep["score"] = np.asarray(c.score_samples(Z), dtype=float)
-                    except (AttributeError, NotImplementedError):
+                    except AttributeError:
                         prep["score"] = np.full(len(X), np.nan)
                 else:
                     prep["iso"] = np.asarray(ad.batch(X), dtype=object)

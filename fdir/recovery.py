@@ -28,6 +28,7 @@ pipeline's initial ``P0`` by default (thesis: ``P = I``; ``P0="identity"`` gives
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -105,7 +106,7 @@ def remove_wheel(ctrl: Controls, index: int, wheel_axes_b: np.ndarray) -> Contro
     return Controls(W.T @ tau, ctrl.dipole_b, ctrl.wheel_h_b)
 
 
-class RecoveryPolicy(BaseEstimator):
+class RecoveryPolicy(BaseEstimator, abc.ABC):
     """Base class: ``reset(P0, wheel_axes_b)`` before a run, ``apply(...)`` every step."""
 
     name: ClassVar[str] = "policy"
@@ -156,10 +157,10 @@ class RecoveryPolicy(BaseEstimator):
             self.changes_ += 1
         return ch
 
+    @abc.abstractmethod
     def apply(self, k: int, meas: Measurements, ctrl: Controls, detected: bool, target: str | None,
               prev: Estimate | None) -> RecoveryAction:
         """The action of step ``k`` (``target`` None when nothing is isolated)."""
-        raise NotImplementedError
 
 
 class NoRecovery(RecoveryPolicy):

@@ -105,7 +105,7 @@ def _score_detector(det: Any, f: pd.DataFrame, cols: list[str]) -> dict[str, flo
     pred = det.predict(X)
     try:
         score = det.score_samples(X)
-    except (AttributeError, NotImplementedError):
+    except AttributeError:
         score = None
     rep = metrics.detection_report(f["label"].to_numpy(), pred, score, dt_s=1.0, run_ids=f["run_id"].to_numpy())
     nominal_runs = f["anomaly"].groupby(f["run_id"]).transform(lambda s: (s == "nominal").all()).to_numpy()

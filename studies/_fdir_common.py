@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from studies.estimator_vs_anomaly import BURN_IN_S, _window
+from studies.estimator_vs_anomaly import BURN_IN_S, _window, save_series
 from testbed import metrics
 from testbed.runner import Cell, PipelineSpec, StudyError
 from testbed.scenario import Scenario
@@ -350,9 +350,7 @@ def evaluate_run(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir:
         if lab.any():
             row["isolation_accuracy"] = fm.isolation_accuracy(list(tgt[lab]), list(iso[lab]))
     if series_dir is not None:
-        series_dir.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", t_s=t, err_deg=err.astype(np.float32),
-                            eclipse=tel["eclipse"], active=lab)
+        save_series(series_dir, cell, pipeline, t, err, tel["eclipse"], lab)
     return row
 
 

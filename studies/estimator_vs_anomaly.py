@@ -136,10 +136,16 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
         row["after_rms_deg"] = s["rms"]
         row["window_start_s"], row["window_end_s"] = win
     if series_dir is not None:
-        series_dir.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", t_s=t, err_deg=err.astype(np.float32),
-                            eclipse=tel["eclipse"], active=active)
+        save_series(series_dir, cell, pipeline, t, err, tel["eclipse"], active)
     return row
+
+
+def save_series(series_dir: Path, cell: Cell, pipeline: PipelineSpec, t_s: np.ndarray, err_deg: np.ndarray,
+                eclipse: np.ndarray, active: np.ndarray) -> None:
+    """Write one run's error history (read back by :func:`figures`) as ``<cell key>__<pipeline>.npz``."""
+    series_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", t_s=t_s, err_deg=err_deg.astype(np.float32),
+                        eclipse=eclipse, active=active)
 
 
 class _Evaluate:
