@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from testbed.attitude import quat_normalize
+from testbed.disturbances import gravity_gradient_rate
 from testbed.interfaces import Controls, Measurements
 from testbed.scenario import SpacecraftConfig
 
@@ -122,6 +123,19 @@ def check_reset(t_s: Any, q_bo: Any, omega_bi_b: Any, P0: Any) -> tuple[float, n
 
 def _finite3(v: Any) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
+
+
+def gravity_gradient_rate_of(meas: Measurements) -> float:
+    """The gravity-gradient rate ``sqrt(μ/r³)`` (rad/s) of the onboard orbit radius ``meas.orbit_radius_m``
+    (:func:`testbed.disturbances.gravity_gradient_rate`); ``ValueError`` naming the field unless it is a finite
+    radius > 0."""
+    try:
+        r = float(meas.orbit_radius_m)
+    except (TypeError, ValueError):
+        r = math.nan
+    if not (math.isfinite(r) and r > 0.0):
+        raise ValueError(f"meas.orbit_radius_m: must be a finite radius > 0 (m), got {meas.orbit_radius_m!r}")
+    return float(gravity_gradient_rate(r))
 
 
 def check_controls(meas: Measurements, ctrl: Controls) -> None:

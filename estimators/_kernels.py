@@ -328,26 +328,29 @@ def tangent_nis(y, S, b):
 
 # --------------------------------------------------------------------------------- dynamics model
 @_jit
-def gravity_gradient(n, J, omega_o):
-    """Gravity-gradient torque ``3 ω_o² (n̂ × J n̂)`` (N·m), compiled twin of
-    ``testbed.disturbances.gravity_gradient_torque`` (with ``μ/r³ = ω_o²``, thesis Eq 3.18–3.19)."""
+def gravity_gradient(n, J, n_gg):
+    """Gravity-gradient torque ``3 n_gg² (n̂ × J n̂)`` (N·m), compiled twin of
+    ``testbed.disturbances.gravity_gradient_torque``: ``n_gg = sqrt(μ/r³)`` (rad/s,
+    ``testbed.disturbances.gravity_gradient_rate``; the thesis's Eq 3.18–3.19 writes ``ω_o``, the MEKF and the
+    factor graph use the onboard orbit radius, the thesis EKF ``ω_o``)."""
     Jn = _mv(J, n)
     t = _cross(n, Jn)
-    k = 3.0 * omega_o * omega_o
+    k = 3.0 * n_gg * n_gg
     for j in range(3):
         t[j] *= k
     return t
 
 
 @_jit
-def held_torque(A, dipole_b, B_o, N_w, omega_o, J):
-    """Torque held over the step (N·m, body): ``m × (A B_o) − N_w + 3 ω_o² (n̂ × J n̂)``, ``n̂ = A e₃``."""
+def held_torque(A, dipole_b, B_o, N_w, n_gg, J):
+    """Torque held over the step (N·m, body): ``m × (A B_o) − N_w + 3 n_gg² (n̂ × J n̂)``, ``n̂ = A e₃``
+    (``n_gg`` as in :func:`gravity_gradient`)."""
     B_b = _mv(A, B_o)
     n = np.empty(3)
     for j in range(3):
         n[j] = A[j, 2]
     t = _cross(dipole_b, B_b)
-    g = gravity_gradient(n, J, omega_o)
+    g = gravity_gradient(n, J, n_gg)
     for j in range(3):
         t[j] += g[j] - N_w[j]
     return t
@@ -449,6 +452,11 @@ def propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, s
     RK4 to 2e-11 rad/s at most, given μ/r³ for ω_o²). The magnetic torque
     stays held: the truth holds it too (dipole and field of the step start). ``tau_d`` (3,) is an extra
     body torque (N·m) held over the step (an estimated disturbance; zeros otherwise). Returns ``(q, ω)``.
+
+    ``omega_o`` (rad/s) is the gravity-gradient rate of :func:`gravity_gradient` in every mode and also the
+    orbit rate of the ORC in :data:`KIN_END` / :data:`KIN_MEAN` (the thesis EKF, which takes ``μ/r³ = ω_o²``
+    as the thesis does); the inertial modes need no orbit rate, and the MEKF passes ``sqrt(μ/r³)`` of the
+    onboard orbit radius.
     """
     A = _dcm(q)
     tau = held_torque(A, dipole_b, B_o, N_w, omega_o, J)
@@ -478,17 +486,18 @@ def propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, s
 
 
 @_jit
-def torque_jacobians(A, w, h, dipole_b, B_o, omega_o, J):
+def torque_jacobians(A, w, h, dipole_b, B_o, n_gg, J):
     """Jacobians of the body torque ``τ(δθ, δω) − ω × (Jω + h)`` (before ``J⁻¹``).
 
     Returns ``(T_b, T_n, T_w)``: ``∂τ/∂b = [m×]`` for the field in body ``b = A B_o``, ``∂τ_gg/∂n̂ =
-    3ω_o²([n̂×]J − [(Jn̂)×])`` for the nadir in body, and ``∂/∂ω = [(Jω + h)×] − [ω×] J``.
+    3n_gg²([n̂×]J − [(Jn̂)×])`` for the nadir in body (``n_gg`` as in :func:`gravity_gradient`), and
+    ``∂/∂ω = [(Jω + h)×] − [ω×] J``.
     """
     n = np.empty(3)
     for j in range(3):
         n[j] = A[j, 2]
     Jn = _mv(J, n)
-    k = 3.0 * omega_o * omega_o
+    k = 3.0 * n_gg * n_gg
     T_n = _mm(skew(n), J)
     SJn = skew(Jn)
     for i in range(3):
@@ -506,7 +515,7 @@ def torque_jacobians(A, w, h, dipole_b, B_o, omega_o, J):
 
 
 @_jit
-def mekf_F(q, w, h, dipole_b, B_o, omega_o, J, Jinv):
+def mekf_F(q, w, h, dipole_b, B_o, n_gg, J, Jinv):
     """Error-state matrix F (6, 6) of ``[δθ, δω]`` (body-frame small angle, rate error).
 
     ``δθ̇ = −[ω̂×] δθ + δω`` (the ORC rotation cancels: ``q_bi = q_bo ⊗ q_oi`` with ``q_oi`` known, so δθ is
@@ -514,7 +523,7 @@ def mekf_F(q, w, h, dipole_b, B_o, omega_o, J, Jinv):
     using ``∂(A_true v)/∂δθ = [(A v)×]`` (from ``A_true ≈ (I − [δθ×]) Â``).
     """
     A = _dcm(q)
-    T_b, T_n, T_w = torque_jacobians(A, w, h, dipole_b, B_o, omega_o, J)
+    T_b, T_n, T_w = torque_jacobians(A, w, h, dipole_b, B_o, n_gg, J)
     b = _mv(A, B_o)
     n = np.empty(3)
     for j in range(3):
@@ -644,10 +653,11 @@ def torque_qc(Jinv, torque_psd, attitude_psd):
 
 # --------------------------------------------------------------------------------- MEKF
 @_jit
-def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
+def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                             torque_psd, attitude_psd, tau_c, tau_sigma, tach_sigma, A_oi0, A_oi1):
     """Dynamics-form MEKF time update over ``dt``: returns ``(q, x2, P)``.
 
+    ``n_gg`` is the gravity-gradient rate ``sqrt(μ/r³)`` (rad/s, :func:`gravity_gradient`).
     ``x2 = ω̂`` (P 6×6) or ``x2 = [ω̂, τ̂_d]`` (P 9×9) with an unmodelled body torque ``τ_d`` (N·m) modelled
     as a first-order Gauss–Markov process of time constant ``tau_c`` (s) and stationary σ ``tau_sigma`` per
     axis: ``τ̇_d = −τ_d/τ_c + w``, PSD of w ``2 σ²/τ_c``; its mean decays by ``exp(−dt/τ_c)``.
@@ -665,8 +675,8 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega
     if n == 9:
         for j in range(3):
             tau_d[j] = x2[3 + j]
-    F6 = mekf_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
-    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_d, substeps,
+    F6 = mekf_F(q, w, h0, dipole_b, B_o, n_gg, J, Jinv)
+    q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, tau_d, substeps,
                              KIN_INERTIAL_GG_MEAN, A_oi0, A_oi1)
     Qc6 = torque_qc(Jinv, torque_psd, attitude_psd)
     if n == 6:
@@ -998,7 +1008,7 @@ ROW_BAD_SIGMA = 4  # σ not finite and positive
 
 # bad onboard model inputs (the step is refused before anything changes)
 INPUT_OK = 0
-INPUT_NAMES = ("", "meas.omega_o_rad_s", "meas.mag_ref_o_T", "ctrl.wheel_torque_b", "ctrl.dipole_b",
+INPUT_NAMES = ("", "meas.orbit_radius_m", "meas.mag_ref_o_T", "ctrl.wheel_torque_b", "ctrl.dipole_b",
                "ctrl.wheel_h_b", "meas.A_oi", "meas.star_sigma")
 
 
@@ -1017,8 +1027,8 @@ def _ok_sq(s):
 
 
 @_jit
-def _check_inputs(omega_o, mag_ref_o, N_w, dipole_b, h0, A_oi, star_on, star_sigma):
-    if not math.isfinite(omega_o):
+def _check_inputs(n_gg, mag_ref_o, N_w, dipole_b, h0, A_oi, star_on, star_sigma):
+    if not math.isfinite(n_gg):
         return 1
     if not math.isfinite(_finite_sq(mag_ref_o, 3)):
         return 2
@@ -1063,8 +1073,8 @@ def _unit(v):
 
 
 @_jit
-def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, omega_o, A_oi0, A_oi1, g_prev, g_now,
-              mag_ref_now, omega_o_now, ok_mag, vb_mag, vo_mag, s_mag, ok_nad, vb_nad, vo_nad, s_nad,
+def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, n_gg, A_oi0, A_oi1, g_prev, g_now,
+              mag_ref_now, n_gg_now, ok_mag, vb_mag, vo_mag, s_mag, ok_nad, vb_nad, vo_nad, s_nad,
               ok_sf, vb_sf, vo_sf, s_sf, ok_sc, vb_sc, vo_sc, s_sc, star_on, q_star, star_sigma):
     """One whole MEKF step: input checks, time update, sequential updates.
 
@@ -1072,12 +1082,12 @@ def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, omega_o,
     tau_c, tau_sigma, tach_sigma, sigma_v, sigma_u, gamma]`` (float; see :func:`mekf_propagate_dynamics`,
     :func:`mekf_propagate_gyro`, :func:`robust_weight`) — packed to keep the call cheap.
 
-    ``mode`` 0: dynamics form (``x2 = ω̂`` or ``[ω̂, τ̂_d]``); 1: gyro form (``x2 = β̂``). ``B_o``, ``omega_o``
-    and ``A_oi0`` are the previous step's onboard field, orbit rate and EIC → ORC matrix (held over the
-    step), ``A_oi1``, ``mag_ref_now`` and ``omega_o_now`` the current step's (checked here for the next
-    step). Direction sensors come in the update order mag, nadir, sun_fine, sun_coarse (``ok_*`` the valid
-    flag, ``vb_*`` measured, ``vo_*`` reference, ``s_*`` σ); the star tracker (``star_on``, ``q_star`` = the
-    measured ``q_bi``) last.
+    ``mode`` 0: dynamics form (``x2 = ω̂`` or ``[ω̂, τ̂_d]``); 1: gyro form (``x2 = β̂``). ``B_o``, ``n_gg``
+    and ``A_oi0`` are the previous step's onboard field, gravity-gradient rate ``sqrt(μ/r³)`` (rad/s) and
+    EIC → ORC matrix (held over the step), ``A_oi1``, ``mag_ref_now`` and ``n_gg_now`` the current step's
+    (checked here for the next step). Direction sensors come in the update order mag, nadir, sun_fine,
+    sun_coarse (``ok_*`` the valid flag, ``vb_*`` measured, ``vo_*`` reference, ``s_*`` σ); the star tracker
+    (``star_on``, ``q_star`` = the measured ``q_bi``) last.
 
     Returns
     -------
@@ -1100,7 +1110,7 @@ def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, omega_o,
     wts = np.zeros(5)
     iters = np.zeros(5, dtype=np.int64)
     status = np.zeros(5, dtype=np.int64)
-    bad = _check_inputs(omega_o_now, mag_ref_now, N_w, dipole_b, h0, A_oi1, star_on, star_sigma)
+    bad = _check_inputs(n_gg_now, mag_ref_now, N_w, dipole_b, h0, A_oi1, star_on, star_sigma)
     if bad != INPUT_OK:
         return q, x2, P, bad, status, innov, S3, nis, wts, iters
     status[0] = direction_row_status(ok_mag, vb_mag, vo_mag, s_mag)
@@ -1114,7 +1124,7 @@ def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, omega_o,
             return q, x2, P, bad, status, innov, S3, nis, wts, iters
     if dt > 0.0:
         if mode == 0:
-            q, x2, P = mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o,
+            q, x2, P = mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg,
                                                substeps, torque_psd, attitude_psd, tau_c, tau_sigma,
                                                tach_sigma, A_oi0, A_oi1)
         else:

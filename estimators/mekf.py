@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from estimators import _kernels
-from estimators._base import UPDATE_ORDER, EstimatorBase, check_reset, inertia_of
+from estimators._base import UPDATE_ORDER, EstimatorBase, check_reset, gravity_gradient_rate_of, inertia_of
 from testbed.interfaces import Controls, Estimate, Measurements
 
 __all__ = ["FILTER_MEMORY_S", "LOSSES", "MEKF", "THESIS_DISTURBANCE_RMS_NM", "TORQUE_PSD_NM2S", "torque_psd_for"]
@@ -200,7 +200,7 @@ class MEKF(EstimatorBase):
             self.P_ = P
             self.x2_ = np.concatenate([self.omega0_, np.zeros(3)])
         self.B_o_ = np.zeros(3)
-        self.omega_o_ = 0.0
+        self.n_gg_ = 0.0  # gravity-gradient rate sqrt(μ/r³) of the previous step (rad/s)
         self.g_prev_ = np.zeros(3)
         self.A_oi_ = np.eye(3)  # onboard EIC -> ORC of the previous step
 
@@ -220,7 +220,7 @@ class MEKF(EstimatorBase):
             if math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
                 self.g_prev_ = np.array(g, dtype=float)
         self.B_o_ = meas.mag_ref_o_T
-        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.n_gg_ = gravity_gradient_rate_of(meas)
         self.A_oi_ = meas.A_oi
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
@@ -248,10 +248,11 @@ class MEKF(EstimatorBase):
         vb, vo, ok, sg = meas.vectors_b, meas.refs_o, meas.valid, meas.sigma
         star_on = meas.star_q_bi is not None and bool(meas.star_valid)
         q_star = meas.star_q_bi if star_on else _Q_ID
+        n_gg = gravity_gradient_rate_of(meas)
         (q, x2, P, bad, status, innov, S3, nis, wts, iters) = self.kern_.mekf_step(
             self.q_, self.x2_, self.P_, self.iprm_, self.prm_, self.J_, self.Jinv_, dt, ctrl.dipole_b, self.B_o_,
-            ctrl.wheel_torque_b, ctrl.wheel_h_b, self.omega_o_, self.A_oi_, meas.A_oi, self.g_prev_, g_now,
-            meas.mag_ref_o_T, float(meas.omega_o_rad_s),
+            ctrl.wheel_torque_b, ctrl.wheel_h_b, self.n_gg_, self.A_oi_, meas.A_oi, self.g_prev_, g_now,
+            meas.mag_ref_o_T, n_gg,
             ok.get("mag", False), vb.get("mag", _NAN3), vo.get("mag", _NAN3), float(sg.get("mag", 0.0)),
             ok.get("nadir", False), vb.get("nadir", _NAN3), vo.get("nadir", _NAN3), float(sg.get("nadir", 0.0)),
             ok.get("sun_fine", False), vb.get("sun_fine", _NAN3), vo.get("sun_fine", _NAN3),
@@ -278,7 +279,7 @@ class MEKF(EstimatorBase):
         self.q_, self.x2_, self.P_ = q, x2, P
         self.t_ = t
         self.B_o_ = meas.mag_ref_o_T
-        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.n_gg_ = n_gg
         self.A_oi_ = meas.A_oi
         self.g_prev_ = g_now
         return self._estimate(names, rows, innov, S3, nis, wts, iters, rejected)

@@ -24,7 +24,8 @@ FloatArray = NDArray[np.float64]
 
 OMEGA_EARTH_RAD_S = 7.292115e-5  # Earth rotation rate (Vallado 2013)
 
-__all__ = ["OMEGA_EARTH_RAD_S", "Surfaces", "aerodynamic_torque", "gravity_gradient_torque", "surfaces_of"]
+__all__ = ["OMEGA_EARTH_RAD_S", "Surfaces", "aerodynamic_torque", "gravity_gradient_rate", "gravity_gradient_torque",
+           "surfaces_of"]
 
 
 def gravity_gradient_torque(nadir_b: ArrayLike, J: ArrayLike, r_m: ArrayLike, mu: float = MU_EARTH_M3_S2
@@ -41,8 +42,18 @@ def gravity_gradient_torque(nadir_b: ArrayLike, J: ArrayLike, r_m: ArrayLike, mu
         Orbit radius (m); ``μ/r³ = ω_o²`` on a circular orbit, as the thesis writes it.
     """
     n = np.asarray(nadir_b, dtype=np.float64)
-    k = 3.0 * mu / np.asarray(r_m, dtype=np.float64) ** 3
+    k = 3.0 * gravity_gradient_rate(r_m, mu) ** 2
     return k[..., None] * np.cross(n, n @ np.asarray(J, dtype=np.float64).T)
+
+
+def gravity_gradient_rate(r_m: ArrayLike, mu: float = MU_EARTH_M3_S2) -> FloatArray:
+    """The rate ``n = sqrt(μ/|r|³)`` (rad/s) whose square is the gravity-gradient coefficient of
+    :func:`gravity_gradient_torque` (thesis Eq 3.18–3.19 writes ``ω_o²`` for it, exact on a circular orbit).
+
+    ``r_m`` (m), any shape; the result has the same shape. The onboard estimators' compiled torque model
+    (``estimators._kernels.gravity_gradient``) takes this rate.
+    """
+    return np.sqrt(mu / np.asarray(r_m, dtype=np.float64) ** 3)
 
 
 @dataclass(frozen=True)

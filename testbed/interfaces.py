@@ -52,6 +52,9 @@ class Measurements:
         Onboard model field (tesla, ORC), for the magnitude the momentum dumping needs.
     omega_o_rad_s : float
         Onboard orbit rate; ORC rotates at ``[0, −ω_o, 0]`` relative to inertial.
+    orbit_radius_m : float
+        Onboard orbit radius ``|r|`` (m, from the onboard orbit propagation), for the gravity-gradient
+        coefficient ``μ/r³`` (:func:`testbed.disturbances.gravity_gradient_rate`).
     eclipse : bool
         Modelled eclipse flag (onboard orbit and sun model).
     wheel_h_Nms : ndarray (n_w,)
@@ -72,6 +75,7 @@ class Measurements:
     sigma: dict[str, float]
     mag_ref_o_T: np.ndarray
     omega_o_rad_s: float
+    orbit_radius_m: float
     eclipse: bool
     wheel_h_Nms: np.ndarray
     A_oi: np.ndarray

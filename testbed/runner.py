@@ -33,6 +33,7 @@ import pandas as pd
 
 from testbed import __version__
 from testbed.scenario import Scenario
+from testbed.telemetry import FORMAT as TELEMETRY_FORMAT
 from testbed.telemetry import Telemetry
 
 __all__ = ["Cell", "PipelineSpec", "StudyError", "cached_telemetry", "collect", "run_study"]
@@ -53,8 +54,9 @@ class Cell:
 
     @property
     def key(self) -> str:
-        """Content hash of the cell (scenario incl. anomalies, seed): the telemetry cache key."""
+        """Content hash of the cell (scenario incl. anomalies, seed, telemetry format): the telemetry cache key."""
         blob = json.dumps({"scenario": self.scenario.content_hash(), "seed": self.seed, "case": self.case,
+                           "format": TELEMETRY_FORMAT,
                            "extra": [list(x) for x in self.extra]}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

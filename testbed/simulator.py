@@ -34,6 +34,7 @@ from testbed.interfaces import DIRECTION_SENSORS, Commands, Controls, Measuremen
 from testbed.kernels import dcm_from_quat, quat_product
 from testbed.scenario import Scenario, dumps
 from testbed.sensors import DirectionSensor, SensorNoise, mount_face_normal, star_tracker_measurement
+from testbed.telemetry import FORMAT as TELEMETRY_FORMAT
 from testbed.telemetry import Telemetry
 from testbed.vec3 import angle_between
 
@@ -151,6 +152,7 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         **refs,
         "mag_ref_o_T": np.asarray(env.mag_o_ref_T, dtype=float),
         "omega_o_ref": np.asarray(env.omega_o_ref_rad_s, dtype=float),
+        "r_ref_m": np.sqrt(np.einsum("ij,ij->i", env.r_i_ref_m, env.r_i_ref_m)),
         "eclipse_ref": eclipse_ref.copy(),
         "A_oi_ref": np.asarray(env.A_oi_ref, dtype=float),
         "star_q_bi": z(4, fill=np.nan), "star_valid": np.zeros(N, dtype=bool),
@@ -238,7 +240,8 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
                 refs_o={"sun_fine": refs["ref_sun_o"][k], "sun_coarse": refs["ref_sun_o"][k],
                         "nadir": refs["ref_nadir_o"][k], "mag": refs["ref_mag_o"][k]},
                 sigma=sigma, mag_ref_o_T=a["mag_ref_o_T"][k], omega_o_rad_s=float(a["omega_o_ref"][k]),
-                eclipse=bool(eclipse_ref[k]), wheel_h_Nms=a["wheel_h_meas"][k], A_oi=a["A_oi_ref"][k],
+                orbit_radius_m=float(a["r_ref_m"][k]), eclipse=bool(eclipse_ref[k]), wheel_h_Nms=a["wheel_h_meas"][k],
+                A_oi=a["A_oi_ref"][k],
                 star_q_bi=a["star_q_bi"][k] if st_cfg.enabled else None, star_valid=bool(a["star_valid"][k]),
                 star_sigma=st_cfg.sigma, gyro_rad_s=a["gyro"][k] if gyro_on else None,
             )
@@ -316,6 +319,7 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         label_meta[lab] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", ""),
                            "name": hk.name}
     meta = {
+        "format": TELEMETRY_FORMAT,
         "scenario_toml": dumps(scenario),
         "scenario_hash": scenario.content_hash(),
         "seed": scenario.seed,

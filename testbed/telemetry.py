@@ -23,6 +23,7 @@ meas_<s>, valid_<s>    (N, 3), (N,) direction sensor ``s`` (NaN where invalid)
 ref_<s>_o              (N, 3)       onboard reference unit vector in ORC for sensor ``s``
 mag_ref_o_T            (N, 3)       onboard model field in ORC (T)
 omega_o_ref            (N,)         onboard orbit rate (rad/s)
+r_ref_m                (N,)         onboard orbit radius |r| (m)
 eclipse_ref            (N,)         modelled eclipse flag
 A_oi_ref               (N, 3, 3)    onboard EIC → ORC matrix
 star_q_bi, star_valid  (N, 4), (N,) star tracker
@@ -54,7 +55,12 @@ import pandas as pd
 
 from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements
 
-__all__ = ["Telemetry"]
+__all__ = ["FORMAT", "Telemetry"]
+
+# Version of the array set above: raised whenever an array is added, removed or changes meaning, so telemetry
+# written by an older testbed (a study's cache, a saved Parquet file) is refused by name instead of replayed
+# with a missing input. 2: ``r_ref_m`` (onboard orbit radius) added.
+FORMAT = 2
 
 
 REF_OF = {"sun_fine": "ref_sun_o", "sun_coarse": "ref_sun_o", "nadir": "ref_nadir_o", "mag": "ref_mag_o"}
@@ -116,6 +122,7 @@ class Telemetry:
             sigma=sig,
             mag_ref_o_T=a["mag_ref_o_T"][k],
             omega_o_rad_s=float(a["omega_o_ref"][k]),
+            orbit_radius_m=float(a["r_ref_m"][k]),
             eclipse=bool(a["eclipse_ref"][k]),
             wheel_h_Nms=a["wheel_h_meas"][k],
             A_oi=a["A_oi_ref"][k],
@@ -154,8 +161,14 @@ class Telemetry:
 
     @classmethod
     def from_dataframe(cls, df: pd.DataFrame, meta: dict[str, Any] | None = None) -> Telemetry:
-        """Inverse of :meth:`to_dataframe` (``meta`` defaults to ``df.attrs["testbed"]``)."""
+        """Inverse of :meth:`to_dataframe` (``meta`` defaults to ``df.attrs["testbed"]``).
+
+        Raises ``ValueError`` naming ``meta["format"]`` if the telemetry was written in another
+        :data:`FORMAT` (simulate it again)."""
         meta = dict(meta if meta is not None else df.attrs["testbed"])
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"meta['format']: telemetry format {meta.get('format')!r}, this testbed reads "
+                             f"{FORMAT} (written by another testbed version: simulate it again)")
         shapes = meta.pop("shapes")
         arrays = {}
         for name, tail in shapes.items():

@@ -115,6 +115,20 @@ def test_non_finite_measurement_is_rejected_and_named(name, bad, telemetry, star
     assert "mag" in e.extra["rejected"] and "mag" not in e.nis
 
 
+@pytest.mark.parametrize("radius", [np.nan, np.inf, 0.0, -6.9e6])
+@pytest.mark.parametrize("name", ["mekf", "mekf-gm", "mekf-huber", "fg-l2"])
+def test_bad_orbit_radius_raises_naming_the_field(name, radius, telemetry, start):
+    """The MEKF family and the factor graph take the gravity-gradient coefficient μ/r³ from the onboard orbit
+    radius: a radius that is not finite and positive is an onboard-model error, refused by name."""
+    est = FACTORIES[name]()
+    _reset(est, telemetry, start)
+    est.step(0, telemetry.measurements(0), telemetry.controls(0))
+    meas = telemetry.measurements(1)
+    meas.orbit_radius_m = radius
+    with pytest.raises(ValueError, match="orbit_radius_m"):
+        est.step(1, meas, telemetry.controls(0))
+
+
 @pytest.mark.parametrize("name", sorted(FACTORIES))
 def test_bad_P0_rejected_naming_the_field(name, telemetry, start):
     q0, w0, P0 = start

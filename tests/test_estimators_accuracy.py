@@ -3,9 +3,10 @@ gyro + star-tracker variant), and the pure-Python backend against the compiled o
 
 Figures measured when these bounds were set (5 seeds, one orbit, thesis preset; docs/estimators.md):
 MEKF attitude error RMS (after 120 s) 0.13–0.19° sunlit and 0.30–0.41° in eclipse per seed; NEES band
-fraction 0.54 (below 0.46, above 0.00), ANEES 0.61; NIS in band 0.95 for every sensor; MEKF-GM band 0.74,
-ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1. Matched model (aerodynamics off,
-onboard IGRF degree 13, isotropic inertia; 10 seeds) with honest Q: NEES band fraction 0.96, ANEES 0.90.
+fraction 0.54 (below 0.46, above 0.00; one seed alone 0.85–0.90), ANEES 0.60; NIS in band 0.95–0.96 for every
+sensor; MEKF-GM band 0.74, ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1. Matched
+model (aerodynamics off, onboard IGRF degree 13, thesis inertia; 10 seeds) with honest Q: NEES band fraction
+0.98, ANEES 1.04.
 """
 
 import dataclasses
@@ -64,11 +65,17 @@ def test_mekf_consistency_over_seeds(thesis_runs):
     mask = _after(thesis_runs[0], CONSISTENCY_FROM_S)
     band = M.nees_band_fraction(nees, mask=mask)
     anees = M.anees(nees[:, mask])
-    # DESIGN.md asks for ≥ 90% of steps in the band. With a white torque noise standing for the truth-only
-    # aerodynamic torque (≈2e-7 N·m, slowly varying, ~0 in nadir pointing) and the ~1e-9 N·m field-model and
-    # gravity-gradient-coefficient torque errors, the covariance is conservative where those torques are small
-    # (eclipse), so the band is missed on the low side (measured 0.54 inside, 0.46 below). Asserted here: the
-    # filter is never over-confident (above the band in ≤ 5% of steps) and ANEES lies in [0.4, 1.2].
+    # DESIGN.md asks for ≥ 90% of steps in the band; on the thesis preset no filter without an aerodynamic model
+    # meets it over an orbit, and the shortfall grows with M (python -m studies.nees_vs_seeds, 32 seeds: 0.80
+    # at M = 2, 0.60 at 4, 0.37 at 8, 0.09 at 32; mekf-gm 0.88 / 0.79 / 0.61 / 0.19). The truth-only torque is
+    # the same in every seed, so it adds bᵀP⁻¹b to the seed average, which does not shrink with M while the band
+    # narrows as 1/√M. Here: one seed alone is 0.85–0.90 in its 6-dof band, the 5-seed average 0.54 (0.46
+    # below: the white torque noise standing for ≈2e-7 N·m of aerodynamic torque is conservative where that
+    # torque is small, in eclipse). The criterion is met where the model matches the truth (the next test but
+    # one: 0.98 at M = 10). Asserted here: the filter is never over-confident (above the band in ≤ 5% of
+    # steps), ANEES in [0.4, 1.2], and the fall with M that identifies a seed-common error.
+    single = [M.nees_band_fraction(nees[i:i + 1], mask=mask)["fraction"] for i in range(N_SEEDS)]
+    assert min(single) >= band["fraction"] + 0.2, (single, band)
     assert band["above"] <= 0.05, band
     assert band["fraction"] >= 0.45, band
     assert 0.4 <= anees <= 1.2, anees
@@ -90,11 +97,10 @@ def test_mekf_gm_disturbance_state_is_more_consistent(thesis_runs):
 
 
 # Matched model: the truth has no torque the onboard model lacks (aerodynamics off, onboard IGRF = the truth's
-# degree 13) and an isotropic inertia, so the gravity gradient vanishes on both sides: with the thesis inertia the
-# onboard coefficient ω_o² differs from the truth's μ/r³ by −0.30…+0.07% over the orbit (≈1.2e-10 N·m about
-# pitch, slowly varying), which the onboard software cannot remove (it is given no |r|) and which is enough to
-# make a filter with honest Q over-confident (ANEES ≈ 10). What is left is the tachometer noise acting through
-# ω × h, white and carried exactly by the MEKF's Q: "honest Q" is that term alone (torque PSD 0).
+# degree 13); the thesis inertia, so the gravity gradient acts on both sides, the onboard model with μ/r³ of the
+# onboard orbit radius (``Measurements.orbit_radius_m``; with ω_o² instead, off by −0.30…+0.07% over the orbit,
+# ≈1.2e-10 N·m about pitch, ANEES was ≈ 10). What is left is the tachometer noise acting through ω × h, white and
+# carried exactly by the MEKF's Q: "honest Q" is that term alone (torque PSD 0).
 N_MATCHED_SEEDS = 10
 
 
@@ -103,9 +109,7 @@ def matched_runs():
     s = Scenario()
     s = s.replace(time=dataclasses.replace(s.time, n_orbits=1.0),
                   disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
-                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13),
-                  spacecraft=dataclasses.replace(s.spacecraft, inertia_kg_m2=((0.4, 0.0, 0.0), (0.0, 0.4, 0.0),
-                                                                              (0.0, 0.0, 0.4))))
+                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13))
     env = precompute(s)  # the seed moves only the sensor noise (no external field): one environment
     return [simulate(s.replace(seed=i), env=env) for i in range(N_MATCHED_SEEDS)]
 
@@ -113,9 +117,9 @@ def matched_runs():
 def test_mekf_consistent_when_the_model_matches_the_truth(matched_runs):
     """DESIGN.md's criterion: ≥ 90% of steps inside the two-sided 95% χ² band of the seed-averaged NEES (M·6 dof).
 
-    Measured (1 orbit, after 600 s): 10 seeds 0.96 in band (0.04 below), ANEES 0.90; 20 seeds 1.00, ANEES 0.98.
-    A white torque PSD above the truth's makes the covariance conservative, the more so the longer the filter's
-    memory: PSD 1e-16 gives ANEES ≈ 0.5 and no step in the band (below), as does the default 4e-12.
+    Measured (1 orbit, after 600 s): 10 seeds 0.98 in band (0.02 below), ANEES 1.04; at M = 2 … 32 (32 seeds,
+    ``python -m studies.nees_vs_seeds``) 0.83–1.00 in every disjoint group, 0.90 at M = 32. A white torque PSD
+    above the truth's makes the covariance conservative: PSD 1e-16 gives ANEES ≈ 0.5 and 0.07 in band.
     """
     hs = [run(tel, MEKF(torque_psd_Nm2s=0.0), rng=np.random.default_rng(100 + i))
           for i, tel in enumerate(matched_runs)]

@@ -336,8 +336,8 @@ def test_robust_update_downweights_an_outlier():
 
 def _meas(vectors, valid, refs, sigma):
     return Measurements(k=0, t_s=0.0, vectors_b=vectors, valid=valid, refs_o=refs, sigma=sigma,
-                        mag_ref_o_T=np.array([1e-5, 0.0, 2e-5]), omega_o_rad_s=1e-3, eclipse=False,
-                        wheel_h_Nms=np.zeros(3), A_oi=np.eye(3))
+                        mag_ref_o_T=np.array([1e-5, 0.0, 2e-5]), omega_o_rad_s=1e-3, orbit_radius_m=6.9e6,
+                        eclipse=False, wheel_h_Nms=np.zeros(3), A_oi=np.eye(3))
 
 
 @pytest.mark.parametrize("vector, status", [

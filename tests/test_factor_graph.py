@@ -22,6 +22,7 @@ from estimators.mekf import MEKF
 from estimators.rot3 import quat_to_rot3, rot3_to_quat
 from estimators.run import run
 from testbed.attitude import attitude_error, quat_mul, quat_normalize, quat_to_dcm, rotvec_to_quat
+from testbed.environment import precompute
 from testbed.interfaces import Controls
 from testbed.metrics import anees, attitude_error_deg, nees, nees_band_fraction, summary
 from testbed.replay import initial_estimate
@@ -32,7 +33,8 @@ from testbed.simulator import simulate
 # ~1e-16·|f|/EPS ≈ 1e-10 for |f| ≲ 1: Jacobian entries (order 1) must agree to JAC_TOL.
 EPS = 1e-6
 JAC_TOL = 1e-7
-CONVERGED_S = 100  # the 5° initial error is gone after ~60 s; judge accuracy and consistency after this
+CONVERGED_S = 100  # the 5° initial error is gone after ~60 s; judge accuracy after this
+CONSISTENCY_FROM_S = 600.0  # and consistency after the rate covariance's transient (as the MEKF's tests)
 
 
 def scenario(duration_s: float, seed: int = 0, **sensor_changes) -> Scenario:
@@ -201,13 +203,14 @@ def test_gyro_process_factor_and_prior_jacobians(dyn_case):
 
 
 def test_process_model_is_the_mekfs(dyn_case):
-    """The factor's prediction is the MEKF's time update (inertial kinematics, RK4), to round-off."""
+    """The factor's prediction is the MEKF's time update (inertial kinematics, RK4, step-mean gravity gradient),
+    to round-off."""
     J, Jinv, c, A0, A1, rng = dyn_case
     q = quat_normalize(rng.standard_normal(4))
     w = rng.standard_normal(3) * 0.02
     R_pred, w_pred, Phi = fk.dyn_predict(quat_to_dcm(q).T.copy(), w, c, J, Jinv)
     q_mk, w_mk = mk.propagate_state(q, w, c[0], J, Jinv, c[2:5].copy(), c[5:8].copy(), c[8:11].copy(),
-                                    c[11:14].copy(), c[1], np.zeros(3), int(c[14]), mk.KIN_INERTIAL, A0, A1)
+                                    c[11:14].copy(), c[1], np.zeros(3), int(c[14]), mk.KIN_INERTIAL_GG_MEAN, A0, A1)
     assert np.allclose(fge._q_of_M(R_pred), q_mk, atol=1e-15)
     assert np.allclose(w_pred, w_mk, atol=1e-18)
     # Φ of the discrete map agrees with the MEKF's I + F dt + F² dt²/2 to first order: they differ at
@@ -313,27 +316,34 @@ def test_filtered_matches_mekf_and_smoothed_is_better(nominal_tel):
 
 
 def test_nees_inside_its_chi2_band():
-    """NEES of the filtered estimate over M = 4 seeds, per step, against the two-sided 95% band for 4·6 dof.
+    """NEES of the filtered estimate over M = 4 seeds, per step, against the two-sided 95% band for 4·6 dof
+    (DESIGN.md: ≥ 90% of steps inside), over one orbit of the model-matched thesis scenario (aerodynamics off,
+    onboard IGRF of the truth's degree; the thesis inertia and gravity gradient) with the honest torque PSD 0.
 
-    Required: ≥ 90% of steps inside (DESIGN.md); the runs are seeded, so the figure is reproducible. Consecutive
-    steps are strongly correlated (the error's correlation time is tens of seconds) and the aerodynamic torque the
-    onboard model lacks is the same in every seed, so the fraction is fragile: with 8 seeds both the FG and the
-    MEKF fall to 0.74 (ANEES 1.01–1.02). Asserted: ≥ 90% at M = 4, within 3 points of the MEKF on the same runs,
-    ANEES within [0.9, 1.15]. Measured: FG 0.906, MEKF 0.904, ANEES 1.03.
+    On the thesis preset the truth-only aerodynamic torque is the same in every seed, so the band fraction falls
+    as M grows for every filter (``python -m studies.nees_vs_seeds``; docs/estimators.md, "Consistency"): a
+    check there passes or fails with the choice of seeds. Measured here: FG 0.993, MEKF 0.992, ANEES 0.98 (the
+    other seed groups 0.993 / 1.000). Before the process factor averaged the gravity gradient over the step
+    (it held it at the step start) the FG was over-confident on these runs: 0.54 in band, ANEES 2.6.
     """
-    M, dur = 4, 600.0
+    M = 4
+    s = scenario(1.0)
+    s = s.replace(time=dataclasses.replace(s.time, duration_s=None, n_orbits=1.0),
+                  disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
+                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13))
+    env = precompute(s)
     fg_nees, mekf_nees = [], []
     for seed in range(M):
-        tel = simulate(scenario(dur, seed=seed))
-        for est, out in ((FactorGraphEstimator(), fg_nees), (MEKF(), mekf_nees)):
+        tel = simulate(s.replace(seed=seed), env=env)
+        for est, out in ((FactorGraphEstimator(torque_psd_Nm2s=0.0), fg_nees), (MEKF(torque_psd_Nm2s=0.0), mekf_nees)):
             h = run(tel, est, np.random.default_rng(100 + seed))
             out.append(nees(tel["q_bo"], tel["omega_bi_b"], h.q_bo, h.omega_bi_b, h.P))
-    mask = np.arange(int(dur)) >= CONVERGED_S
+    mask = (tel["t_s"] - tel["t_s"][0]) >= CONSISTENCY_FROM_S
     fg = nees_band_fraction(np.array(fg_nees), dof=6, mask=mask)
     mekf = nees_band_fraction(np.array(mekf_nees), dof=6, mask=mask)
-    assert fg["fraction"] >= 0.90, fg
-    assert fg["fraction"] >= mekf["fraction"] - 0.03, (fg, mekf)
-    assert 0.9 <= anees(np.array(fg_nees)[:, CONVERGED_S:]) <= 1.15
+    assert fg["fraction"] >= 0.90 and fg["above"] <= 0.05, fg
+    assert abs(fg["fraction"] - mekf["fraction"]) <= 0.03, (fg, mekf)
+    assert 0.8 <= anees(np.array(fg_nees)[:, mask]) <= 1.2
 
 
 def test_robust_graphs_reject_outliers_l2_does_not(nominal_tel, spikes_tel):

@@ -33,7 +33,8 @@ def _meas(corrupt: str | None = None) -> Measurements:
         vec[corrupt] = v / np.linalg.norm(v)
     return Measurements(k=5, t_s=5.0, vectors_b=vec, valid=dict.fromkeys(DIRECTION_SENSORS, True), refs_o=refs,
                         sigma=dict.fromkeys(DIRECTION_SENSORS, 1e-3), mag_ref_o_T=np.array([2e-5, 0, 3e-5]),
-                        omega_o_rad_s=1.1e-3, eclipse=False, wheel_h_Nms=np.zeros(3), A_oi=np.eye(3))
+                        omega_o_rad_s=1.1e-3, orbit_radius_m=6.9e6, eclipse=False, wheel_h_Nms=np.zeros(3),
+                        A_oi=np.eye(3))
 
 
 CTRL = Controls(np.array([1e-4, -2e-4, 3e-4]), np.array([0.01, 0.02, -0.03]), np.zeros(3))

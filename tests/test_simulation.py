@@ -173,6 +173,14 @@ def test_telemetry_round_trip(tmp_path):
             np.testing.assert_array_equal(t2.arrays[k], v, err_msg=k)
         assert t2.meta["scenario_hash"] == tel.meta["scenario_hash"]
     assert disk.scenario() == scenario(60.0)
+    # the onboard orbit radius the estimators' gravity-gradient model uses is |r| of the onboard orbit
+    env = precompute(scenario(60.0))
+    np.testing.assert_allclose(tel["r_ref_m"], np.linalg.norm(env.r_i_ref_m[:tel.n_steps], axis=1), rtol=1e-15)
+    assert tel.measurements(7).orbit_radius_m == tel["r_ref_m"][7]
+    # telemetry of another format (an older testbed's cache) is refused by name, never replayed half-read
+    df.attrs["testbed"] = dict(df.attrs["testbed"], format=1)
+    with pytest.raises(ValueError, match=r"meta\['format'\]"):
+        Telemetry.from_dataframe(df)
 
 
 def test_replay_feeds_what_the_loop_saw():

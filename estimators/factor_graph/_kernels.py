@@ -59,6 +59,7 @@ skew = _K.skew
 rotvec_to_quat = _K.rotvec_to_quat
 quat_to_rotvec = _K.quat_to_rotvec
 held_torque = _K.held_torque
+gravity_gradient = _K.gravity_gradient
 omega_dot = _K.omega_dot
 rk4_omega = _K.rk4_omega
 tangent_basis = _K.tangent_basis
@@ -216,16 +217,17 @@ N_DYN_CONST = 24
 
 
 @_jit
-def dyn_constants(dt, omega_o, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1):
+def dyn_constants(dt, n_gg, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1):
     """Pack the constants of a dynamics-form process factor, shape (24,).
 
-    ``dt`` (s), ``omega_o`` (rad/s), commanded dipole ``dipole_b`` (A·m²), onboard field ``B_o`` (T, ORC),
-    commanded wheel torque ``N_w`` (N·m, body), measured wheel momentum ``h0`` (N·m·s, body), RK4
-    ``substeps``, and the onboard EIC→ORC matrices of the step start and end (for ``C = A_oi1 A_oi0ᵀ``).
+    ``dt`` (s), the gravity-gradient rate ``n_gg = sqrt(μ/r³)`` (rad/s), commanded dipole ``dipole_b``
+    (A·m²), onboard field ``B_o`` (T, ORC), commanded wheel torque ``N_w`` (N·m, body), measured wheel
+    momentum ``h0`` (N·m·s, body), RK4 ``substeps``, and the onboard EIC→ORC matrices of the step start and end
+    (for ``C = A_oi1 A_oi0ᵀ``).
     """
     c = np.empty(N_DYN_CONST)
     c[0] = dt
-    c[1] = omega_o
+    c[1] = n_gg
     for j in range(3):
         c[2 + j] = dipole_b[j]
         c[5 + j] = B_o[j]
@@ -249,8 +251,50 @@ def _orc_change(c, off):
 
 
 @_jit
+def _rate_step_phi(w1, w_end, dt, E, dwe_dth, dwe_dw):
+    """Jacobian (6, 6) of the step map ``(R₁, ω₁) → (C R₁ Exp(φ), ω_end)``, ``φ = dt (ω₁ + ω_end)/2``, from
+    the end rate's sensitivities ``∂ω_end/∂δθ`` and ``∂ω_end/∂ω₁`` (right perturbations)."""
+    phi = np.empty(3)
+    for j in range(3):
+        phi[j] = dt * 0.5 * (w1[j] + w_end[j])
+    Jr = right_jacobian(phi)
+    JT = _mm(Jr, dwe_dth)
+    dphi_dw = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            dphi_dw[i, j] = dt * 0.5 * ((1.0 if i == j else 0.0) + dwe_dw[i, j])
+    dp_dw = _mm(Jr, dphi_dw)
+    Phi = np.empty((6, 6))
+    for i in range(3):
+        for j in range(3):
+            Phi[i, j] = E[j, i] + 0.5 * dt * JT[i, j]
+            Phi[i, 3 + j] = dp_dw[i, j]
+            Phi[3 + i, j] = dwe_dth[i, j]
+            Phi[3 + i, 3 + j] = dwe_dw[i, j]
+    return Phi
+
+
+@_jit
+def _attitude_step(R1, w1, w_end, dt, C):
+    """``(R⁻, E)``: ``R⁻ = C R₁ E``, ``E = Exp(dt (ω₁ + ω_end)/2)`` (Eq 4.5 on the inertial attitude)."""
+    phi = np.empty(3)
+    for j in range(3):
+        phi[j] = dt * 0.5 * (w1[j] + w_end[j])
+    E = so3_exp(phi)
+    return _mm(_mm(C, R1), E), E
+
+
+@_jit
 def dyn_predict(R1, w1, c, J, Jinv):
-    """Mean prediction of the dynamics form and its Jacobian.
+    """Mean prediction of the dynamics form and its Jacobian: the MEKF's time update
+    (:data:`estimators._kernels.KIN_INERTIAL_GG_MEAN`).
+
+    Two passes, as the MEKF: RK4 with the torque held at the step start gives a first end attitude ``R¹``;
+    the gravity-gradient torque is then the mean of its values at the start (``n̂₀``) and at ``R¹`` (``n̂₁``),
+    and a second RK4 pass gives ``ω⁻`` and ``R⁻``. The Jacobian is that of this two-pass map: the torque's
+    sensitivity ``∂τ/∂x = [[m×][b×] + ½ T_n(n̂₀)[n̂₀×], 0] + ½ T_n(n̂₁)[n̂₁×] Φ¹[:3, :]`` with ``Φ¹`` the
+    first pass's Jacobian and ``T_n`` the gravity-gradient Jacobian of
+    :func:`estimators._kernels.torque_jacobians`.
 
     Parameters
     ----------
@@ -271,7 +315,7 @@ def dyn_predict(R1, w1, c, J, Jinv):
         ``∂[δ⁻, δω⁻]/∂[δ₁, δω₁]`` (right perturbation on the attitudes).
     """
     dt = c[0]
-    omega_o = c[1]
+    n_gg = c[1]
     m = c[2:5].copy()
     B_o = c[5:8].copy()
     N_w = c[8:11].copy()
@@ -279,36 +323,39 @@ def dyn_predict(R1, w1, c, J, Jinv):
     substeps = int(c[14])
     C = _orc_change(c, 15)
     A = R1.T.copy()
-    tau = held_torque(A, m, B_o, N_w, omega_o, J)
-    w_end, Dw, Dt = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
-    phi = np.empty(3)
-    for j in range(3):
-        phi[j] = dt * 0.5 * (w1[j] + w_end[j])
-    E = so3_exp(phi)
-    R_pred = _mm(_mm(C, R1), E)
-    # torque sensitivity to the attitude: T_θ = [m×][b×] + ∂τ_gg/∂n̂ [n̂×]
-    T_b, T_n, _ = torque_jacobians(A, w1, h0, m, B_o, omega_o, J)
+    # first pass: torque held at the step start
+    tau = held_torque(A, m, B_o, N_w, n_gg, J)
+    w_e1, Dw1, Dt1 = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
+    R_p1, E1 = _attitude_step(R1, w1, w_e1, dt, C)
+    T_b, T_n0, _ = torque_jacobians(A, w1, h0, m, B_o, n_gg, J)
     b = _mv(A, B_o)
-    n = np.empty(3)
+    n0 = np.empty(3)
     for j in range(3):
-        n[j] = A[j, 2]
-    Tth = _mm(T_b, skew(b)) + _mm(T_n, skew(n))
-    dwe_dth = _mm(Dt, Tth)
-    Jr = right_jacobian(phi)
-    dphi_dw = np.empty((3, 3))
+        n0[j] = A[j, 2]
+    Tb = _mm(T_b, skew(b))
+    Tg0 = _mm(T_n0, skew(n0))
+    Phi1 = _rate_step_phi(w1, w_e1, dt, E1, _mm(Dt1, Tb + Tg0), Dw1)
+    # second pass: gravity gradient as the mean of the start and first-pass end values
+    A1 = R_p1.T.copy()
+    n1 = np.empty(3)
+    for j in range(3):
+        n1[j] = A1[j, 2]
+    g0 = gravity_gradient(n0, J, n_gg)
+    g1 = gravity_gradient(n1, J, n_gg)
+    for j in range(3):
+        tau[j] += 0.5 * (g1[j] - g0[j])
+    w_end, Dw, Dt = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
+    R_pred, E = _attitude_step(R1, w1, w_end, dt, C)
+    _, T_n1, _ = torque_jacobians(A1, w1, h0, m, B_o, n_gg, J)
+    G1 = _mm(_mm(T_n1, skew(n1)), Phi1[:3, :].copy())  # ∂g(n̂₁)/∂[δθ, δω], (3, 6)
+    dtau_dth = np.empty((3, 3))
+    dtau_dw = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
-            dphi_dw[i, j] = dt * 0.5 * ((1.0 if i == j else 0.0) + Dw[i, j])
-    JT = _mm(Jr, dwe_dth)
-    dp_dw = _mm(Jr, dphi_dw)
-    Phi = np.empty((6, 6))
-    for i in range(3):
-        for j in range(3):
-            Phi[i, j] = E[j, i] + 0.5 * dt * JT[i, j]
-            Phi[i, 3 + j] = dp_dw[i, j]
-            Phi[3 + i, j] = dwe_dth[i, j]
-            Phi[3 + i, 3 + j] = Dw[i, j]
-    return R_pred, w_end, Phi
+            dtau_dth[i, j] = Tb[i, j] + 0.5 * (Tg0[i, j] + G1[i, j])
+            dtau_dw[i, j] = 0.5 * G1[i, 3 + j]
+    dwe_dw = Dw + _mm(Dt, dtau_dw)
+    return R_pred, w_end, _rate_step_phi(w1, w_end, dt, E, _mm(Dt, dtau_dth), dwe_dw)
 
 
 @_jit
@@ -402,7 +449,7 @@ def gyro_factor(R1, b1, R2, b2, c):
 
 # --------------------------------------------------------------------------------- time update of a step
 @_jit
-def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps, torque_psd, attitude_psd,
+def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
                     tach_sigma, A_oi0, A_oi1):
     """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c)``.
 
@@ -411,9 +458,9 @@ def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, subst
     white attitude noise and the tachometer term); ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations;
     ``c`` the factor constants of :func:`dyn_constants`.
     """
-    c = dyn_constants(dt, omega_o, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
+    c = dyn_constants(dt, n_gg, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
     R_pred, w_pred, Phi = dyn_predict(_dcm(q).T.copy(), w, c, J, Jinv)
-    Qd = mekf_propagate_dynamics(q, w, np.zeros((6, 6)), dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, substeps,
+    Qd = mekf_propagate_dynamics(q, w, np.zeros((6, 6)), dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                                  torque_psd, attitude_psd, 1.0, 0.0, tach_sigma, A_oi0, A_oi1)[2]
     return _q_from_dcm(R_pred.T.copy()), w_pred, propagate_cov(P, Phi, Qd), Qd, c
 

@@ -48,7 +48,14 @@ import gtsam
 import numpy as np
 
 from estimators import _kernels as _mk
-from estimators._base import EstimatorBase, check_controls, check_reset, inertia_of, usable_directions
+from estimators._base import (
+    EstimatorBase,
+    check_controls,
+    check_reset,
+    gravity_gradient_rate_of,
+    inertia_of,
+    usable_directions,
+)
 from estimators.factor_graph import _kernels as _fk
 from estimators.factor_graph.robust import DEFAULT_GNC_THRESHOLD, DEFAULT_THRESHOLD, LOSSES, m_estimator, noise_model
 from estimators.mekf import TORQUE_PSD_NM2S
@@ -321,7 +328,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.P_ = self.P0_.copy()  # joint marginal of the newest state ([δθ, δω] or [δθ, δβ])
         self.newest_: _State | None = None
         self.B_o_ = np.zeros(3)
-        self.omega_o_ = 0.0
+        self.n_gg_ = 0.0  # gravity-gradient rate sqrt(μ/r³) of the previous step (rad/s)
         self.A_oi_ = np.eye(3)
         self.g_prev_ = np.zeros(3)
         self.noise_: dict[tuple[float, int], Any] = {}
@@ -352,7 +359,7 @@ class FactorGraphEstimator(EstimatorBase):
             if math.isfinite(g[0]) and math.isfinite(g[1]) and math.isfinite(g[2]):
                 self.g_prev_ = np.array(g, dtype=float)
         self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
-        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.n_gg_ = gravity_gradient_rate_of(meas)
         self.A_oi_ = np.ascontiguousarray(meas.A_oi, dtype=float)
 
     # ------------------------------------------------------------------------------------------ pieces
@@ -373,7 +380,7 @@ class FactorGraphEstimator(EstimatorBase):
             return _fk.dyn_time_update(
                 self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
                 self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
-                self.omega_o_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
+                self.n_gg_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
                 float(self.tachometer_sigma_Nms), self.A_oi_, A_oi)
         return _fk.gyro_time_update(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
                                     float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi)
@@ -460,6 +467,7 @@ class FactorGraphEstimator(EstimatorBase):
         if not hasattr(self, "smoother_"):
             raise RuntimeError("FactorGraphEstimator.step: call reset() first")
         check_controls(meas, ctrl)
+        n_gg = gravity_gradient_rate_of(meas)
         first = self.mode_ is None
         if first:
             self._start(meas)
@@ -592,7 +600,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.P_ = P_k
         self.t_ = t
         self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
-        self.omega_o_ = float(meas.omega_o_rad_s)
+        self.n_gg_ = n_gg
         self.A_oi_ = A_oi
         self.g_prev_ = g_now
         weights: dict[str, float] = {}
