@@ -135,7 +135,7 @@ def gravity_gradient_rate_of(meas: Measurements) -> float:
         r = math.nan
     if not (math.isfinite(r) and r > 0.0):
         raise ValueError(f"meas.orbit_radius_m: must be a finite radius > 0 (m), got {meas.orbit_radius_m!r}")
-    return float(gravity_gradient_rate(r))
+    return gravity_gradient_rate(r)
 
 
 def check_controls(meas: Measurements, ctrl: Controls) -> None:

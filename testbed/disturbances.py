@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,17 +43,19 @@ def gravity_gradient_torque(nadir_b: ArrayLike, J: ArrayLike, r_m: ArrayLike, mu
         Orbit radius (m); ``μ/r³ = ω_o²`` on a circular orbit, as the thesis writes it.
     """
     n = np.asarray(nadir_b, dtype=np.float64)
-    k = 3.0 * gravity_gradient_rate(r_m, mu) ** 2
+    k = 3.0 * gravity_gradient_rate(np.asarray(r_m, dtype=np.float64), mu) ** 2
     return k[..., None] * np.cross(n, n @ np.asarray(J, dtype=np.float64).T)
 
 
-def gravity_gradient_rate(r_m: ArrayLike, mu: float = MU_EARTH_M3_S2) -> FloatArray:
+def gravity_gradient_rate(r_m: ArrayLike, mu: float = MU_EARTH_M3_S2) -> FloatArray | float:
     """The rate ``n = sqrt(μ/|r|³)`` (rad/s) whose square is the gravity-gradient coefficient of
     :func:`gravity_gradient_torque` (thesis Eq 3.18–3.19 writes ``ω_o²`` for it, exact on a circular orbit).
 
-    ``r_m`` (m), any shape; the result has the same shape. The onboard estimators' compiled torque model
-    (``estimators._kernels.gravity_gradient``) takes this rate.
+    ``r_m`` (m), any shape; the result has the same shape (a Python float for a Python float). The onboard
+    estimators' compiled torque model (``estimators._kernels.gravity_gradient``) takes this rate.
     """
+    if isinstance(r_m, float):  # the per-step scalar path of the estimators: ~10× cheaper than through numpy
+        return math.sqrt(mu / (r_m * r_m * r_m))
     return np.sqrt(mu / np.asarray(r_m, dtype=np.float64) ** 3)
 
 
