@@ -1158,17 +1158,24 @@ def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, n_gg, A_
 _PURE_MODULE: ModuleType | None = None
 
 
+def exec_without_numba(name: str, path: str) -> ModuleType:
+    """A fresh copy of the kernel module ``name`` (source file ``path``) executed with ``_PURE_PYTHON`` set, so
+    its ``_jit`` leaves every function as plain Python (the ``"python"`` backend of this module and of
+    ``estimators.factor_graph._kernels``)."""
+    spec = importlib.util.spec_from_file_location(name + "_pure", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__dict__["_PURE_PYTHON"] = True
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def pure_python() -> ModuleType:
     """This module executed without numba (same source; for readability, debugging and the equality test)."""
     global _PURE_MODULE
     if _PURE:
         return sys.modules[__name__]
     if _PURE_MODULE is None:
-        spec = importlib.util.spec_from_file_location(__name__ + "_pure", __file__)
-        mod = importlib.util.module_from_spec(spec)
-        mod.__dict__["_PURE_PYTHON"] = True
-        spec.loader.exec_module(mod)
-        _PURE_MODULE = mod
+        _PURE_MODULE = exec_without_numba(__name__, __file__)
     return _PURE_MODULE
 
 

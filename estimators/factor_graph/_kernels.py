@@ -35,7 +35,6 @@ RK4 is differentiated stage by stage (tangent-linear model), and
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from types import ModuleType
@@ -251,12 +250,10 @@ def _orc_change(c, off):
 
 
 @_jit
-def _rate_step_phi(w1, w_end, dt, E, dwe_dth, dwe_dw):
-    """Jacobian (6, 6) of the step map ``(R₁, ω₁) → (C R₁ Exp(φ), ω_end)``, ``φ = dt (ω₁ + ω_end)/2``, from
-    the end rate's sensitivities ``∂ω_end/∂δθ`` and ``∂ω_end/∂ω₁`` (right perturbations)."""
-    phi = np.empty(3)
-    for j in range(3):
-        phi[j] = dt * 0.5 * (w1[j] + w_end[j])
+def _rate_step_phi(phi, dt, E, dwe_dth, dwe_dw):
+    """Jacobian (6, 6) of the step map ``(R₁, ω₁) → (C R₁ Exp(φ), ω_end)``, ``φ = dt (ω₁ + ω_end)/2`` and
+    ``E = Exp(φ)`` (of :func:`_attitude_step`), from the end rate's sensitivities ``∂ω_end/∂δθ`` and
+    ``∂ω_end/∂ω₁`` (right perturbations)."""
     Jr = right_jacobian(phi)
     JT = _mm(Jr, dwe_dth)
     dphi_dw = np.empty((3, 3))
@@ -276,12 +273,13 @@ def _rate_step_phi(w1, w_end, dt, E, dwe_dth, dwe_dw):
 
 @_jit
 def _attitude_step(R1, w1, w_end, dt, C):
-    """``(R⁻, E)``: ``R⁻ = C R₁ E``, ``E = Exp(dt (ω₁ + ω_end)/2)`` (Eq 4.5 on the inertial attitude)."""
+    """``(R⁻, E, φ)``: ``R⁻ = C R₁ E``, ``E = Exp(φ)``, ``φ = dt (ω₁ + ω_end)/2`` (Eq 4.5 on the inertial
+    attitude)."""
     phi = np.empty(3)
     for j in range(3):
         phi[j] = dt * 0.5 * (w1[j] + w_end[j])
     E = so3_exp(phi)
-    return _mm(_mm(C, R1), E), E
+    return _mm(_mm(C, R1), E), E, phi
 
 
 @_jit
@@ -326,7 +324,7 @@ def dyn_predict(R1, w1, c, J, Jinv):
     # first pass: torque held at the step start
     tau = held_torque(A, m, B_o, N_w, n_gg, J)
     w_e1, Dw1, Dt1 = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
-    R_p1, E1 = _attitude_step(R1, w1, w_e1, dt, C)
+    R_p1, E1, phi1 = _attitude_step(R1, w1, w_e1, dt, C)
     T_b, T_n0, _ = torque_jacobians(A, w1, h0, m, B_o, n_gg, J)
     b = _mv(A, B_o)
     n0 = np.empty(3)
@@ -334,7 +332,7 @@ def dyn_predict(R1, w1, c, J, Jinv):
         n0[j] = A[j, 2]
     Tb = _mm(T_b, skew(b))
     Tg0 = _mm(T_n0, skew(n0))
-    Phi1 = _rate_step_phi(w1, w_e1, dt, E1, _mm(Dt1, Tb + Tg0), Dw1)
+    Phi1 = _rate_step_phi(phi1, dt, E1, _mm(Dt1, Tb + Tg0), Dw1)
     # second pass: gravity gradient as the mean of the start and first-pass end values
     A1 = R_p1.T.copy()
     n1 = np.empty(3)
@@ -345,7 +343,7 @@ def dyn_predict(R1, w1, c, J, Jinv):
     for j in range(3):
         tau[j] += 0.5 * (g1[j] - g0[j])
     w_end, Dw, Dt = rk4_omega_tlm(w1, h0, N_w, tau, J, Jinv, dt, substeps)
-    R_pred, E = _attitude_step(R1, w1, w_end, dt, C)
+    R_pred, E, phi = _attitude_step(R1, w1, w_end, dt, C)
     _, T_n1, _ = torque_jacobians(A1, w1, h0, m, B_o, n_gg, J)
     G1 = _mm(_mm(T_n1, skew(n1)), Phi1[:3, :].copy())  # ∂g(n̂₁)/∂[δθ, δω], (3, 6)
     dtau_dth = np.empty((3, 3))
@@ -355,7 +353,7 @@ def dyn_predict(R1, w1, c, J, Jinv):
             dtau_dth[i, j] = Tb[i, j] + 0.5 * (Tg0[i, j] + G1[i, j])
             dtau_dw[i, j] = 0.5 * G1[i, 3 + j]
     dwe_dw = Dw + _mm(Dt, dtau_dw)
-    return R_pred, w_end, _rate_step_phi(w1, w_end, dt, E, _mm(Dt, dtau_dth), dwe_dw)
+    return R_pred, w_end, _rate_step_phi(phi, dt, E, _mm(Dt, dtau_dth), dwe_dw)
 
 
 @_jit
@@ -719,9 +717,5 @@ def backend(name: str) -> ModuleType:
     if _PURE:
         return sys.modules[__name__]
     if _PURE_MODULE is None:
-        spec = importlib.util.spec_from_file_location(__name__ + "_pure", __file__)
-        mod = importlib.util.module_from_spec(spec)
-        mod.__dict__["_PURE_PYTHON"] = True
-        spec.loader.exec_module(mod)
-        _PURE_MODULE = mod
+        _PURE_MODULE = _ek.exec_without_numba(__name__, __file__)
     return _PURE_MODULE
