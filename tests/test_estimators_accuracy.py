@@ -16,6 +16,7 @@ import pytest
 
 from estimators import MEKF, ThesisEKF, make, run
 from estimators.mekf import torque_psd_for
+from studies.nees_vs_seeds import scenario_of
 from testbed import metrics as M
 from testbed.environment import precompute
 from testbed.scenario import OrbitConfig, Scenario
@@ -106,10 +107,7 @@ N_MATCHED_SEEDS = 10
 
 @pytest.fixture(scope="module")
 def matched_runs():
-    s = Scenario()
-    s = s.replace(time=dataclasses.replace(s.time, n_orbits=1.0),
-                  disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
-                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13))
+    s = scenario_of("matched", 1.0)
     env = precompute(s)  # the seed moves only the sensor noise (no external field): one environment
     return [simulate(s.replace(seed=i), env=env) for i in range(N_MATCHED_SEEDS)]
 

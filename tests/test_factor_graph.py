@@ -21,6 +21,7 @@ from estimators.factor_graph.robust import DEFAULT_THRESHOLD, m_estimator
 from estimators.mekf import MEKF
 from estimators.rot3 import quat_to_rot3, rot3_to_quat
 from estimators.run import run
+from studies.nees_vs_seeds import scenario_of
 from testbed.attitude import attitude_error, quat_mul, quat_normalize, quat_to_dcm, rotvec_to_quat
 from testbed.environment import precompute
 from testbed.interfaces import Controls
@@ -327,10 +328,7 @@ def test_nees_inside_its_chi2_band():
     (it held it at the step start) the FG was over-confident on these runs: 0.54 in band, ANEES 2.6.
     """
     M = 4
-    s = scenario(1.0)
-    s = s.replace(time=dataclasses.replace(s.time, duration_s=None, n_orbits=1.0),
-                  disturbances=dataclasses.replace(s.disturbances, aerodynamic=False),
-                  environment=dataclasses.replace(s.environment, igrf_onboard_max_degree=13))
+    s = scenario_of("matched", 1.0)
     env = precompute(s)
     fg_nees, mekf_nees = [], []
     for seed in range(M):
