@@ -137,7 +137,10 @@ class EnvironmentConfig:
     """Environment model choices (truth versus onboard; DESIGN.md "Truth and onboard models").
 
     ``igrf_truth_max_degree`` ``None`` means the full IGRF degree (13). ``external_field_nT`` is the
-    amplitude of a seeded, slowly varying external field added to the truth only.
+    amplitude of a seeded, slowly varying external field added to the truth only. ``field_model`` chooses
+    the geomagnetic model for the run's date: ``"igrf"`` (default) raises outside the IGRF model's validity
+    (1900–2030 for IGRF-14); ``"igrf-extrapolated"`` extrapolates the last model's secular variation
+    linearly past its end, with a warning naming the years (``docs/environment.md``).
     """
 
     igrf_truth_max_degree: int | None = None
@@ -145,6 +148,7 @@ class EnvironmentConfig:
     external_field_nT: float = 0.0
     eclipse_model: Literal["cylindrical", "conical"] = "cylindrical"
     halve_density_in_eclipse: bool = True
+    field_model: Literal["igrf", "igrf-extrapolated"] = "igrf"
 
     def __post_init__(self) -> None:
         for name in ("igrf_truth_max_degree", "igrf_onboard_max_degree"):
@@ -155,6 +159,10 @@ class EnvironmentConfig:
         if self.eclipse_model not in ("cylindrical", "conical"):
             raise ScenarioError(
                 f"environment.eclipse_model: must be 'cylindrical' or 'conical', got {self.eclipse_model!r}"
+            )
+        if self.field_model not in ("igrf", "igrf-extrapolated"):
+            raise ScenarioError(
+                f"environment.field_model: must be 'igrf' or 'igrf-extrapolated', got {self.field_model!r}"
             )
 
 

@@ -63,11 +63,13 @@ from testbed.environment.atmosphere import altitude_m, density_kg_m3
 from testbed.environment.eclipse import sun_centre_hidden, sunlit_fraction
 from testbed.environment.magnetic import (
     FieldModelError,
+    FieldModelExtrapolationWarning,
     check_igrf_date,
     external_field_eic,
     gmst_rad,
-    igrf_eic,
+    igrf_eic_interpolated,
     jd_to_datetime,
+    warn_if_extrapolated,
 )
 from testbed.environment.moon import moon_position_eic
 from testbed.environment.orbit import (
@@ -77,8 +79,14 @@ from testbed.environment.orbit import (
     hermite_interpolate,
     orbit_period_s,
     parse_tle,
-    position_rate,
-    propagate,
+)
+from testbed.environment.orbit_source import (
+    Orbit,
+    OrbitSample,
+    SGP4Orbit,
+    StaleTLEWarning,
+    TabulatedOrbit,
+    TwoBodyOrbit,
 )
 from testbed.environment.sun import sun_position_eic
 from testbed.frames import normalize, orbit_rate, orc_dcm
@@ -91,8 +99,15 @@ __all__ = [
     "Environment",
     "EnvironmentPrecomputeError",
     "FieldModelError",
+    "FieldModelExtrapolationWarning",
+    "Orbit",
     "OrbitError",
+    "OrbitSample",
+    "SGP4Orbit",
+    "StaleTLEWarning",
     "TLEError",
+    "TabulatedOrbit",
+    "TwoBodyOrbit",
     "n_steps",
     "precompute",
     "start_time",
@@ -200,26 +215,32 @@ def _truth_sat(scenario: Scenario) -> Satrec:
     return parse_tle(scenario.orbit.tle_line1, scenario.orbit.tle_line2, name="orbit.tle")
 
 
-def n_steps(scenario: Scenario, sat: Satrec | None = None) -> int:
+def n_steps(scenario: Scenario, sat: Satrec | None = None, *, period_s: float | None = None) -> int:
     """Number of steps N of a run.
 
     ``time.duration_s`` gives ``round(duration_s / dt_s)`` steps, ``time.n_orbits`` gives
     ``round(n_orbits · period / dt_s)``; neither gives one orbit, ``round(period / dt_s)`` (5,671 for the
-    thesis preset), the period from the TLE's mean motion (:func:`.orbit.orbit_period_s`).
+    thesis preset), the period from the TLE's mean motion (:func:`.orbit.orbit_period_s`) or ``period_s``
+    (an :class:`.orbit_source.Orbit`'s :meth:`~.orbit_source.Orbit.period_s`).
 
     Raises
     ------
     EnvironmentPrecomputeError
         If the run would have no step (length shorter than half a step).
     """
-    sat = sat if sat is not None else _truth_sat(scenario)
     tc = scenario.time
+    if tc.duration_s is None:
+        if period_s is None:
+            period_s = orbit_period_s(sat if sat is not None else _truth_sat(scenario))
+            where = "orbit.tle_line2 (mean motion)"
+        else:
+            where = "orbit (period)"
     if tc.duration_s is not None:
         length, field = tc.duration_s, "time.duration_s"
     elif tc.n_orbits is not None:
-        length, field = tc.n_orbits * orbit_period_s(sat), "time.n_orbits"
+        length, field = tc.n_orbits * period_s, "time.n_orbits"
     else:
-        length, field = orbit_period_s(sat), "orbit.tle_line2 (mean motion)"
+        length, field = period_s, where
     n = math.floor(length / tc.dt_s + 0.5)
     if n < 1:
         raise EnvironmentPrecomputeError(
@@ -259,28 +280,52 @@ class _Timer:
         self.t = now
 
 
-def precompute(scenario: Scenario, *, timings: dict[str, float] | None = None) -> Environment:
+def precompute(
+    scenario: Scenario,
+    *,
+    orbit: Orbit | None = None,
+    onboard_orbit: Orbit | None = None,
+    timings: dict[str, float] | None = None,
+) -> Environment:
     """Compute the whole environment of a scenario, vectorised over all N steps.
 
     Parameters
     ----------
     scenario : testbed.scenario.Scenario
+    orbit : testbed.environment.orbit_source.Orbit, optional
+        The truth orbit. ``None`` = SGP4 of the scenario's TLE (``orbit.tle_line1/2``). Any other source
+        (:class:`.orbit_source.TwoBodyOrbit`, :class:`.orbit_source.TabulatedOrbit`, ...) replaces it; the run
+        still starts at ``time.start_jd`` (default the scenario TLE's epoch), which dates the sun, moon,
+        Earth rotation and field model, and the run length in orbits uses the source's period.
+    onboard_orbit : Orbit, optional
+        What the onboard software believes. ``None`` = the truth orbit, unless the scenario sets a distinct
+        onboard TLE (``orbit.onboard_tle_line1/2``), whose SGP4 is then used.
     timings : dict, optional
-        If given, filled with the wall time (s) of each component: ``sgp4``, ``frames``, ``sun``,
-        ``moon``, ``eclipse``, ``igrf_truth``, ``igrf_onboard``, ``density`` (for the benchmark).
+        If given, filled with the wall time (s) of each component: ``sgp4`` (the orbit sources),
+        ``frames``, ``sun``, ``moon``, ``eclipse``, ``igrf_truth``, ``igrf_onboard``, ``density`` (for the
+        benchmark; with truth and onboard fields evaluated together, ``igrf_truth`` holds both).
 
     Returns
     -------
     Environment
+
+    Warns
+    -----
+    StaleTLEWarning
+        An SGP4 orbit whose TLE epoch is more than :data:`.orbit_source.TLE_AGE_WARN_DAYS` from the run start.
+    FieldModelExtrapolationWarning
+        ``environment.field_model = "igrf-extrapolated"`` and the run lies past the IGRF model's end.
 
     Raises
     ------
     TLEError
         Malformed truth or onboard TLE (names ``orbit.tle_line1`` etc.).
     OrbitError
-        SGP4 error code at some step (decayed/invalid orbit; names the code and the first failing epoch).
+        SGP4 error code at some step (decayed/invalid orbit; names the code and the first failing epoch),
+        or a tabulated orbit that does not cover the run.
     FieldModelError
-        Run dates outside the IGRF model's validity (names ``time.start_jd`` or the TLE epoch).
+        Run dates outside the IGRF model's validity with ``field_model = "igrf"`` (names ``time.start_jd``
+        or the TLE epoch), or before its first epoch.
     EnvironmentPrecomputeError
         No step in the run, or a non-finite result (names the field and step).
     """
@@ -288,32 +333,41 @@ def precompute(scenario: Scenario, *, timings: dict[str, float] | None = None) -
     env_cfg = scenario.environment
     dt_s = float(scenario.time.dt_s)
     sat = _truth_sat(scenario)
-    n = n_steps(scenario, sat)
+    truth_orbit = SGP4Orbit(scenario.orbit.tle_line1, scenario.orbit.tle_line2) if orbit is None else orbit
+    if not isinstance(truth_orbit, Orbit):
+        raise TypeError(f"precompute: orbit must be a testbed.environment.Orbit, got {type(orbit).__name__}")
+    n = n_steps(scenario, sat, period_s=None if orbit is None else truth_orbit.period_s())
     jd0, fr0 = start_time(scenario, sat)
     t_s = np.arange(n, dtype=np.float64) * dt_s
     jd = np.full(n, jd0)
     fr = fr0 + t_s / 86400.0
-    # the cheap validity check first: the IGRF coefficients are taken at the start date
+    # the cheap validity check first: the field coefficients are taken at the start date
     date = jd_to_datetime(jd0, fr0)
     if scenario.time.start_jd is not None:
         where = "time.start_jd"
     else:
         where = "orbit.tle_line1 (TLE epoch; time.start_jd unset)"
-    check_igrf_date(date, where)
-    check_igrf_date(jd_to_datetime(jd[-1], fr[-1]), f"{where} + run length (run end)")
+    extrapolate = env_cfg.field_model == "igrf-extrapolated"
+    end = jd_to_datetime(jd[-1], fr[-1])
+    if extrapolate:
+        warn_if_extrapolated(date, end, where)
+    check_igrf_date(date, where, extrapolate=extrapolate)
+    check_igrf_date(end, f"{where} + run length (run end)", extrapolate=extrapolate)
 
-    # ---- truth and onboard orbits (SGP4)
-    r, v = propagate(sat, jd, fr, name="orbit.tle")
-    rdot = position_rate(sat, jd, fr, name="orbit.tle")
+    # ---- truth and onboard orbits
+    truth = truth_orbit.sample(t_s, (jd0, fr0))
+    r, v, rdot = truth.r, truth.v, truth.rdot
     ob = scenario.orbit
-    same_orbit = ob.onboard_tle_line1 is None or (
-        ob.onboard_tle_line1 == ob.tle_line1 and ob.onboard_tle_line2 == ob.tle_line2
+    same_orbit = onboard_orbit is None and (
+        ob.onboard_tle_line1 is None or (ob.onboard_tle_line1 == ob.tle_line1 and ob.onboard_tle_line2 == ob.tle_line2)
     )
     if same_orbit:
         r_ref, v_ref = r, v
     else:
-        sat_ref = parse_tle(ob.onboard_tle_line1, ob.onboard_tle_line2, name="orbit.onboard_tle")
-        r_ref, v_ref = propagate(sat_ref, jd, fr, name="orbit.onboard_tle")
+        if onboard_orbit is None:
+            onboard_orbit = SGP4Orbit(ob.onboard_tle_line1, ob.onboard_tle_line2, name="orbit.onboard_tle")
+        ref = onboard_orbit.sample(t_s, (jd0, fr0))
+        r_ref, v_ref = ref.r, ref.v
     clock.lap("sgp4")
 
     # ---- frames
@@ -339,13 +393,20 @@ def precompute(scenario: Scenario, *, timings: dict[str, float] | None = None) -
     eclipse = sun_centre_hidden(r, sun_i) if env_cfg.eclipse_model == "cylindrical" else nu < 1.0
     clock.lap("eclipse")
 
-    # ---- magnetic field: truth and onboard, coefficients at the start date
-    B_i = igrf_eic(r, gmst, date, env_cfg.igrf_truth_max_degree, name=where)
+    # ---- magnetic field: truth and onboard, coefficients at the start date, on a coarse node grid
+    # (cubic spline in time, ≤ 1 nT) and, on the same orbit, one Legendre evaluation for both degrees
+    kw = dict(name=where, extrapolate=extrapolate)
+    deg_truth, deg_ref = env_cfg.igrf_truth_max_degree, env_cfg.igrf_onboard_max_degree
+    if same_orbit:
+        B_i, B_ref = igrf_eic_interpolated(r, gmst, t_s, date, (deg_truth, deg_ref), **kw)
+    else:
+        (B_i,) = igrf_eic_interpolated(r, gmst, t_s, date, (deg_truth,), **kw)
     if env_cfg.external_field_nT > 0.0:
         rng = np.random.default_rng(np.random.SeedSequence(scenario.seed, spawn_key=(EXTERNAL_FIELD_STREAM,)))
         B_i = B_i + external_field_eic(t_s, env_cfg.external_field_nT, rng)
     clock.lap("igrf_truth")
-    B_ref = igrf_eic(r_ref, gmst, date, env_cfg.igrf_onboard_max_degree, name=where)
+    if not same_orbit:
+        (B_ref,) = igrf_eic_interpolated(r_ref, gmst, t_s, date, (deg_ref,), **kw)
     mag_o_ref = _matvec(A_oi_ref, B_ref)
     clock.lap("igrf_onboard")
 
