@@ -29,6 +29,8 @@ __all__ = [
     "dcm_to_euler",
     "dcm_to_quat",
     "euler_to_dcm",
+    "mrp_shadow",
+    "mrp_to_quat",
     "omega_matrix",
     "quat_angle",
     "quat_conj",
@@ -38,6 +40,7 @@ __all__ = [
     "quat_normalize",
     "quat_propagate",
     "quat_to_dcm",
+    "quat_to_mrp",
     "quat_to_rotvec",
     "rotvec_to_quat",
     "skew",
@@ -238,6 +241,42 @@ def quat_to_rotvec(q: ArrayLike) -> FloatArray:
     phi = 2.0 * np.arctan2(s, q[..., 3])
     scale = np.where(s > 1e-12, phi / np.where(s > 1e-12, s, 1.0), 2.0)
     return scale[..., None] * v
+
+
+def mrp_to_quat(sigma: ArrayLike) -> FloatArray:
+    """Quaternion (scalar last, ``q4 >= 0``) of modified Rodrigues parameters ``σ = e tan(Φ/4)``, (..., 3) -> (..., 4).
+
+    ``q = [2σ, 1 − |σ|²] / (1 + |σ|²)`` (Schaub & Junkins 2018, *Analytical Mechanics of Space Systems*,
+    modified Rodrigues parameters; the convention of Basilisk), so that ``A(q)`` is the MRP attitude matrix
+    ``I + (8[σ×]² − 4(1 − |σ|²)[σ×]) / (1 + |σ|²)²``: Basilisk's ``sigma_BN`` (B relative to N, mapping N
+    components to B, ``RigidBodyKinematics.MRP2C``) gives ``q_bi`` with ``A(q_bi) = [BN]``. A shadow set
+    (``|σ| > 1``, same rotation) gives ``q4 < 0`` from the formula, returned negated: both sets give the
+    same quaternion.
+    """
+    s = _as_float(sigma)
+    ss = np.sum(s * s, axis=-1, keepdims=True)
+    q = np.concatenate([2.0 * s, 1.0 - ss], axis=-1) / (1.0 + ss)
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
+def quat_to_mrp(q: ArrayLike) -> FloatArray:
+    """Modified Rodrigues parameters ``σ = q_v / (1 + q4)`` of quaternion(s), the set with ``|σ| <= 1``.
+
+    Of ``±q`` the one with ``q4 >= 0`` is used, so ``|σ| = tan(Φ/4) <= 1`` with Φ in [0, π] (the shadow set,
+    :func:`mrp_shadow`, is the other sign). Shape (..., 4) -> (..., 3).
+    """
+    q = _as_float(q)
+    q = np.where(q[..., 3:4] < 0.0, -q, q)
+    return q[..., :3] / (1.0 + q[..., 3:4])
+
+
+def mrp_shadow(sigma: ArrayLike) -> FloatArray:
+    """Shadow set ``−σ/|σ|²`` of MRP(s) (the same attitude; Basilisk switches to it when ``|σ| > 1``)."""
+    s = _as_float(sigma)
+    ss = np.sum(s * s, axis=-1, keepdims=True)
+    if np.any(ss == 0.0):
+        raise ValueError("mrp_shadow: the zero MRP (identity) has no shadow set")
+    return -s / ss
 
 
 def quat_angle(q: ArrayLike) -> FloatArray:

@@ -152,3 +152,48 @@ def test_rot3_conversion_consistent(q, d):
     # GTSAM right perturbation = project's body-frame error
     q_true = rot3_to_quat(R.compose(gtsam.Rot3.Expmap(d)))
     np.testing.assert_allclose(att.attitude_error(q_true, q), d, atol=1e-10)
+
+
+# ----------------------------------------------------------------------------- MRPs
+mrps = arrays(np.float64, 3, elements=st.floats(-5.0, 5.0, allow_nan=False)).filter(lambda s: np.linalg.norm(s) > 1e-6)
+
+
+@given(quats)
+def test_quat_mrp_round_trip(q):
+    s = att.quat_to_mrp(q)
+    assert np.linalg.norm(s) <= 1.0 + TOL  # the non-shadow set, |σ| = tan(Φ/4) ≤ 1
+    assert same_rotation(att.mrp_to_quat(s), q)
+    assert att.mrp_to_quat(s)[3] >= 0.0
+
+
+@given(mrps)
+def test_mrp_shadow_set_is_the_same_rotation(s):
+    q = att.mrp_to_quat(s)
+    np.testing.assert_allclose(np.linalg.norm(q), 1.0, atol=TOL)
+    # the shadow set −σ/|σ|² gives the same quaternion (q4 ≥ 0 normalisation)
+    np.testing.assert_allclose(att.mrp_to_quat(att.mrp_shadow(s)), q, atol=1e-10)
+    # σ → q → σ returns σ itself if |σ| ≤ 1, else its shadow set
+    back = att.quat_to_mrp(q)
+    expect = s if np.linalg.norm(s) <= 1.0 else att.mrp_shadow(s)
+    np.testing.assert_allclose(back, expect, atol=1e-9 * max(1.0, np.linalg.norm(s) ** 2))
+    # σ = e tan(Φ/4) (Schaub & Junkins)
+    phi = att.quat_angle(q)
+    np.testing.assert_allclose(np.linalg.norm(back), np.tan(phi / 4.0), atol=1e-10)
+
+
+def test_mrp_matches_basilisk_convention():
+    """A(mrp_to_quat(sigma_BN)) = [BN] on every stored Basilisk sample (tools/basilisk_reference.py).
+
+    The stored dcm_BN is the MRP matrix I + (8[σ×]² − 4(1 − σ²)[σ×])/(1 + σ²)², checked in the tool against
+    Basilisk's RigidBodyKinematics.MRP2C (check_dcm_vs_rbk_MRP2C_max_abs in the file); the samples include
+    Basilisk's shadow-set switches.
+    """
+    from pathlib import Path
+
+    b = np.load(Path(__file__).parent / "data" / "basilisk_gg_reference.npz")
+    assert float(b["check_dcm_vs_rbk_MRP2C_max_abs"]) < 1e-12
+    sigma = b["sigma_BN"]
+    assert np.linalg.norm(sigma, axis=1).max() <= 1.0 + 1e-12  # Basilisk keeps |σ| ≤ 1
+    np.testing.assert_allclose(att.quat_to_dcm(att.mrp_to_quat(sigma)), b["dcm_BN"], atol=1e-12)
+    # and the inverse: our MRP of the stored attitude is Basilisk's (both use the |σ| ≤ 1 set)
+    np.testing.assert_allclose(att.quat_to_mrp(att.dcm_to_quat(b["dcm_BN"])), sigma, atol=1e-12)

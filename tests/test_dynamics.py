@@ -7,7 +7,7 @@ import pytest
 
 from testbed.attitude import angle_between_attitudes_deg, dcm_to_quat, quat_normalize, quat_to_dcm
 from testbed.disturbances import gravity_gradient_torque
-from testbed.dynamics import MU_EARTH_M3_S2, rk4_step, wheel_radial_axes
+from testbed.dynamics import MU_EARTH_M3_S2, propagate, rk4_step, wheel_radial_axes
 
 DATA = Path(__file__).parent / "data"
 J = np.diag([0.4, 0.45, 0.3])
@@ -139,3 +139,94 @@ def test_jit_matches_pure_python():
             torque_w=np.array([1e-4, 0, 0]), kernel=rk4_step.py_func)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-14)
+
+
+# ----------------------------------------------------------------------------- propagate (keyword API)
+DOC = Path(__file__).resolve().parents[1] / "docs" / "dynamics.md"
+# the Basilisk oracle's bounds (test_against_basilisk_gravity_gradient): 1e-6 deg (the issue), 1e-9 rad/s
+BASILISK_ATT_TOL_DEG = 1e-6
+BASILISK_RATE_TOL = 1e-9
+
+
+def _doc_example(tag):
+    """The python code block that follows ``<!-- example: tag -->`` in docs/dynamics.md."""
+    text = DOC.read_text()
+    start = text.index(f"<!-- example: {tag} -->")
+    block = text[start:].split("```python\n", 1)[1].split("```", 1)[0]
+    return block
+
+
+def test_docs_dynamics_examples_reproduce_basilisk(monkeypatch, basilisk, capsys):
+    """docs/dynamics.md's examples, run as written (from the repository root), meet the Basilisk bounds."""
+    monkeypatch.chdir(DOC.parents[1])
+    ns: dict = {}
+    code = _doc_example("basilisk-two-body")
+    assert len([line for line in code.splitlines() if line.strip()]) <= 12  # "in about ten lines" (issue 20)
+    exec(compile(code, "docs/dynamics.md", "exec"), ns)
+    assert "max attitude difference to Basilisk" in capsys.readouterr().out
+    b = basilisk
+    for _ in range(2):
+        out = ns["out"]
+        assert out.q_bi.shape == (b["t_s"].shape[0], 4) and out.h_w.shape == (b["t_s"].shape[0], 0)
+        assert ns["err_deg"].max() < BASILISK_ATT_TOL_DEG, ns["err_deg"].max()
+        assert np.abs(out.omega_bi_b - b["omega_BN_B"]).max() < BASILISK_RATE_TOL
+        exec(compile(_doc_example("basilisk-tabulated"), "docs/dynamics.md", "exec"), ns)
+
+
+def test_propagate_matches_the_kernel_loop(basilisk):
+    """propagate is the rk4_step loop: same numbers as the hand-written loop above, with wheels and torques."""
+    t = np.arange(0.0, 301.0)
+    r, v = circular_orbit(basilisk["r0_N_m"], basilisk["v0_N_m_s"], MU_EARTH_M3_S2, t)
+    q0 = quat_normalize([0.1, -0.3, 0.2, 0.9])
+    w0 = np.array([1e-3, -2e-3, 5e-4])
+    tau_w = np.array([1e-4, -5e-5, 2e-5])
+    h0 = np.array([0.01, 0.0, -0.02])
+    ref = run(q0, w0, r, v, torque_w=tau_w, h_w=h0, n_ext=np.array([1e-6, 0.0, -2e-6]))
+    out = propagate(t_s=t, q0_bi=q0, omega0_bi_b=w0, inertia_kg_m2=J, orbit=(t, r, v), wheel_axes_b=AXES,
+                    h0_w=h0, wheel_torque=tau_w, torque_b=lambda k, tk, q, w, h: [1e-6, 0.0, -2e-6],
+                    max_substep_s=0.1)
+    for a, b in zip(ref, (out.q_bi, out.omega_bi_b, out.h_w), strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-15)
+
+
+def test_propagate_without_wheels_torque_free_conserves():
+    """No wheels, no orbit, no gravity gradient: energy and inertial angular momentum conserved."""
+    t = np.arange(0.0, 2001.0, 5.0)  # 5 s outputs, 50 substeps each
+    w0 = np.array([0.02, -0.015, 0.01])
+    out = propagate(t_s=t, q0_bi=[0, 0, 0, 1], omega0_bi_b=w0, inertia_kg_m2=J, gravity_gradient=False)
+    ws = out.omega_bi_b
+    energy = 0.5 * np.einsum("ni,ij,nj->n", ws, J, ws)
+    H_i = np.einsum("nji,nj->ni", quat_to_dcm(out.q_bi), ws @ J)
+    # RK4 at 0.1 s, |ω| 0.03 rad/s: local error ~(ω h)^5, far below 1e-9 (as test_torque_free_conservation)
+    assert np.ptp(energy) / energy[0] < 1e-9
+    assert np.abs(H_i - H_i[0]).max() / np.linalg.norm(H_i[0]) < 1e-9
+
+
+def test_propagate_torque_array_and_callback_agree():
+    """A (N-1, 3) torque array and a callback returning the same values give the same trajectory."""
+    t = np.arange(0.0, 51.0)
+    rng = np.random.default_rng(3)
+    tq = rng.normal(scale=1e-5, size=(50, 3))
+    kw = dict(t_s=t, q0_bi=[0, 0, 0, 1], omega0_bi_b=[0.0, 0.0, 0.0], inertia_kg_m2=J, gravity_gradient=False)
+    a = propagate(torque_b=tq, **kw)
+    b = propagate(torque_b=lambda k, tk, q, w, h: tq[k], **kw)
+    np.testing.assert_array_equal(a.q_bi, b.q_bi)
+    # without the gyroscopic term ω̇ = J⁻¹τ is constant per interval (RK4 exact): ω(T) = J⁻¹ Σ τ_k Δt
+    c = propagate(torque_b=tq, gyroscopic=False, **kw)
+    np.testing.assert_allclose(c.omega_bi_b[-1], np.linalg.solve(J, tq.sum(axis=0)), rtol=1e-12, atol=0)
+
+
+def test_propagate_rejects_bad_input_by_name():
+    kw = dict(t_s=[0.0, 1.0], q0_bi=[0, 0, 0, 1], omega0_bi_b=[0, 0, 0], inertia_kg_m2=J, gravity_gradient=False)
+    with pytest.raises(ValueError, match=r"propagate\.t_s"):
+        propagate(**{**kw, "t_s": [0.0, 0.0]})
+    with pytest.raises(ValueError, match=r"propagate\.q0_bi"):
+        propagate(**{**kw, "q0_bi": [0, 0, 0, 0]})
+    with pytest.raises(ValueError, match=r"propagate\.inertia_kg_m2"):
+        propagate(**{**kw, "inertia_kg_m2": np.diag([1.0, -1.0, 1.0])})
+    with pytest.raises(ValueError, match=r"propagate\.orbit"):
+        propagate(**{**kw, "gravity_gradient": True})
+    with pytest.raises(ValueError, match=r"propagate\.torque_b"):
+        propagate(**{**kw, "torque_b": np.zeros((5, 3))})
+    with pytest.raises(ValueError, match=r"propagate\.wheel_torque"):
+        propagate(**kw, wheel_axes_b=AXES, wheel_torque=np.zeros(2))

@@ -2,25 +2,31 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 
 import numpy as np
+import ppigrf
 import pyIGRF14.calculate
 import pytest
 from sgp4.propagation import gstime
 
 from testbed.environment import precompute
 from testbed.environment.magnetic import (
+    IGRF_NODE_SPACING_S,
     FieldModelError,
+    FieldModelExtrapolationWarning,
     check_igrf_date,
     external_field_eic,
     gmst_rad,
     igrf_eic,
+    igrf_eic_degrees,
+    igrf_eic_interpolated,
     igrf_validity,
     jd_to_datetime,
 )
 from testbed.frames import efc_dcm
-from testbed.scenario import thesis
+from testbed.scenario import EnvironmentConfig, ScenarioError, thesis
 
 # DESIGN.md: within 1 nT of pyIGRF14 (measured ≤ 0.18 nT; the residual is the two packages' different
 # interpolation of the 5-yearly coefficients in time: pandas time-weighted vs decimal years).
@@ -51,10 +57,8 @@ def _leo_points(n=300, seed=11):
     return r, rng.uniform(0.0, 2.0 * np.pi, n)
 
 
-@pytest.mark.parametrize("date", DATES, ids=[d.date().isoformat() for d in DATES])
-def test_igrf_matches_pyigrf14(date):
-    r_i, gmst = _leo_points()
-    b_i = igrf_eic(r_i, gmst, date)
+def _worst_vs_pyigrf14(r_i, gmst, b_i, date):
+    """Largest |B_ours − B_pyIGRF14| (nT) over the points, compared in EFC (pyIGRF14 geocentric synthesis)."""
     A_fi = efc_dcm(gmst)
     r_f = np.einsum("nij,nj->ni", A_fi, r_i)
     b_f = np.einsum("nij,nj->ni", A_fi, b_i) * 1e9
@@ -73,6 +77,13 @@ def test_igrf_matches_pyigrf14(date):
         up = rf / rn
         ref = x * north + y * east - z * up
         worst = max(worst, float(np.linalg.norm(ref - bf)))
+    return worst
+
+
+@pytest.mark.parametrize("date", DATES, ids=[d.date().isoformat() for d in DATES])
+def test_igrf_matches_pyigrf14(date):
+    r_i, gmst = _leo_points()
+    worst = _worst_vs_pyigrf14(r_i, gmst, igrf_eic(r_i, gmst, date), date)
     assert worst < IGRF_TOL_NT, worst
 
 
@@ -141,3 +152,120 @@ def test_external_field_rms_smooth_and_seeded():
     step = np.abs(np.diff(b, axis=0)).max() * 1e9
     assert step < 2.0 * np.pi * 10.0 / 1800.0 * 2.0 * rms_nt
     np.testing.assert_array_equal(external_field_eic(t, 0.0, np.random.default_rng(0)), 0.0)
+
+
+# ----------------------------------------------------------------------------- own synthesis, caching, grid
+# The synthesis is ppigrf's (same Legendre functions, same sums) with cached coefficients: equal to
+# ppigrf.igrf_gc to float64 round-off of ~5e4 nT sums (1e-11 relative).
+SYNTH_TOL_NT = 1e-6
+# issue 16: the interpolated field within 1 nT of the dense evaluation
+INTERP_TOL_NT = 1.0
+
+
+def test_synthesis_equals_ppigrf_and_reads_the_file_once(monkeypatch):
+    r_i, gmst = _leo_points(200, seed=3)
+    date = DATES[2]
+    A_fi = efc_dcm(gmst)
+    r_f = np.einsum("nij,nj->ni", A_fi, r_i)
+    rn = np.linalg.norm(r_f, axis=1)
+    theta = np.degrees(np.arccos(r_f[:, 2] / rn))
+    phi = np.degrees(np.arctan2(r_f[:, 1], r_f[:, 0]))
+    for deg in (13, 10, 1):
+        br, bt, bp = (x[0] for x in ppigrf.igrf_gc(rn * 1e-3, theta, phi, date, max_degree=deg))
+        b_f = np.einsum("nij,nj->ni", A_fi, igrf_eic(r_i, gmst, date, deg)) * 1e9
+        st_, ct_ = np.sin(np.radians(theta)), np.cos(np.radians(theta))
+        sp_, cp_ = np.sin(np.radians(phi)), np.cos(np.radians(phi))
+        ref = np.stack([br * st_ * cp_ + bt * ct_ * cp_ - bp * sp_, br * st_ * sp_ + bt * ct_ * sp_ + bp * cp_,
+                        br * ct_ - bt * st_], axis=-1)
+        assert np.abs(b_f - ref).max() < SYNTH_TOL_NT
+    # several degrees in one pass equal separate evaluations
+    both = igrf_eic_degrees(r_i, gmst, date, (None, 10))
+    np.testing.assert_allclose(both[0], igrf_eic(r_i, gmst, date), rtol=0, atol=1e-18)
+    np.testing.assert_allclose(both[1], igrf_eic(r_i, gmst, date, 10), rtol=0, atol=1e-18)
+    # the coefficient file is read once per process: no ppigrf read in further evaluations or a precompute
+    calls = []
+    monkeypatch.setattr(ppigrf.ppigrf, "read_shc", lambda *a, **k: calls.append(a))
+    igrf_eic(r_i, gmst, DATES[0])
+    precompute(thesis(duration_s=600.0))
+    assert calls == []
+
+
+def _dense_and_interpolated(env, degrees, rows=None):
+    rows = np.arange(env.n) if rows is None else rows
+    dense = igrf_eic_degrees(env.r_i_m[rows], env.gmst_rad[rows], env.igrf_date, degrees)
+    info: dict = {}
+    interp = igrf_eic_interpolated(env.r_i_m, env.gmst_rad, env.t_s, env.igrf_date, degrees, info=info)
+    return dense, [b[rows] for b in interp], info
+
+
+def test_interpolated_field_within_1_nT_over_one_orbit():
+    env = precompute(thesis())
+    dense, interp, info = _dense_and_interpolated(env, (None, 10))
+    assert info["stride"] == round(IGRF_NODE_SPACING_S / env.dt_s)  # the preset orbit needs no refinement
+    for d, i in zip(dense, interp, strict=True):
+        err = np.linalg.norm(d - i, axis=1).max() * 1e9
+        assert err < INTERP_TOL_NT, err
+    # precompute uses exactly this (truth degree 13, onboard degree 10 in the onboard ORC)
+    np.testing.assert_array_equal(env.B_i_T, interp[0])
+    np.testing.assert_allclose(env.mag_o_ref_T, np.einsum("nij,nj->ni", env.A_oi_ref, interp[1]), atol=1e-20)
+
+
+def test_interpolated_field_within_1_nT_over_30_orbits():
+    env = precompute(thesis(n_orbits=30.0))
+    rows = np.random.default_rng(0).choice(env.n, 400, replace=False)
+    rows = np.concatenate([rows, [0, env.n - 1, env.n - 2]])  # and the spline's end intervals
+    dense, interp, _ = _dense_and_interpolated(env, (None,), rows)
+    err = np.linalg.norm(dense[0] - interp[0], axis=1).max() * 1e9
+    assert err < INTERP_TOL_NT, err
+
+
+def test_interpolation_refines_the_grid_for_a_faster_varying_field():
+    """A low eccentric orbit (perigee 262 km) with a coarse start (120 s) needs a finer grid: the midpoint
+    check halves the spacing until the 1 nT bound holds."""
+    from testbed.environment import TwoBodyOrbit
+
+    orbit = TwoBodyOrbit.from_elements(6378137.0 + 1000e3, 0.1, 80.0, 30.0, 0.0, 0.0)
+    t = np.arange(0.0, 3000.0, 1.0)
+    s = orbit.sample(t)
+    g = gmst_rad(np.full(t.size, 2457925.0), t / 86400.0)
+    r_p = np.linalg.norm(s.r, axis=1).min() - 6378137.0
+    assert r_p < 300e3
+    info: dict = {}
+    (interp,) = igrf_eic_interpolated(s.r, g, t, DATES[1], (None,), node_spacing_s=120.0, info=info)
+    (dense,) = igrf_eic_degrees(s.r, g, DATES[1], (None,))
+    assert info["stride"] < 120
+    assert np.linalg.norm(dense - interp, axis=1).max() * 1e9 < INTERP_TOL_NT
+
+
+# ----------------------------------------------------------------------------- field model beyond IGRF
+def test_extrapolated_field_matches_the_official_secular_variation():
+    """Past 2030 the extrapolation is the last model's SV: pyIGRF14 (a port of the official synthesis code,
+    which itself extrapolates g_2025 + (t − 2025) ġ up to 2035) agrees within the oracle tolerance."""
+    r_i, gmst = _leo_points(100, seed=5)
+    for date in (dt.datetime(2031, 6, 1), dt.datetime(2034, 12, 1)):
+        with pytest.raises(FieldModelError, match="igrf-extrapolated"):
+            igrf_eic(r_i, gmst, date)
+        b = igrf_eic(r_i, gmst, date, extrapolate=True)
+        assert _worst_vs_pyigrf14(r_i, gmst, b, date) < IGRF_TOL_NT
+    # continuity at the model's end, and identical to the plain model inside it
+    end = dt.datetime(2030, 1, 1)
+    np.testing.assert_array_equal(igrf_eic(r_i, gmst, end, extrapolate=True), igrf_eic(r_i, gmst, end))
+    inside = dt.datetime(2027, 3, 1)
+    np.testing.assert_array_equal(igrf_eic(r_i, gmst, inside, extrapolate=True), igrf_eic(r_i, gmst, inside))
+    # never before the first epoch
+    with pytest.raises(FieldModelError, match="1900-01-01"):
+        igrf_eic(r_i, gmst, dt.datetime(1899, 6, 1), extrapolate=True)
+
+
+@pytest.mark.filterwarnings("ignore::testbed.environment.StaleTLEWarning")  # the preset TLE is from 2017
+def test_field_model_scenario_field_selects_extrapolation_with_a_warning():
+    base = thesis(duration_s=120.0, start_jd=2463000.5)  # 2031-05-14, beyond IGRF-14
+    with pytest.raises(FieldModelError, match=r"^time\.start_jd: date 2031-05-14.*field_model"):
+        precompute(base)
+    s = base.replace(environment=dataclasses.replace(base.environment, field_model="igrf-extrapolated"))
+    with pytest.warns(FieldModelExtrapolationWarning, match=r"2031\.3.* 1\.3. years past .* \(2030\.0\)"):
+        env = precompute(s)
+    r_i, gmst = env.r_i_m[::30], env.gmst_rad[::30]
+    assert _worst_vs_pyigrf14(r_i, gmst, env.B_i_T[::30], env.igrf_date) < IGRF_TOL_NT
+    with pytest.raises(ScenarioError, match=r"environment\.field_model"):
+        EnvironmentConfig(field_model="wmm")
