@@ -16,7 +16,7 @@ is what the cubic Hermite interpolation of the dynamics' RK4 stages uses
   integrates with a point-mass Earth (``tests/test_dynamics.py`` reproduces its trajectory).
 * :class:`TabulatedOrbit` — an ephemeris given as arrays ``(t, r, v)`` (another simulator's output, a
   precise orbit product), interpolated by cubic Hermite between the samples: exact position and velocity
-  at the samples, error ~ Δt⁴ |r⁽⁴⁾| / 384 between them (≈ 3e-7 m at 10 s spacing in LEO).
+  at the samples, error ≤ Δt⁴ |r⁽⁴⁾| / 384 between them (0.27 mm at 10 s spacing in LEO, 3e-8 m at 1 s).
 
 Times are seconds from the run start; the absolute start (Julian date, whole part plus fraction) is
 passed to :meth:`Orbit.sample` for the sources that need it (SGP4) and is ignored by the others.
