@@ -17,8 +17,8 @@ Onboard dynamics model (thesis Eq 3.11 with N_c = N_m − N_w, SCENARIO.md "Thes
 
 with the commanded dipole ``m``, motor torque ``N_w``, the onboard field ``B_o`` and ω_o of the step start
 held over the step (and the attitude in the held torques too: it moves < 0.1° in a 1 s step).
-Compiled single-step twins of a :mod:`testbed` formula (gravity gradient, quaternion propagation, rotation
-vector) are checked against it in ``tests/test_estimators_kernels.py``.
+The single-step forms of :mod:`testbed` formulas (gravity gradient, quaternion propagation and normalisation,
+rotation vectors, skew) are testbed's own kernels (:mod:`testbed.kernels`), imported here.
 """
 
 from __future__ import annotations
@@ -43,6 +43,13 @@ def _jit(fn):
 _dcm = _tk.dcm_from_quat.py_func if _PURE else _tk.dcm_from_quat
 _qmul = _tk.quat_product.py_func if _PURE else _tk.quat_product
 _q_from_dcm = _tk.quat_from_dcm.py_func if _PURE else _tk.quat_from_dcm
+# formulas of testbed (one implementation each, testbed.kernels), re-exported under the names used here
+skew = _tk.skew.py_func if _PURE else _tk.skew
+rotvec_to_quat = _tk.rotvec_to_quat.py_func if _PURE else _tk.rotvec_to_quat
+quat_to_rotvec = _tk.quat_to_rotvec.py_func if _PURE else _tk.quat_to_rotvec
+quat_propagate = _tk.quat_propagate.py_func if _PURE else _tk.quat_propagate
+quat_normalize = _tk.quat_normalize.py_func if _PURE else _tk.quat_normalize
+gravity_gradient = _tk.gravity_gradient.py_func if _PURE else _tk.gravity_gradient
 
 LOSS_NONE = 0
 LOSS_HUBER = 1
@@ -91,19 +98,6 @@ def _cross(a, b):
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
     return out
-
-
-@_jit
-def skew(v):
-    """``[v×]`` with ``[v×] u = v × u``, shape (3, 3) (see ``testbed.attitude.skew``)."""
-    S = np.zeros((3, 3))
-    S[0, 1] = -v[2]
-    S[0, 2] = v[1]
-    S[1, 0] = v[2]
-    S[1, 2] = -v[0]
-    S[2, 0] = -v[1]
-    S[2, 1] = v[0]
-    return S
 
 
 @_jit
@@ -182,67 +176,7 @@ def _mmT(A, B):
     return C
 
 
-# --------------------------------------------------------------------------------- attitude (compiled twins)
-@_jit
-def rotvec_to_quat(t):
-    """Quaternion of a rotation vector (rad), see ``testbed.attitude.rotvec_to_quat``; shape (4,)."""
-    phi = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
-    half = 0.5 * phi
-    s = math.sin(half) / phi if phi > 1e-6 else 0.5 - phi * phi / 48.0
-    q = np.empty(4)
-    q[0] = s * t[0]
-    q[1] = s * t[1]
-    q[2] = s * t[2]
-    q[3] = math.cos(half)
-    return q
-
-
-@_jit
-def quat_to_rotvec(q):
-    """Rotation vector (rad, angle in [0, π]) of a quaternion, see ``testbed.attitude.quat_to_rotvec``."""
-    sg = -1.0 if q[3] < 0.0 else 1.0
-    v0, v1, v2, w = sg * q[0], sg * q[1], sg * q[2], sg * q[3]
-    s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    phi = 2.0 * math.atan2(s, w)
-    scale = phi / s if s > 1e-12 else 2.0
-    out = np.empty(3)
-    out[0] = scale * v0
-    out[1] = scale * v1
-    out[2] = scale * v2
-    return out
-
-
-@_jit
-def quat_propagate(q, w, dt):
-    """Closed form of thesis Eq 4.5 (rate held over ``dt``), see ``testbed.attitude.quat_propagate``."""
-    n = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    k = 0.5 * dt * n
-    s = math.sin(k) / n if n > 1e-12 else 0.5 * dt
-    c = math.cos(k)
-    q1, q2, q3, q4 = q[0], q[1], q[2], q[3]
-    wx, wy, wz = w[0], w[1], w[2]
-    out = np.empty(4)
-    out[0] = c * q1 + s * (wz * q2 - wy * q3 + wx * q4)
-    out[1] = c * q2 + s * (-wz * q1 + wx * q3 + wy * q4)
-    out[2] = c * q3 + s * (wy * q1 - wx * q2 + wz * q4)
-    out[3] = c * q4 + s * (-wx * q1 - wy * q2 - wz * q3)
-    nq = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3])
-    sg = -1.0 if out[3] < 0.0 else 1.0
-    for j in range(4):
-        out[j] = sg * out[j] / nq
-    return out
-
-
-@_jit
-def quat_normalize(q):
-    """Unit quaternion with ``q4 >= 0`` (in place and returned)."""
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    sg = -1.0 if q[3] < 0.0 else 1.0
-    for j in range(4):
-        q[j] = sg * q[j] / n
-    return q
-
-
+# --------------------------------------------------------------------------------- attitude
 @_jit
 def xi(q):
     """Ξ(q) (4, 3) of Markley & Crassidis Eq 2.88b: ``Ω(ω) q = Ξ(q) ω`` and ``δθ = 2 Ξ(q̂)ᵀ δq``."""
@@ -327,20 +261,6 @@ def tangent_nis(y, S, b):
 
 
 # --------------------------------------------------------------------------------- dynamics model
-@_jit
-def gravity_gradient(n, J, n_gg):
-    """Gravity-gradient torque ``3 n_gg² (n̂ × J n̂)`` (N·m), compiled twin of
-    ``testbed.disturbances.gravity_gradient_torque``: ``n_gg = sqrt(μ/r³)`` (rad/s,
-    ``testbed.disturbances.gravity_gradient_rate``; the thesis's Eq 3.18–3.19 writes ``ω_o``, the MEKF and the
-    factor graph use the onboard orbit radius, the thesis EKF ``ω_o``)."""
-    Jn = _mv(J, n)
-    t = _cross(n, Jn)
-    k = 3.0 * n_gg * n_gg
-    for j in range(3):
-        t[j] *= k
-    return t
-
-
 @_jit
 def held_torque(A, dipole_b, B_o, N_w, n_gg, J):
     """Torque held over the step (N·m, body): ``m × (A B_o) − N_w + 3 n_gg² (n̂ × J n̂)``, ``n̂ = A e₃``

@@ -2,7 +2,9 @@
 
 The vectorised functions of :mod:`testbed.attitude` and :mod:`testbed.disturbances` are the reference
 implementations; these compiled forms exist only because a numpy call on a 3-vector costs 1–30 µs
-(DESIGN.md, "Hot per-step code"). ``tests/test_kernels.py`` checks each against its reference.
+(DESIGN.md, "Hot per-step code"). ``tests/test_kernels.py`` checks each against its reference. testbed owns
+these physics kernels; the estimators' kernels (:mod:`estimators._kernels`) import them (their pure-Python
+backend takes each one's ``py_func``, so every kernel here calls no other compiled function).
 """
 
 from __future__ import annotations
@@ -12,7 +14,19 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["aero_torque", "dcm_from_quat", "hermite_position", "quat_from_dcm", "quat_product"]
+__all__ = [
+    "aero_torque",
+    "dcm_from_quat",
+    "gravity_gradient",
+    "hermite_position",
+    "quat_from_dcm",
+    "quat_normalize",
+    "quat_product",
+    "quat_propagate",
+    "quat_to_rotvec",
+    "rotvec_to_quat",
+    "skew",
+]
 
 
 @njit(cache=True)
@@ -103,3 +117,97 @@ def hermite_position(r0, v0, r1, v1, dt, tau, out):
     h11 = t3 - t2
     for j in range(3):
         out[j] = h00 * r0[j] + h10 * dt * v0[j] + h01 * r1[j] + h11 * dt * v1[j]
+
+
+@njit(cache=True)
+def skew(v):
+    """``[v×]`` with ``[v×] u = v × u``, shape (3, 3) (see ``attitude.skew``)."""
+    S = np.zeros((3, 3))
+    S[0, 1] = -v[2]
+    S[0, 2] = v[1]
+    S[1, 0] = v[2]
+    S[1, 2] = -v[0]
+    S[2, 0] = -v[1]
+    S[2, 1] = v[0]
+    return S
+
+
+@njit(cache=True)
+def rotvec_to_quat(t):
+    """Quaternion of a rotation vector (rad), shape (4,) (see ``attitude.rotvec_to_quat``)."""
+    phi = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    half = 0.5 * phi
+    s = math.sin(half) / phi if phi > 1e-6 else 0.5 - phi * phi / 48.0
+    q = np.empty(4)
+    q[0] = s * t[0]
+    q[1] = s * t[1]
+    q[2] = s * t[2]
+    q[3] = math.cos(half)
+    return q
+
+
+@njit(cache=True)
+def quat_to_rotvec(q):
+    """Rotation vector (rad, angle in [0, π]) of a quaternion, shape (3,) (see ``attitude.quat_to_rotvec``)."""
+    sg = -1.0 if q[3] < 0.0 else 1.0
+    v0, v1, v2, w = sg * q[0], sg * q[1], sg * q[2], sg * q[3]
+    s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    phi = 2.0 * math.atan2(s, w)
+    scale = phi / s if s > 1e-12 else 2.0
+    out = np.empty(3)
+    out[0] = scale * v0
+    out[1] = scale * v1
+    out[2] = scale * v2
+    return out
+
+
+@njit(cache=True)
+def quat_propagate(q, w, dt):
+    """Closed form of thesis Eq 4.5 (rate held over ``dt``), shape (4,) (see ``attitude.quat_propagate``)."""
+    n = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    k = 0.5 * dt * n
+    s = math.sin(k) / n if n > 1e-12 else 0.5 * dt
+    c = math.cos(k)
+    q1, q2, q3, q4 = q[0], q[1], q[2], q[3]
+    wx, wy, wz = w[0], w[1], w[2]
+    out = np.empty(4)
+    out[0] = c * q1 + s * (wz * q2 - wy * q3 + wx * q4)
+    out[1] = c * q2 + s * (-wz * q1 + wx * q3 + wy * q4)
+    out[2] = c * q3 + s * (wy * q1 - wx * q2 + wz * q4)
+    out[3] = c * q4 + s * (-wx * q1 - wy * q2 - wz * q3)
+    nq = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3])
+    sg = -1.0 if out[3] < 0.0 else 1.0
+    for j in range(4):
+        out[j] = sg * out[j] / nq
+    return out
+
+
+@njit(cache=True)
+def quat_normalize(q):
+    """Unit quaternion with ``q4 >= 0``, in place and returned (see ``attitude.quat_normalize``)."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sg = -1.0 if q[3] < 0.0 else 1.0
+    for j in range(4):
+        q[j] = sg * q[j] / n
+    return q
+
+
+@njit(cache=True)
+def gravity_gradient(n, J, n_gg):
+    """Gravity-gradient torque ``3 n_gg² (n̂ × J n̂)`` (N·m, body), shape (3,).
+
+    Thesis Eq 3.18–3.19; the compiled form of ``disturbances.gravity_gradient_torque`` with
+    ``n_gg = sqrt(μ/r³)`` (rad/s, ``disturbances.gravity_gradient_rate``; the thesis writes ``ω_o``). ``n`` is
+    the unit nadir (or zenith: the term is quadratic) in body, ``J`` (3, 3) the inertia.
+    """
+    jx = J[0, 0] * n[0] + J[0, 1] * n[1] + J[0, 2] * n[2]
+    jy = J[1, 0] * n[0] + J[1, 1] * n[1] + J[1, 2] * n[2]
+    jz = J[2, 0] * n[0] + J[2, 1] * n[1] + J[2, 2] * n[2]
+    t = np.empty(3)
+    t[0] = n[1] * jz - n[2] * jy
+    t[1] = n[2] * jx - n[0] * jz
+    t[2] = n[0] * jy - n[1] * jx
+    k = 3.0 * n_gg * n_gg
+    for j in range(3):
+        t[j] *= k
+    return t

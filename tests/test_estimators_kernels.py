@@ -217,21 +217,24 @@ def test_thesis_covariance_map_numerically():
     np.testing.assert_array_equal(T[3:, 4:], np.eye(3))
 
 
-def test_compiled_twins_match_testbed():
+def test_testbed_formulas_are_imported_not_copied():
+    """The attitude and gravity-gradient kernels are testbed's own (one implementation each, issue 20): the
+    compiled names are testbed.kernels' dispatchers, the pure-Python backend uses their py_func."""
+    from testbed import kernels as tk
+
+    pure = K.pure_python()
+    for name in ("skew", "rotvec_to_quat", "quat_to_rotvec", "quat_propagate", "quat_normalize", "gravity_gradient"):
+        assert getattr(K, name) is getattr(tk, name), name
+        assert getattr(pure, name) is getattr(tk, name).py_func, name
+    # (their formulas are checked against testbed.attitude / testbed.disturbances in tests/test_kernels.py)
+
+
+def test_estimator_only_formulas():
     rng = np.random.default_rng(0)
     for _ in range(20):
         q = att.quat_normalize(rng.standard_normal(4))
         w = rng.standard_normal(3) * 0.05
         v = rng.standard_normal(3)
-        t = rng.standard_normal(3) * 0.7
-        n = v / np.linalg.norm(v)
-        r = 6.9e6
-        np.testing.assert_allclose(K.gravity_gradient(n, J, np.sqrt(MU_EARTH_M3_S2 / r**3)),
-                                   gravity_gradient_torque(n, J, r), rtol=1e-12)
-        np.testing.assert_allclose(K.quat_propagate(q, w, 1.3), att.quat_propagate(q, w, 1.3), atol=1e-15)
-        np.testing.assert_allclose(K.rotvec_to_quat(t), att.rotvec_to_quat(t), atol=1e-15)
-        np.testing.assert_allclose(K.quat_to_rotvec(q), att.quat_to_rotvec(q), atol=1e-14)
-        np.testing.assert_allclose(K.skew(v), att.skew(v), atol=0.0)
         np.testing.assert_allclose(K.xi(q) @ w, att.omega_matrix(w) @ q, atol=1e-16)  # Ω(ω) q = Ξ(q) ω
         np.testing.assert_allclose(K.omega_dot(w, H0, v * 1e-3, J, JINV),
                                    JINV @ (v * 1e-3 - np.cross(w, J @ w + H0)), rtol=1e-12)

@@ -63,3 +63,37 @@ def test_hermite_kernel_matches_orbit_module():
     for tau in (0.0, 0.25, 0.5, 0.95, 1.0):
         kernels.hermite_position(r0, v0, r1, v1, 1.0, tau, out)
         np.testing.assert_allclose(out, hermite_interpolate(r0, v0, r1, v1, 1.0, tau)[0], rtol=1e-14, atol=1e-6)
+
+
+def test_attitude_and_gravity_gradient_kernels_match_their_references():
+    """The single-step kernels the estimators import (skew, rotation vectors, Eq 4.5 closed form, normalisation,
+    Eq 3.18 gravity gradient) equal the vectorised testbed formulas; and their py_func (the estimators'
+    pure-Python backend) gives the same numbers as the compiled code."""
+    from testbed.attitude import quat_propagate, quat_to_rotvec, rotvec_to_quat, skew
+    from testbed.disturbances import gravity_gradient_rate, gravity_gradient_torque
+
+    J = np.array([[0.4, 0.01, -0.02], [0.01, 0.45, 0.005], [-0.02, 0.005, 0.3]])
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        q = quat_normalize(rng.standard_normal(4))
+        w = rng.standard_normal(3) * 0.05
+        v = rng.standard_normal(3)
+        t = rng.standard_normal(3) * 0.7
+        n = v / np.linalg.norm(v)
+        r = rng.uniform(6.6e6, 7.4e6)
+        gg = kernels.gravity_gradient(n, J, gravity_gradient_rate(r))
+        np.testing.assert_allclose(gg, gravity_gradient_torque(n, J, r), rtol=1e-12)
+        np.testing.assert_allclose(kernels.quat_propagate(q, w, 1.3), quat_propagate(q, w, 1.3), atol=1e-15)
+        np.testing.assert_allclose(kernels.rotvec_to_quat(t), rotvec_to_quat(t), atol=1e-15)
+        np.testing.assert_allclose(kernels.quat_to_rotvec(q), quat_to_rotvec(q), atol=1e-14)
+        np.testing.assert_array_equal(kernels.skew(v), skew(v))
+        raw = -2.5 * q
+        np.testing.assert_allclose(kernels.quat_normalize(raw.copy()), quat_normalize(raw), atol=1e-16)
+        for name, args in (("gravity_gradient", (n, J, 1.1e-3)), ("quat_propagate", (q, w, 1.3)),
+                           ("rotvec_to_quat", (t,)), ("quat_to_rotvec", (q,))):
+            f = getattr(kernels, name)
+            np.testing.assert_array_equal(f(*args), f.py_func(*args))
+    # small-angle branches (series / limits)
+    np.testing.assert_allclose(kernels.rotvec_to_quat(np.array([1e-8, 0, 0])), rotvec_to_quat([1e-8, 0, 0]),
+                               atol=1e-16)
+    np.testing.assert_allclose(kernels.quat_propagate(q, np.zeros(3), 1.0), quat_normalize(q), atol=1e-16)
