@@ -3,13 +3,13 @@
 :func:`precompute` turns a :class:`testbed.scenario.Scenario` into an :class:`Environment`: arrays over the
 time grid ``t_s = k * dt_s`` (k = 0..N−1) from the run start (``time.start_jd``, default the TLE epoch),
 with the Julian date kept as whole part ``jd`` plus fraction ``fr``. Every model is vectorised over N
-(one SGP4 array call per orbit, one IGRF call per field model):
+(one SGP4 array call per orbit, the field on a node grid with cubic-spline interpolation):
 
 ========================  ====================================================================  ========
 field                     model (module)                                                        shape
 ========================  ====================================================================  ========
-``r_i_m, v_i_m_s``        SGP4 of the truth TLE, EIC = TEME, m and m/s (:mod:`.orbit`)           (N, 3)
-``rdot_i_m_s``            derivative of the SGP4 position (for :meth:`Environment.orbit_at`)     (N, 3)
+``r_i_m, v_i_m_s``        truth orbit source (default SGP4 of the TLE), EIC, m, m/s (below)     (N, 3)
+``rdot_i_m_s``            derivative of the position (for :meth:`Environment.orbit_at`)          (N, 3)
 ``A_oi``                  EIC → ORC, thesis Eq 3.6 (:func:`testbed.frames.orc_dcm`)              (N, 3, 3)
 ``omega_o_rad_s``         orbit rate ``|r × v|/|r|²`` (:func:`testbed.frames.orbit_rate`)         (N,)
 ``gmst_rad``              Greenwich mean sidereal time, IAU-82 (:mod:`.magnetic`)                (N,)
@@ -21,12 +21,16 @@ field                     model (module)                                        
 ``B_i_T``                 truth field: IGRF to ``igrf_truth_max_degree`` (+ external), EIC, T     (N, 3)
 ``altitude_m``            ``|r| − R_E``, spherical Earth (:mod:`.atmosphere`)                     (N,)
 ``density_kg_m3``         exponential atmosphere, halved in eclipse if configured                 (N,)
-``r_i_ref_m, v_i_ref_m_s``  onboard orbit (SGP4 of the onboard TLE)                              (N, 3)
+``r_i_ref_m, v_i_ref_m_s``  onboard orbit (the truth's, or SGP4 of the onboard TLE)             (N, 3)
 ``A_oi_ref``              EIC → ORC of the onboard orbit                                          (N, 3, 3)
 ``omega_o_ref_rad_s``     onboard orbit rate                                                      (N,)
 ``sun_o_ref``             unit sun direction from the onboard position, onboard ORC               (N, 3)
 ``mag_o_ref_T``           IGRF to ``igrf_onboard_max_degree`` at the onboard position, ORC, T     (N, 3)
 ========================  ====================================================================  ========
+
+Orbit: ``precompute(scenario, orbit=...)`` takes any :class:`.orbit_source.Orbit` — :class:`SGP4Orbit` (the
+default, from ``orbit.tle_line1/2``; a :class:`StaleTLEWarning` when the run starts more than 30 days from the TLE
+epoch), :class:`TwoBodyOrbit`, :class:`TabulatedOrbit` (arrays, cubic Hermite) — and ``onboard_orbit=...``.
 
 Choices (each a scenario field, see DESIGN.md "Truth and onboard models"):
 
@@ -36,7 +40,11 @@ Choices (each a scenario field, see DESIGN.md "Truth and onboard models"):
   sensors; the penumbra lasts 8.35 s per crossing in the thesis orbit, half of it outside the cylindrical
   boundary, so the conical eclipse is ~8 s longer per orbit.
 * ``environment.igrf_truth_max_degree`` (None = 13) and ``igrf_onboard_max_degree`` (10): both fields are
-  evaluated with the coefficients of the run's **start date** (< 0.4 nT/day drift).
+  evaluated with the coefficients of the run's **start date** (< 0.4 nT/day drift), on the same orbit from one
+  Legendre evaluation, every 30 s with cubic-spline interpolation (≤ 0.1 nT, :mod:`.magnetic`).
+* ``environment.field_model``: ``"igrf"`` raises :class:`FieldModelError` outside IGRF's validity;
+  ``"igrf-extrapolated"`` extrapolates the last model's secular variation past its end, with a
+  :class:`FieldModelExtrapolationWarning` naming the years.
 * ``environment.external_field_nT > 0`` adds :func:`.magnetic.external_field_eic` to the truth only, drawn
   from ``numpy.random.default_rng(SeedSequence(scenario.seed, spawn_key=(EXTERNAL_FIELD_STREAM,)))`` — a
   child stream of the scenario seed reserved for it, so it never shares draws with other consumers.
@@ -45,8 +53,8 @@ Choices (each a scenario field, see DESIGN.md "Truth and onboard models"):
   same on both sides (their errors, 0.01° and 0.3°, are below the sensor noise that matters).
 
 Every array is checked finite (:class:`EnvironmentPrecomputeError` names the field and the first bad step)
-and stored read-only. Cost: 0.2–0.3 s per orbit (5,671 steps) on 2 cores, ~90 % of it the two IGRF calls;
-linear in N (``python -m benchmarks.environment``).
+and stored read-only. Cost: ~0.1 s per orbit (5,671 steps) on 2 cores, linear in N
+(``python -m benchmarks.environment``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Geomagnetic field: IGRF (current generation, IGRF-14) through ``ppigrf``, in EIC tesla.
+"""Geomagnetic field: IGRF (current generation, IGRF-14, the coefficient file ``ppigrf`` ships), in EIC tesla.
 
 Chain (thesis §3.2.3; Eq 3.3–3.5 for the Earth rotation):
 
@@ -7,22 +7,29 @@ Chain (thesis §3.2.3; Eq 3.3–3.5 for the Earth rotation):
    Earth rotation); polar motion and the equation of the equinoxes are neglected (TEME's x axis is the
    mean-equinox direction, so GMST is the right angle for TEME → pseudo-Earth-fixed).
 2. EFC Cartesian → geocentric spherical (r km, colatitude θ°, east longitude φ°).
-3. **One** ``ppigrf.igrf_gc(r, θ, φ, date, max_degree=...)`` call for all positions (it re-reads its
-   coefficient file on every call; runs longer than :data:`IGRF_CHUNK_SIZE` steps are split into chunks
-   to bound memory): (B_r, B_θ, B_φ) in nT (up, south, east).
+3. Spherical-harmonic synthesis (B_r, B_θ, B_φ) in nT (up, south, east): ppigrf's own formulas and Legendre
+   functions (``ppigrf.get_legendre``), with the coefficient table read **once per process** by ppigrf's reader
+   (``ppigrf.read_shc``, cached; ``ppigrf.igrf_gc`` itself re-reads the file on every call) and several
+   truncation degrees (truth 13, onboard 10) from one Legendre evaluation (:func:`igrf_eic_degrees`). Equal to
+   ``ppigrf.igrf_gc`` to < 1e-6 nT.
 4. Back to EFC Cartesian, then EIC, in tesla.
+
+Along an orbit (:func:`igrf_eic_interpolated`, what :func:`testbed.environment.precompute` uses) the field is
+evaluated at nodes every :data:`IGRF_NODE_SPACING_S` = 30 s and interpolated by a cubic spline in time, with a
+midpoint check that refines the grid where the orbit's field varies faster: ≤ 0.093 nT from the dense
+evaluation on the thesis orbit (bound 1 nT, issue 16), ~15× fewer evaluations.
 
 The coefficients are evaluated at **one date per call**: :func:`testbed.environment.precompute` passes the
 run's start date. The main field drifts by < 0.4 nT/day, i.e. < 1 nT over a 30-orbit (2-day) run, far below
-the magnetometer noise (1e-2 of ~40 µT ≈ 400 nT).
+the magnetometer noise (1e-2 of ~40 µT ≈ 400 nT). Between the file's 5-yearly epochs the coefficients are
+linear in time (ppigrf's interpolation).
 
-Truncation: ``ppigrf.igrf_gc`` takes ``max_degree`` (1–13) and simply drops the terms of higher degree;
-the truth uses the full degree 13, the onboard model degree 10 (thesis; SCENARIO.md: ~11 nT median,
-~31 nT max difference in LEO).
-
-Validity: the date must lie inside the coefficient file ppigrf ships (IGRF-14: 1900.0–2030.0, read from the
-file itself); outside it :class:`FieldModelError` names the field (ppigrf itself only prints a warning).
-Accuracy: within 1 nT of ``pyIGRF14`` (an independent port of the official synthesis code) at LEO points
+Validity: the date must lie inside the coefficient file (IGRF-14: 1900.0–2030.0, read from the file itself);
+outside it :class:`FieldModelError` names the field (ppigrf itself only prints a warning). With
+``extrapolate=True`` (scenario ``environment.field_model = "igrf-extrapolated"``) dates after the end continue
+the last model's secular variation linearly (:func:`field_coefficients`), with a
+:class:`FieldModelExtrapolationWarning` naming the years. Accuracy: within 1 nT of ``pyIGRF14`` (an independent
+port of the official synthesis code) at LEO points, inside the validity and for the extrapolation to 2035
 (``tests/test_environment_magnetic.py``).
 """
 
@@ -59,9 +66,8 @@ __all__ = [
     "warn_if_extrapolated",
 ]
 
-#: Positions per ``ppigrf.igrf_gc`` call: ppigrf holds several (n_positions × 208) float arrays at once
-#: (~1.9 GB for 30 orbits in one call), so longer runs are split into chunks of this size (one orbit of
-#: 5,671 steps is one call); each further chunk costs one more coefficient-file read (~30 ms).
+#: Positions per synthesis chunk: the synthesis holds several (n_positions × 104) float arrays and ppigrf's
+#: Legendre functions (n_positions × 196) at once, so long runs are evaluated in chunks of this size.
 IGRF_CHUNK_SIZE = 20_000
 #: Colatitude is kept this far (deg) from the poles, where ppigrf divides B_φ by sin θ (≈ 1 cm at LEO).
 POLE_GUARD_DEG = 1e-7
@@ -173,7 +179,7 @@ def warn_if_extrapolated(
         warnings.warn(
             f"{name}: the run ({y0:.2f}–{y1:.2f}) lies up to {y1 - y_hi:.2f} years past the end of the IGRF "
             f"model ({y_hi:.1f}); the field is the last model's secular variation extrapolated linearly "
-            "(environment.field_model = 'igrf-extrapolated'), accurate to ~5–20 nT per year of extrapolation",
+            "(environment.field_model = 'igrf-extrapolated'), uncertain by ~10–20 nT per year of extrapolation",
             FieldModelExtrapolationWarning,
             stacklevel=3,
         )
@@ -217,7 +223,8 @@ def field_coefficients(
     dates after the last epoch continue the last interval's line, i.e. the last model's **secular variation
     extrapolated linearly** — the official synthesis code's own rule up to 5 years past the model
     (``pyIGRF14`` computes it to 2035.0 with a warning); its error grows with the secular acceleration
-    (typically 5–20 nT per year of extrapolation in LEO, Alken et al. 2021, IGRF-13 evaluation). Dates
+    (the predictive SV of an IGRF generation is uncertain by of order 10–20 nT/yr at the surface, less at LEO
+    altitude; Alken et al. 2021, "International Geomagnetic Reference Field: the thirteenth generation"). Dates
     before the first epoch (1900) are never extrapolated.
 
     Raises
