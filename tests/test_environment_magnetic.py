@@ -182,6 +182,9 @@ def test_synthesis_equals_ppigrf_and_reads_the_file_once(monkeypatch):
     both = igrf_eic_degrees(r_i, gmst, date, (None, 10))
     np.testing.assert_allclose(both[0], igrf_eic(r_i, gmst, date), rtol=0, atol=1e-18)
     np.testing.assert_allclose(both[1], igrf_eic(r_i, gmst, date, 10), rtol=0, atol=1e-18)
+    same = igrf_eic_degrees(r_i, gmst, date, (13, None))  # identical models: evaluated once, shared
+    assert same[0] is same[1]
+    np.testing.assert_array_equal(same[0], both[0])
     # the coefficient file is read once per process: no ppigrf read in further evaluations or a precompute
     calls = []
     monkeypatch.setattr(ppigrf.ppigrf, "read_shc", lambda *a, **k: calls.append(a))

@@ -303,12 +303,13 @@ def igrf_eic_degrees(
     The coefficient table is read once per process, the coefficients are evaluated once at ``date`` (one
     date for all positions, :func:`field_coefficients`), and the Legendre functions once for all degrees
     (a degree-``d`` truncation drops the terms of degree > d, as ``ppigrf.igrf_gc(max_degree=d)``).
-    ``None`` in ``degrees`` is the file's full degree (13). Positions are processed in chunks of
-    :data:`IGRF_CHUNK_SIZE` to bound memory.
+    ``None`` in ``degrees`` is the file's full degree (13); equal degrees are evaluated once and share one
+    array. Positions are processed in chunks of :data:`IGRF_CHUNK_SIZE` to bound memory.
     """
     fn = str(coeff_fn or ppigrf.ppigrf.shc_fn)
     n_max, _, _ = _shc_header(fn)
-    degs = tuple(_check_degree(n_max if d is None else d, n_max) for d in degrees)
+    asked = tuple(_check_degree(n_max if d is None else d, n_max) for d in degrees)
+    degs = tuple(sorted(set(asked)))  # equal degrees (truth = onboard model) are evaluated once
     g, h = field_coefficients(date, fn, extrapolate=extrapolate, name=name)
     c = _coefficients(fn)
     r_i = np.asarray(r_i_m, dtype=np.float64).reshape(-1, 3)
@@ -332,7 +333,7 @@ def igrf_eic_degrees(
             axis=-1,
         )
         out.append(np.einsum("nji,nj->ni", A_fi, b_f) * 1e-9)
-    return out
+    return [out[degs.index(d)] for d in asked]
 
 
 def igrf_eic(
