@@ -144,5 +144,9 @@ def test_precompute_with_a_two_body_orbit():
     # an explicit onboard orbit (e.g. orbit-knowledge error)
     env2 = precompute(base, orbit=orbit, onboard_orbit=sat_orbit)
     np.testing.assert_array_equal(env2.r_i_ref_m, sgp.r_i_m)
+    # arrays are accepted as they are by propagate: a (t, r, v) table (Hermite between its samples)
+    rows = np.r_[0 : env.n : 10, env.n - 1]
+    env3 = precompute(base, orbit=(env.t_s[rows], ref.r[rows], ref.v[rows]))
+    assert np.linalg.norm(env3.r_i_m - env.r_i_m, axis=1).max() < HERMITE_10S_TOL_M
     with pytest.raises(OrbitError, match=r"orbit\.table"):
         precompute(base, orbit=TabulatedOrbit(ref.r[:2, 0] * 0 + [0.0, 1.0], ref.r[:2], ref.v[:2]))

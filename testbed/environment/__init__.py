@@ -62,6 +62,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +96,7 @@ from testbed.environment.orbit_source import (
     StaleTLEWarning,
     TabulatedOrbit,
     TwoBodyOrbit,
+    as_orbit,
 )
 from testbed.environment.sun import sun_position_eic
 from testbed.frames import normalize, orbit_rate, orc_dcm
@@ -116,6 +118,7 @@ __all__ = [
     "TLEError",
     "TabulatedOrbit",
     "TwoBodyOrbit",
+    "as_orbit",
     "n_steps",
     "precompute",
     "start_time",
@@ -291,8 +294,8 @@ class _Timer:
 def precompute(
     scenario: Scenario,
     *,
-    orbit: Orbit | None = None,
-    onboard_orbit: Orbit | None = None,
+    orbit: Orbit | tuple | Callable | None = None,
+    onboard_orbit: Orbit | tuple | Callable | None = None,
     timings: dict[str, float] | None = None,
 ) -> Environment:
     """Compute the whole environment of a scenario, vectorised over all N steps.
@@ -300,9 +303,10 @@ def precompute(
     Parameters
     ----------
     scenario : testbed.scenario.Scenario
-    orbit : testbed.environment.orbit_source.Orbit, optional
+    orbit : testbed.environment.orbit_source.Orbit, (t_s, r, v) tuple or callable, optional
         The truth orbit. ``None`` = SGP4 of the scenario's TLE (``orbit.tle_line1/2``). Any other source
-        (:class:`.orbit_source.TwoBodyOrbit`, :class:`.orbit_source.TabulatedOrbit`, ...) replaces it; the run
+        (:class:`.orbit_source.TwoBodyOrbit`, :class:`.orbit_source.TabulatedOrbit`, arrays or a function
+        ``t -> (r, v)``, :func:`.orbit_source.as_orbit`) replaces it; the run
         still starts at ``time.start_jd`` (default the scenario TLE's epoch), which dates the sun, moon,
         Earth rotation and field model, and the run length in orbits uses the source's period.
     onboard_orbit : Orbit, optional
@@ -341,9 +345,9 @@ def precompute(
     env_cfg = scenario.environment
     dt_s = float(scenario.time.dt_s)
     sat = _truth_sat(scenario)
-    truth_orbit = SGP4Orbit(scenario.orbit.tle_line1, scenario.orbit.tle_line2) if orbit is None else orbit
-    if not isinstance(truth_orbit, Orbit):
-        raise TypeError(f"precompute: orbit must be a testbed.environment.Orbit, got {type(orbit).__name__}")
+    truth_orbit = SGP4Orbit(scenario.orbit.tle_line1, scenario.orbit.tle_line2) if orbit is None else as_orbit(orbit)
+    if onboard_orbit is not None:
+        onboard_orbit = as_orbit(onboard_orbit)
     n = n_steps(scenario, sat, period_s=None if orbit is None else truth_orbit.period_s())
     jd0, fr0 = start_time(scenario, sat)
     t_s = np.arange(n, dtype=np.float64) * dt_s

@@ -288,7 +288,8 @@ class TabulatedOrbit(Orbit):
         span = max(1.0, abs(hi))
         if np.any(t < lo - 1e-9 * span) or np.any(t > hi + 1e-9 * span):
             raise OrbitError(
-                f"orbit.table: times {t.min()!r}..{t.max()!r} s leave the table's range {lo!r}..{hi!r} s"
+                f"orbit.table: times {float(t.min())!r}..{float(t.max())!r} s leave the table's range "
+                f"{float(lo)!r}..{float(hi)!r} s"
             )
         k = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, self.t.shape[0] - 2)
         dt = self.t[k + 1] - self.t[k]
