@@ -30,7 +30,8 @@ from sklearn.base import BaseEstimator
 
 from fdir.features import FeatureMismatchError
 
-__all__ = ["FdirComponent", "NotFittedError", "Online"]
+__all__ = ["FdirComponent", "NotFittedError", "Online", "Preset", "SupervisedMeta", "clone_seeded", "compiled_forest",
+           "final_step"]
 
 
 class NotFittedError(RuntimeError):
@@ -166,3 +167,148 @@ class Online:
         """The component's batch decisions on an (N, d) array of the pipeline's features."""
         Z = X if self.map_ is None else X[:, self.map_]
         return self.component.predict(Z)
+
+
+# ---------------------------------------------------------------------------------------------- meta-estimators
+def final_step(model: Any) -> Any:
+    """The last step of a scikit-learn ``Pipeline`` (the model itself otherwise)."""
+    steps = getattr(model, "steps", None)
+    return steps[-1][1] if steps else model
+
+
+def clone_seeded(estimator: Any, seed: int, who: str, needs: Sequence[str] = ("fit",)) -> Any:
+    """A clone of ``estimator`` (scikit-learn ``clone``) whose unset ``random_state`` parameters are ``seed``.
+
+    Parameters
+    ----------
+    estimator : object
+        The model given to a meta-detector or meta-isolator (``estimator=...``); never modified.
+    seed : int
+        Given to every ``random_state`` parameter (also nested: ``svc__random_state``) that is ``None``, so a
+        fit is deterministic without overriding a seed the caller chose (as ``sklearn.ensemble`` seeds its
+        base estimators).
+    who : str
+        Name used in the error message (``"ClassifierDetector.estimator"``).
+    needs : sequence of str
+        Methods the estimator must have.
+    """
+    from sklearn.base import clone
+
+    if estimator is None:
+        raise ValueError(f"{who}: required (a scikit-learn style model, e.g. RandomForestClassifier())")
+    missing = [m for m in needs if not callable(getattr(estimator, m, None))]
+    if missing:
+        raise TypeError(f"{who}: {type(estimator).__name__} has no {', '.join(missing)}()")
+    model = clone(estimator)
+    if hasattr(model, "get_params"):
+        unset = {k: int(seed) for k, v in model.get_params(deep=True).items()
+                 if (k == "random_state" or k.endswith("__random_state")) and v is None}
+        if unset:
+            model.set_params(**unset)
+    return model
+
+
+def compiled_forest(model: Any) -> Any:
+    """The compiled per-sample form (:class:`fdir._trees.CompiledForest`) of a fitted single-output decision
+    tree, random forest or extra-trees classifier given bare (not inside a ``Pipeline``); ``None`` for any other
+    model (it is then scored by its own ``predict_proba``)."""
+    from sklearn.ensemble import ExtraTreesClassifier, RandomForestClassifier
+    from sklearn.tree import DecisionTreeClassifier
+
+    if not isinstance(model, DecisionTreeClassifier | RandomForestClassifier | ExtraTreesClassifier):
+        return None
+    if getattr(model, "n_outputs_", 1) != 1:
+        return None
+    from fdir._trees import CompiledForest
+
+    return CompiledForest.from_sklearn(model)
+
+
+class SupervisedMeta:
+    """What the classifier meta-detector and meta-isolator share: their parameters and the checked start of
+    ``fit`` (mixed in before :class:`FdirComponent`; the parameters are documented on the concrete classes)."""
+
+    def __init__(self, estimator: Any = None, max_train: int = 1_000_000, random_state: int = 0,
+                 columns: Any = None) -> None:
+        self.estimator = estimator
+        self.max_train = max_train
+        self.random_state = random_state
+        self.columns = columns
+
+    def _fit_inputs(self, X: Any, y: Any, dtype: Any, needs_y: str) -> tuple[Any, np.ndarray, np.ndarray]:
+        """(seeded clone of ``estimator``, used columns (n, m), ``y`` as ``dtype`` (n,)), checked."""
+        who = type(self).__name__
+        if y is None:
+            raise ValueError(f"{who}.fit: {needs_y}")
+        model = clone_seeded(self.estimator, self.random_state, f"{who}.estimator", ("fit", "predict"))
+        Z = self._resolve_columns(X)  # type: ignore[attr-defined]
+        yy = np.asarray(y).astype(dtype)
+        if yy.shape != (len(Z),):
+            raise ValueError(f"{who}.fit: y must have shape ({len(Z)},), got {yy.shape}")
+        return model, Z, yy
+
+
+def _import(path: str) -> Any:
+    import importlib
+
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+class Preset:
+    """A named configuration of a meta-detector or meta-isolator, as the registries hold them.
+
+    ``Preset(ClassifierDetector, "sklearn.tree:DecisionTreeClassifier", max_depth=5)()`` is
+    ``ClassifierDetector(estimator=DecisionTreeClassifier(max_depth=5))``. Calling a preset with keyword
+    overrides sends the meta class's own parameters (``max_train``, ``columns``, …) to it and every other one
+    to the wrapped model: ``DETECTORS["rf"](n_estimators=50, max_train=10_000)``.
+
+    Parameters
+    ----------
+    meta : type
+        The meta class (:class:`fdir.detectors.ClassifierDetector`, :class:`fdir.detectors.OutlierDetector`,
+        :class:`fdir.isolators.ClassifierIsolator`).
+    estimator : str or callable
+        The wrapped model's class as ``"module:Class"`` (imported on first call, so the registry stays cheap to
+        import) or any callable returning a model.
+    scaled : bool
+        Wrap the model as ``make_pipeline(StandardScaler(), model)`` (distance- and kernel-based models).
+    meta_params : dict, optional
+        Parameters of the meta class that differ from its defaults.
+    **estimator_params
+        Parameters of the wrapped model.
+    """
+
+    def __init__(self, meta: type, estimator: Any, *, scaled: bool = False, meta_params: dict[str, Any] | None = None,
+                 **estimator_params: Any) -> None:
+        self.meta = meta
+        self.estimator = estimator
+        self.scaled = scaled
+        self.meta_params = dict(meta_params or {})
+        self.estimator_params = estimator_params
+
+    def make_estimator(self, **params: Any) -> Any:
+        """A new wrapped model with the preset's parameters updated by ``params``."""
+        factory = _import(self.estimator) if isinstance(self.estimator, str) else self.estimator
+        model = factory(**{**self.estimator_params, **params})
+        if self.scaled:
+            from sklearn.pipeline import make_pipeline
+            from sklearn.preprocessing import StandardScaler
+
+            model = make_pipeline(StandardScaler(), model)
+        return model
+
+    def __call__(self, **params: Any) -> Any:
+        own = set(self.meta._get_param_names())
+        meta_kw = {**self.meta_params, **{k: v for k, v in params.items() if k in own}}
+        inner = {k: v for k, v in params.items() if k not in own}
+        if "estimator" in meta_kw:
+            if inner:
+                raise TypeError(f"{self.meta.__name__}: estimator= given, so {sorted(inner)} are not parameters of it")
+            return self.meta(**meta_kw)
+        return self.meta(estimator=self.make_estimator(**inner), **meta_kw)
+
+    def __repr__(self) -> str:
+        est = self.estimator if isinstance(self.estimator, str) else getattr(self.estimator, "__name__", "?")
+        args = ", ".join(f"{k}={v!r}" for k, v in self.estimator_params.items())
+        return f"Preset({self.meta.__name__}, {est}({args}){', scaled' if self.scaled else ''})"

@@ -4,31 +4,35 @@ Every detector has ``fit(X, y=None)``, ``score_samples(X)`` (anomaly score, **hi
 opposite sign of sklearn's outlier detectors), ``decision_function(X) = score_samples(X) − threshold_``
 (> 0 flags), ``predict(X)`` (0/1) and the online ``update(x, k) -> bool`` (see :mod:`fdir._base`).
 
-=====================  ===================================================================================
-detector               method
-=====================  ===================================================================================
-``Chi2Gate``           model-based baseline: the sum of the per-sensor NIS (2 dof per direction sensor) of
-                       one step, or its sum over the last N steps, against the χ² quantile
-                       ``χ²_{1−α}(dof)`` at the design false-alarm rate α (``scipy.stats.chi2``); score
-                       ``−ln P(χ²_dof > NIS)`` (closed form for even dof, :mod:`fdir._chi2`)
-``IsolationForest``    Liu, Ting & Zhou (2008): mean path length to isolate a point in random axis-aligned
-                       splits, ``s = 2^{−E h(x)/c(n)}`` (thesis Eq 8.2–8.4)
-``ExtendedIF``         Hariri, Kind & Brunner (2021): random hyperplane cuts (``ndim >= 2``; isotree)
-``LocalOutlierFactor`` Breunig et al. (2000): local reachability density relative to the k neighbours' (thesis
-                       Eq 6.1–6.3), ``novelty=True``
-``OneClassSVM``        Schölkopf et al. (2001): the support of the nominal data in an RBF feature space
-``DecisionTree``       CART with the Gini index (thesis Eq 8.1), depths 5/10/20/100 as the thesis
-``RandomForest``       Breiman (2001): bagged CART trees with random feature subsets
-``SVM``                RBF support-vector classifier (Cortes & Vapnik 1995) on standardised features
-``Simulated``          reads the label and reports it correctly with probability ``accuracy`` (seeded)
-``Perfect``            reads the label (oracle; reference cases only)
-=====================  ===================================================================================
+Two meta-detectors take any model (scikit-learn's meta-estimator convention, as ``sklearn.multiclass``: the
+model is a parameter, cloned in ``fit``, the fitted one exposed as ``estimator_``); the registry
+(:mod:`fdir.registry`) holds the named presets of the thesis and the literature built from them.
 
-The unsupervised detectors fit on nominal rows only (``y == 0`` when ``y`` is given), with one model per phase
+========================  ================================================================================
+detector                  method
+========================  ================================================================================
+``Chi2Gate``              model-based baseline: the sum of the per-sensor NIS (2 dof per direction sensor) of
+                          one step, or its sum over the last N steps, against the χ² quantile
+                          ``χ²_{1−α}(dof)`` at the design false-alarm rate α (``scipy.stats.chi2``); score
+                          ``−ln P(χ²_dof > NIS)`` (closed form for even dof, :mod:`fdir._chi2`)
+``OutlierDetector``       any novelty detector with ``fit`` and ``score_samples`` or ``decision_function``,
+                          fitted on nominal rows: presets ``iforest`` (Liu, Ting & Zhou 2008, thesis
+                          Eq 8.2–8.4), ``eif`` (Hariri, Kind & Brunner 2021, isotree), ``lof`` (Breunig et
+                          al. 2000, thesis Eq 6.1–6.3, ``novelty=True``), ``ocsvm`` (Schölkopf et al. 2001)
+``ClassifierDetector``    any scikit-learn classifier, supervised: presets ``dt-5/10/20/100`` (CART with the
+                          Gini index, thesis Eq 8.1, the thesis's depths), ``rf`` (Breiman 2001), ``svm``
+                          (RBF SVC, Cortes & Vapnik 1995, on standardised features)
+``SimulatedDetector``     reads the label and reports it correctly with probability ``accuracy`` (seeded)
+``PerfectDetector``       reads the label (oracle; reference cases only)
+========================  ================================================================================
+
+The outlier detectors fit on nominal rows only (``y == 0`` when ``y`` is given), with one model per phase
 (eclipse / sunlit, thesis §6.1) when ``split_phase``; their threshold is the ``1 − false_alarm_rate`` quantile
 of the scores of a held-out calibration part of the nominal rows, so every detector is tuned to the same
-design false-alarm rate as the χ² gate. Distance-based models (LOF, one-class SVM, SVM) standardise their
-inputs first.
+design false-alarm rate as the χ² gate. The distance- and kernel-based presets (LOF, one-class SVM, SVM)
+standardise their inputs first (``make_pipeline(StandardScaler(), model)``). Online, a bare decision tree /
+random forest / extra-trees classifier, isolation forest or (scaled) LOF is scored by a compiled per-sample
+form (:mod:`fdir._trees`, :mod:`fdir._neighbours`); any other model by its batch method on one row.
 """
 
 from __future__ import annotations
@@ -42,22 +46,17 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from fdir._base import FdirComponent
+from fdir._base import FdirComponent, SupervisedMeta, clone_seeded, compiled_forest, final_step
 from fdir._chi2 import chi2_logsf
 from fdir.features import FeatureMismatchError
 from testbed.interfaces import DIRECTION_SENSORS
 
 __all__ = [
     "Chi2Gate",
-    "DecisionTreeDetector",
+    "ClassifierDetector",
     "Detector",
-    "ExtendedIsolationForestDetector",
-    "IsolationForestDetector",
-    "LOFDetector",
-    "OneClassSVMDetector",
+    "OutlierDetector",
     "PerfectDetector",
-    "RandomForestDetector",
-    "SVMDetector",
     "SimulatedDetector",
     "import_isotree",
 ]
@@ -68,12 +67,12 @@ MIN_PHASE_ROWS = 200
 
 
 def import_isotree() -> Any:
-    """The optional ``isotree`` package, or an ImportError saying how to install it."""
+    """The optional ``isotree`` package, or an ImportError saying how to install it (the ``eif`` preset)."""
     try:
         import isotree
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "ExtendedIsolationForestDetector needs the optional package 'isotree' (Extended Isolation Forest): "
+            "the eif detector (Extended Isolation Forest) needs the optional package 'isotree': "
             "pip install 'attitude-fdir-testbed[fdir]' or pip install isotree (it builds from source, "
             "~10 min on 2 cores)") from exc
     return isotree
@@ -182,17 +181,99 @@ class Chi2Gate(Detector):
         return bool(nis > self.isf_[int(round(dof * self.dof_factor_))])
 
 
-# ============================================================================================== unsupervised
-class _NoveltyDetector(Detector):
-    """Fits on nominal rows, one model per phase, threshold from held-out nominal scores."""
+# ============================================================================================== meta-detectors
+def _raw_scorer(model: Any, higher_is_anomalous: bool | None, who: str) -> tuple[str, float]:
+    """The scoring method of a fitted outlier model and the sign that makes its score higher = more anomalous.
 
-    @abc.abstractmethod
-    def _make(self, seed: int) -> Any:
-        """Implemented by every concrete subclass."""
+    ``score_samples`` when the model has it, else ``decision_function``. scikit-learn's outlier detectors score
+    higher = more normal (sign −1); PyOD's (``decision_scores_`` after fit) and isotree's score higher = more
+    anomalous (+1). ``higher_is_anomalous`` overrides; a model of neither kind needs it stated.
+    """
+    method = "score_samples" if callable(getattr(model, "score_samples", None)) else "decision_function"
+    if not callable(getattr(model, method, None)):
+        raise TypeError(f"{who}: {type(model).__name__} has neither score_samples() nor decision_function()")
+    if higher_is_anomalous is None:
+        final = final_step(model)
+        if type(final).__module__.split(".")[0] == "sklearn":
+            higher_is_anomalous = False
+        elif hasattr(final, "decision_scores_"):  # PyOD's BaseDetector contract
+            higher_is_anomalous = True
+        else:
+            raise ValueError(f"{who}: cannot tell the sign of {type(final).__name__}.{method}; give "
+                             "higher_is_anomalous=True (higher = more anomalous, PyOD/isotree) or False (sklearn)")
+    return method, (1.0 if higher_is_anomalous else -1.0)
 
-    @abc.abstractmethod
-    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
-        """Raw anomaly score of the model (higher = more anomalous)."""
+
+def _compiled_outlier(model: Any) -> Any:
+    """A cheap per-sample scorer (higher = more anomalous) of a fitted sklearn IsolationForest or
+    (StandardScaler +) LocalOutlierFactor (:mod:`fdir._neighbours`); None for any other model."""
+    from sklearn.ensemble import IsolationForest
+    from sklearn.neighbors import LocalOutlierFactor
+    from sklearn.preprocessing import StandardScaler
+
+    from fdir._neighbours import CompiledIsolationForest, CompiledLOF
+
+    steps = [s for _, s in model.steps] if hasattr(model, "steps") else [model]
+    if len(steps) == 1 and isinstance(steps[0], IsolationForest):
+        return CompiledIsolationForest.from_sklearn(steps[0]).score
+    scaler_ok = len(steps) == 1 or (len(steps) == 2 and isinstance(steps[0], StandardScaler))
+    if scaler_ok and isinstance(steps[-1], LocalOutlierFactor) and getattr(steps[-1], "novelty", False):
+        if getattr(steps[-1], "metric", "minkowski") in ("minkowski", "euclidean") and getattr(steps[-1], "p", 2) == 2:
+            return CompiledLOF.from_sklearn(model).lof
+    return None
+
+
+class OutlierDetector(Detector):
+    """Any outlier (novelty) detector as a binary anomaly detector: fitted on nominal rows, thresholded at the
+    design false-alarm rate.
+
+    The wrapped model needs ``fit(X)`` and ``score_samples(X)`` or ``decision_function(X)`` (scikit-learn's
+    IsolationForest, LocalOutlierFactor(novelty=True), OneClassSVM, EllipticEnvelope; PyOD models; isotree;
+    a ``Pipeline`` ending in one). ``fit`` clones it once per phase (eclipse / sunlit, thesis §6.1, when
+    ``split_phase``), fits each clone on that phase's nominal rows (``y == 0`` when ``y`` is given) except a
+    held-out calibration share, and sets each phase's threshold to the ``1 − false_alarm_rate`` quantile of the
+    held-out scores. A phase with fewer than ``MIN_PHASE_ROWS`` nominal rows uses a model of all nominal rows.
+
+    Parameters
+    ----------
+    estimator : object
+        The unfitted outlier model (never modified; cloned in ``fit``).
+    higher_is_anomalous : bool or None
+        Sign of the model's score; None: scikit-learn models score higher = more normal, PyOD models (they
+        have ``decision_scores_``) higher = more anomalous, others must say.
+    false_alarm_rate : float
+        Design probability of flagging a nominal step (threshold quantile on held-out nominal rows).
+    split_phase : bool
+        One model per phase (needs an ``eclipse`` column).
+    max_train : int
+        At most this many nominal rows per phase for fitting.
+    calibration_fraction : float
+        Share of the nominal rows held out to set the threshold.
+    random_state : int
+        Seeds the calibration split and every ``random_state`` of the model left at ``None``.
+    columns : names / patterns or None
+
+    Attributes
+    ----------
+    estimators_ : dict of int to object
+        The fitted model of each phase (0 sunlit or all rows, 1 eclipse).
+    estimator_ : object
+        ``estimators_[0]``, the fitted model of the sunlit phase (of all rows without ``split_phase``).
+    thresholds_ : dict of int to float
+        Raw-score threshold of each phase.
+    """
+
+    def __init__(self, estimator: Any = None, higher_is_anomalous: bool | None = None,
+                 false_alarm_rate: float = 0.01, split_phase: bool = True, max_train: int = 50_000,
+                 calibration_fraction: float = 0.2, random_state: int = 0, columns: Any = None) -> None:
+        self.estimator = estimator
+        self.higher_is_anomalous = higher_is_anomalous
+        self.false_alarm_rate = false_alarm_rate
+        self.split_phase = split_phase
+        self.max_train = max_train
+        self.calibration_fraction = calibration_fraction
+        self.random_state = random_state
+        self.columns = columns
 
     def _phase_of(self, X: Any) -> np.ndarray | None:
         if not self.split_phase:
@@ -206,21 +287,28 @@ class _NoveltyDetector(Detector):
             arr = arr[None]
         return arr[:, self.phase_idx_] > 0.5
 
-    def fit(self, X: Any, y: Any = None) -> _NoveltyDetector:
-        alpha = _check_rate(f"{type(self).__name__}.false_alarm_rate", self.false_alarm_rate)
+    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
+        """Score of a fitted model, higher = more anomalous, shape (n,)."""
+        return self.sign_ * np.asarray(getattr(model, self.method_)(np.ascontiguousarray(Z, dtype=float)),
+                                       dtype=float)
+
+    def fit(self, X: Any, y: Any = None) -> OutlierDetector:
+        who = type(self).__name__
+        alpha = _check_rate(f"{who}.false_alarm_rate", self.false_alarm_rate)
         cal = self.calibration_fraction
         if not (isinstance(cal, int | float) and 0.0 < cal < 1.0):
-            raise ValueError(f"{type(self).__name__}.calibration_fraction: must be in (0, 1), got {cal!r}")
+            raise ValueError(f"{who}.calibration_fraction: must be in (0, 1), got {cal!r}")
+        clone_seeded(self.estimator, 0, f"{who}.estimator")  # validate before any work
         Z = self._resolve_columns(X)
         names = list(self.feature_names_in_)
         if self.split_phase:
             if "eclipse" not in names:
-                raise FeatureMismatchError(f"{type(self).__name__}.split_phase: needs an 'eclipse' column")
+                raise FeatureMismatchError(f"{who}.split_phase: needs an 'eclipse' column")
             self.phase_idx_ = names.index("eclipse")
         phase = self._phase_of(X)
         nominal = np.ones(len(Z), dtype=bool) if y is None else (np.asarray(y).astype(int) == 0)
         rng = np.random.default_rng(self.random_state)
-        self.models_: dict[int, Any] = {}
+        self.estimators_: dict[int, Any] = {}
         self.thresholds_: dict[int, float] = {}
         self.shared_phases_: list[int] = []
         for p in ((0, 1) if self.split_phase else (0,)):
@@ -230,24 +318,22 @@ class _NoveltyDetector(Detector):
                 self.shared_phases_.append(p)
             rows = Z[sel]
             if len(rows) < MIN_PHASE_ROWS:
-                raise ValueError(f"{type(self).__name__}.fit: only {len(rows)} nominal rows (need {MIN_PHASE_ROWS})")
+                raise ValueError(f"{who}.fit: only {len(rows)} nominal rows (need {MIN_PHASE_ROWS})")
             order = rng.permutation(len(rows))
             n_cal = max(1, int(round(cal * len(rows))))
             cal_rows = rows[order[:n_cal]]
-            fit_rows = rows[order[n_cal:]]
-            if len(fit_rows) > self.max_train:
-                fit_rows = fit_rows[: self.max_train]
-            model = self._make(int(rng.integers(2**31 - 1)))
-            model.fit(fit_rows)
-            self.models_[p] = model
+            fit_rows = rows[order[n_cal:]][: self.max_train]
+            model = clone_seeded(self.estimator, int(rng.integers(2**31 - 1)), f"{who}.estimator")
+            model.fit(np.ascontiguousarray(fit_rows, dtype=float))
+            if p == 0:
+                self.method_, self.sign_ = _raw_scorer(model, self.higher_is_anomalous, f"{who}.estimator")
+            self.estimators_[p] = model
             self.thresholds_[p] = float(np.quantile(self._raw(model, cal_rows), 1.0 - alpha))
+        self.estimator_ = self.estimators_[0]
         self.threshold_ = 0.0
-        self.compiled_ = {p: self._compile(m) for p, m in self.models_.items()}
+        self.compiled_ = {p: (_compiled_outlier(m) if self.method_ == "score_samples" else None)
+                          for p, m in self.estimators_.items()}
         return self
-
-    def _compile(self, model: Any) -> Any:
-        """A cheap per-sample scorer of a fitted model (None: use the batch method on one row)."""
-        return None
 
     def update(self, x: np.ndarray, k: int) -> bool:
         p = int(x[self.phase_idx_] > 0.5) if self.split_phase else 0
@@ -261,172 +347,15 @@ class _NoveltyDetector(Detector):
         phase = self._phase_of(X)
         out = np.empty(len(Z))
         if phase is None:
-            out[:] = self._raw(self.models_[0], Z) - self.thresholds_[0]
+            out[:] = self._raw(self.estimators_[0], Z) - self.thresholds_[0]
             return out
         for p in (0, 1):
             sel = phase == bool(p)
             if sel.any():
-                out[sel] = self._raw(self.models_[p], Z[sel]) - self.thresholds_[p]
+                out[sel] = self._raw(self.estimators_[p], Z[sel]) - self.thresholds_[p]
         return out
 
 
-class IsolationForestDetector(_NoveltyDetector):
-    """Isolation Forest (Liu et al. 2008; thesis Eq 8.2–8.4) on nominal data; score ``−score_samples``.
-
-    Parameters
-    ----------
-    n_estimators, max_samples : sklearn ``IsolationForest`` parameters.
-    false_alarm_rate : float
-        Design false-alarm rate (threshold quantile on held-out nominal rows).
-    split_phase : bool
-        One forest per phase (eclipse / sunlit).
-    max_train : int
-        At most this many nominal rows per phase for fitting.
-    calibration_fraction : float
-        Share of the nominal rows held out to set the threshold.
-    random_state : int
-    columns : names / patterns or None
-    """
-
-    def __init__(self, n_estimators: int = 100, max_samples: Any = "auto", false_alarm_rate: float = 0.01,
-                 split_phase: bool = True, max_train: int = 50_000, calibration_fraction: float = 0.2,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.n_estimators = n_estimators
-        self.max_samples = max_samples
-        self.false_alarm_rate = false_alarm_rate
-        self.split_phase = split_phase
-        self.max_train = max_train
-        self.calibration_fraction = calibration_fraction
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self, seed: int) -> Any:
-        from sklearn.ensemble import IsolationForest
-
-        return IsolationForest(n_estimators=self.n_estimators, max_samples=self.max_samples, random_state=seed)
-
-    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
-        return -model.score_samples(Z)
-
-    def _compile(self, model: Any) -> Any:
-        from fdir._neighbours import CompiledIsolationForest
-
-        return CompiledIsolationForest.from_sklearn(model).score
-
-
-class ExtendedIsolationForestDetector(_NoveltyDetector):
-    """Extended Isolation Forest (Hariri et al. 2021) through ``isotree`` (optional; imported lazily).
-
-    Parameters
-    ----------
-    ndim : int
-        Dimensions of each random hyperplane (>= 2: extended; 1 would be the plain forest).
-    ntrees, sample_size : isotree parameters.
-    Other parameters as :class:`IsolationForestDetector`.
-    """
-
-    def __init__(self, ndim: int = 2, ntrees: int = 100, sample_size: int = 256, false_alarm_rate: float = 0.01,
-                 split_phase: bool = True, max_train: int = 50_000, calibration_fraction: float = 0.2,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.ndim = ndim
-        self.ntrees = ntrees
-        self.sample_size = sample_size
-        self.false_alarm_rate = false_alarm_rate
-        self.split_phase = split_phase
-        self.max_train = max_train
-        self.calibration_fraction = calibration_fraction
-        self.random_state = random_state
-        self.columns = columns
-
-    def fit(self, X: Any, y: Any = None) -> ExtendedIsolationForestDetector:
-        if not (isinstance(self.ndim, int) and self.ndim >= 2):
-            raise ValueError(f"ExtendedIsolationForestDetector.ndim: must be an integer >= 2, got {self.ndim!r}")
-        import_isotree()
-        return super().fit(X, y)
-
-    def _make(self, seed: int) -> Any:
-        isotree = import_isotree()
-        return isotree.IsolationForest(ndim=self.ndim, ntrees=self.ntrees, sample_size=self.sample_size,
-                                       random_seed=seed, nthreads=1, missing_action="fail")
-
-    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
-        return np.asarray(model.predict(np.ascontiguousarray(Z, dtype=float), output="score"), dtype=float)
-
-
-class LOFDetector(_NoveltyDetector):
-    """Local outlier factor (Breunig et al. 2000; thesis Eq 6.1–6.3), ``novelty=True``, standardised inputs.
-
-    Parameters
-    ----------
-    n_neighbors : int
-        ``MinPts``.
-    max_train : int
-        Nominal rows per phase kept as the reference set (neighbour queries cost grows with it).
-    Other parameters as :class:`IsolationForestDetector`.
-    """
-
-    def __init__(self, n_neighbors: int = 20, false_alarm_rate: float = 0.01, split_phase: bool = True,
-                 max_train: int = 10_000, calibration_fraction: float = 0.2, random_state: int = 0,
-                 columns: Any = None) -> None:
-        self.n_neighbors = n_neighbors
-        self.false_alarm_rate = false_alarm_rate
-        self.split_phase = split_phase
-        self.max_train = max_train
-        self.calibration_fraction = calibration_fraction
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self, seed: int) -> Any:
-        from sklearn.neighbors import LocalOutlierFactor
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-
-        return make_pipeline(StandardScaler(), LocalOutlierFactor(n_neighbors=self.n_neighbors, novelty=True))
-
-    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
-        return -model.score_samples(Z)
-
-    def _compile(self, model: Any) -> Any:
-        from fdir._neighbours import CompiledLOF
-
-        return CompiledLOF.from_sklearn(model).lof
-
-
-class OneClassSVMDetector(_NoveltyDetector):
-    """One-class SVM (Schölkopf et al. 2001), RBF kernel, standardised inputs; score ``−decision_function``.
-
-    Parameters
-    ----------
-    nu, gamma : sklearn ``OneClassSVM`` parameters.
-    max_train : int
-        Nominal rows per phase for fitting (the fit is quadratic in it).
-    Other parameters as :class:`IsolationForestDetector`.
-    """
-
-    def __init__(self, nu: float = 0.01, gamma: Any = "scale", false_alarm_rate: float = 0.01,
-                 split_phase: bool = True, max_train: int = 5_000, calibration_fraction: float = 0.2,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.nu = nu
-        self.gamma = gamma
-        self.false_alarm_rate = false_alarm_rate
-        self.split_phase = split_phase
-        self.max_train = max_train
-        self.calibration_fraction = calibration_fraction
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self, seed: int) -> Any:
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-        from sklearn.svm import OneClassSVM
-
-        return make_pipeline(StandardScaler(), OneClassSVM(nu=self.nu, gamma=self.gamma))
-
-    def _raw(self, model: Any, Z: np.ndarray) -> np.ndarray:
-        return -model.decision_function(Z)
-
-
-# ============================================================================================== supervised
 def _subsample(y: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarray:
     """Indices of a class-stratified random subsample of at most ``n_max`` rows (all rows if fewer)."""
     n = len(y)
@@ -441,144 +370,62 @@ def _subsample(y: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarra
     return np.sort(np.concatenate(out))
 
 
-class _SupervisedDetector(Detector):
-    """A binary classifier; score = probability of the anomalous class (threshold 0.5)."""
+class ClassifierDetector(SupervisedMeta, Detector):
+    """Any scikit-learn classifier as a binary anomaly detector (supervised: 0 nominal, 1 anomalous).
 
-    @abc.abstractmethod
-    def _make(self) -> Any:
-        """Implemented by every concrete subclass."""
+    ``fit`` clones ``estimator`` and fits the clone on a class-stratified seeded subsample of at most
+    ``max_train`` rows. The score is the probability of class 1 (threshold 0.5) when the model has
+    ``predict_proba``, else its ``decision_function`` (threshold 0, e.g. an SVC without probabilities). A bare
+    decision tree, random forest or extra-trees classifier is compiled for the per-step ``update``
+    (:mod:`fdir._trees`, exactly its ``predict_proba``).
 
-    def fit(self, X: Any, y: Any = None) -> _SupervisedDetector:
-        if y is None:
-            raise ValueError(f"{type(self).__name__}.fit: supervised, needs labels y")
-        Z = self._resolve_columns(X)
-        yy = np.asarray(y).astype(np.int64)
-        if yy.shape != (len(Z),):
-            raise ValueError(f"{type(self).__name__}.fit: y must have shape ({len(Z)},), got {yy.shape}")
+    Parameters
+    ----------
+    estimator : classifier
+        The unfitted model (never modified), e.g. ``DecisionTreeClassifier(max_depth=5)`` (thesis Eq 8.1),
+        ``RandomForestClassifier()``, ``make_pipeline(StandardScaler(), SVC())``, ``KNeighborsClassifier()``.
+    max_train : int
+        Rows used for fitting at most.
+    random_state : int
+        Seeds the subsample and every ``random_state`` of the model left at ``None``.
+    columns : names / patterns or None
+
+    Attributes
+    ----------
+    estimator_ : classifier
+        The fitted clone.
+    """
+
+    def fit(self, X: Any, y: Any = None) -> ClassifierDetector:
+        who = type(self).__name__
+        model, Z, yy = self._fit_inputs(X, y, np.int64, "supervised, needs labels y")
         if len(np.unique(yy)) < 2:
-            raise ValueError(f"{type(self).__name__}.fit: needs both nominal (0) and anomalous (1) rows")
-        rng = np.random.default_rng(self.random_state)
-        idx = _subsample(yy, self.max_train, rng)
-        self.model_ = self._make()
-        self.model_.fit(Z[idx], yy[idx])
-        self.threshold_ = 0.5
-        self._compile()
+            raise ValueError(f"{who}.fit: needs both nominal (0) and anomalous (1) rows")
+        idx = _subsample(yy, self.max_train, np.random.default_rng(self.random_state))
+        model.fit(Z[idx], yy[idx])
+        self.estimator_ = model
+        self.classes_ = np.asarray(model.classes_)
+        if callable(getattr(model, "predict_proba", None)):
+            self.response_, self.threshold_ = "predict_proba", 0.5
+            self.compiled_ = compiled_forest(model)
+        elif callable(getattr(model, "decision_function", None)):
+            self.response_, self.threshold_ = "decision_function", 0.0
+            self.compiled_ = None
+        else:
+            raise TypeError(f"{who}.estimator: {type(model).__name__} has neither predict_proba() nor "
+                            "decision_function()")
         return self
-
-    def _compile(self) -> None:
-        """Prepare a cheap per-step form (tree ensembles)."""
 
     def score_samples(self, X: Any) -> np.ndarray:
         Z = self._select(X)
-        return self.model_.predict_proba(Z)[:, 1]
-
-
-class _TreeDetector(_SupervisedDetector):
-    def _compile(self) -> None:
-        from fdir._trees import CompiledForest
-
-        self.compiled_ = CompiledForest.from_sklearn(self.model_)
+        if self.response_ == "predict_proba":
+            return self.estimator_.predict_proba(Z)[:, int(np.flatnonzero(self.classes_ == 1)[0])]
+        return np.asarray(self.estimator_.decision_function(Z), dtype=float)
 
     def update(self, x: np.ndarray, k: int) -> bool:
+        if self.compiled_ is None:
+            return super().update(x, k)
         return bool(self.compiled_.proba1(np.asarray(x, dtype=float)[self.columns_idx_]) > self.threshold_)
-
-
-class DecisionTreeDetector(_TreeDetector):
-    """CART decision tree (Gini index, thesis Eq 8.1).
-
-    Parameters
-    ----------
-    max_depth : int or None
-        Tree depth (the thesis compared 5, 10, 20 and 100).
-    class_weight : sklearn ``class_weight``.
-    max_train : int
-        Rows used for fitting at most (class-stratified seeded subsample).
-    random_state : int
-    columns : names / patterns or None
-    """
-
-    def __init__(self, max_depth: int | None = 10, class_weight: Any = None, max_train: int = 1_000_000,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.max_depth = max_depth
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self) -> Any:
-        from sklearn.tree import DecisionTreeClassifier
-
-        return DecisionTreeClassifier(max_depth=self.max_depth, class_weight=self.class_weight,
-                                      random_state=self.random_state)
-
-
-class RandomForestDetector(_TreeDetector):
-    """Random forest (Breiman 2001).
-
-    Parameters
-    ----------
-    n_estimators, max_depth, min_samples_leaf, class_weight : sklearn ``RandomForestClassifier`` parameters.
-    max_train, random_state, columns : as :class:`DecisionTreeDetector`.
-    n_jobs : int
-        Threads for fitting and batch prediction (results do not depend on it).
-    """
-
-    def __init__(self, n_estimators: int = 100, max_depth: int | None = None, min_samples_leaf: int = 1,
-                 class_weight: Any = None, max_train: int = 200_000, random_state: int = 0,
-                 columns: Any = None, n_jobs: int = 1) -> None:
-        self.n_estimators = n_estimators
-        self.max_depth = max_depth
-        self.min_samples_leaf = min_samples_leaf
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-        self.n_jobs = n_jobs
-
-    def _make(self) -> Any:
-        from sklearn.ensemble import RandomForestClassifier
-
-        return RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
-                                      min_samples_leaf=self.min_samples_leaf, class_weight=self.class_weight,
-                                      random_state=self.random_state, n_jobs=self.n_jobs)
-
-
-class SVMDetector(_SupervisedDetector):
-    """RBF support-vector classifier on standardised features; score = signed margin (threshold 0).
-
-    Parameters
-    ----------
-    C, gamma, class_weight : sklearn ``SVC`` parameters.
-    max_train : int
-        Rows used for fitting (class-stratified seeded subsample; the fit is quadratic in it).
-    random_state, columns : as :class:`DecisionTreeDetector`.
-    """
-
-    def __init__(self, C: float = 1.0, gamma: Any = "scale", class_weight: Any = None, max_train: int = 5_000,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.C = C
-        self.gamma = gamma
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self) -> Any:
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-        from sklearn.svm import SVC
-
-        return make_pipeline(StandardScaler(), SVC(C=self.C, gamma=self.gamma, class_weight=self.class_weight,
-                                                   random_state=self.random_state))
-
-    def fit(self, X: Any, y: Any = None) -> SVMDetector:
-        super().fit(X, y)
-        self.threshold_ = 0.0
-        return self
-
-    def score_samples(self, X: Any) -> np.ndarray:
-        Z = self._select(X)
-        return self.model_.decision_function(Z)
 
 
 # ============================================================================================== references
@@ -679,3 +526,23 @@ class SimulatedDetector(_ReferenceDetector):
         lab = self._labels()
         flip = np.random.default_rng(self.random_state).random(len(lab)) >= a
         self.decisions_ = lab ^ flip
+
+
+def extended_isolation_forest(ndim: int = 2, ntrees: int = 100, sample_size: int = 256, **params: Any) -> Any:
+    """An unfitted ``isotree.IsolationForest`` with random hyperplane cuts (Hariri et al. 2021; the ``eif``
+    preset), single-threaded and refusing missing values; ImportError with install instructions without isotree.
+
+    Parameters
+    ----------
+    ndim : int
+        Dimensions of each random hyperplane (>= 2: extended; 1 would be the plain forest).
+    ntrees, sample_size : int
+        isotree parameters.
+    **params
+        Any other isotree parameter.
+    """
+    if not (isinstance(ndim, int) and ndim >= 2):
+        raise ValueError(f"eif.ndim: must be an integer >= 2, got {ndim!r}")
+    isotree = import_isotree()
+    kw: dict[str, Any] = {"nthreads": 1, "missing_action": "fail", **params}
+    return isotree.IsolationForest(ndim=ndim, ntrees=ntrees, sample_size=sample_size, **kw)

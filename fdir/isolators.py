@@ -8,9 +8,10 @@ detector decides whether something is wrong; the isolator, which).
 ==========================  ===========================================================================
 isolator                    method
 ==========================  ===========================================================================
-``DecisionTreeIsolator``    CART multi-class tree on the features (thesis ch. 9)
-``RandomForestIsolator``    random forest (Breiman 2001)
-``SVMIsolator``             RBF SVC on standardised features (one-vs-one)
+``ClassifierIsolator``      any scikit-learn classifier (meta-estimator: ``estimator=``, cloned in ``fit``,
+                            fitted one in ``estimator_``); presets ``dt`` (CART, thesis ch. 9), ``rf``
+                            (random forest, Breiman 2001), ``svm`` (RBF SVC on standardised features,
+                            one-vs-one)
 ``LargestNIS``              model-based: the direction sensor with the most significant windowed NIS
                             (smallest ``P(χ²_dof > NIS_w)``)
 ``SolutionSeparation``      model-based, RAIM-style (Brown 1992; Blanch et al. 2012 for solution separation):
@@ -34,7 +35,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from fdir._base import FdirComponent
+from fdir._base import FdirComponent, SupervisedMeta, compiled_forest, final_step
 from fdir._chi2 import chi2_logsf, chi2_logsf_scalar
 from fdir.detectors import _steps_of, _subsample
 from fdir.features import FeatureMismatchError
@@ -42,12 +43,10 @@ from fdir.labels import NOMINAL
 from testbed.interfaces import DIRECTION_SENSORS
 
 __all__ = [
-    "DecisionTreeIsolator",
+    "ClassifierIsolator",
     "Isolator",
     "LargestNIS",
     "PerfectIsolator",
-    "RandomForestIsolator",
-    "SVMIsolator",
     "SimulatedIsolator",
     "SolutionSeparation",
 ]
@@ -68,49 +67,66 @@ class Isolator(FdirComponent):
 
 
 # ============================================================================================== learned
-class _LearnedIsolator(Isolator):
-    @abc.abstractmethod
-    def _make(self) -> Any:
-        """Implemented by every concrete subclass."""
+class ClassifierIsolator(SupervisedMeta, Isolator):
+    """Any scikit-learn classifier as a multi-class isolator, trained on the anomalous rows only.
 
-    def fit(self, X: Any, y: Any = None) -> _LearnedIsolator:
-        if y is None:
-            raise ValueError(f"{type(self).__name__}.fit: needs target classes y")
-        Z = self._resolve_columns(X)
-        yy = np.asarray(y).astype(str)
-        if yy.shape != (len(Z),):
-            raise ValueError(f"{type(self).__name__}.fit: y must have shape ({len(Z)},), got {yy.shape}")
+    ``fit`` drops the nominal rows, clones ``estimator`` and fits the clone on a class-stratified seeded
+    subsample of at most ``max_train`` rows (with a single target class there is nothing to learn: that class is
+    returned). A bare decision tree, random forest or extra-trees classifier is compiled for the per-step
+    ``update`` (:mod:`fdir._trees`).
+
+    Parameters
+    ----------
+    estimator : classifier
+        The unfitted model (never modified), e.g. ``DecisionTreeClassifier(max_depth=10)`` (thesis ch. 9),
+        ``RandomForestClassifier()``, ``make_pipeline(StandardScaler(), SVC())`` (one-vs-one).
+    max_train : int
+        Anomalous rows used at most.
+    random_state, columns : as :class:`fdir.detectors.ClassifierDetector`.
+
+    Attributes
+    ----------
+    estimator_ : classifier
+        The fitted clone (left unfitted when ``single_class_`` is set).
+    classes_ : ndarray of object
+        The target classes seen in training.
+    """
+
+    def fit(self, X: Any, y: Any = None) -> ClassifierIsolator:
+        who = type(self).__name__
+        model, Z, yy = self._fit_inputs(X, y, str, "needs target classes y")
         keep = yy != NOMINAL
         if not keep.any():
-            raise ValueError(f"{type(self).__name__}.fit: no anomalous rows (every y is 'nominal')")
+            raise ValueError(f"{who}.fit: no anomalous rows (every y is 'nominal')")
         Z, yy = Z[keep], yy[keep]
-        rng = np.random.default_rng(self.random_state)
-        idx = _subsample(yy, self.max_train, rng)
-        self.model_ = self._make()
+        idx = _subsample(yy, self.max_train, np.random.default_rng(self.random_state))
+        self.estimator_ = model
+        self.compiled_ = None
         if len(np.unique(yy[idx])) == 1:
-            self.single_class_ = str(yy[idx][0])  # one target only: nothing to learn
+            self.single_class_: str | None = str(yy[idx][0])  # one target only: nothing to learn
         else:
             self.single_class_ = None
-            self.model_.fit(Z[idx], yy[idx])
+            model.fit(Z[idx], yy[idx])
+            self.compiled_ = compiled_forest(model)
         self.classes_ = np.unique(yy[idx]).astype(object)
-        self._compile()
         return self
-
-    def _compile(self) -> None:
-        self.compiled_ = None
 
     def predict(self, X: Any) -> np.ndarray:
         Z = self._select(X)
         if self.single_class_ is not None:
             return np.full(len(Z), self.single_class_, dtype=object)
-        return np.asarray(self.model_.predict(Z), dtype=object)
+        return np.asarray(self.estimator_.predict(Z), dtype=object)
 
     def predict_proba(self, X: Any) -> np.ndarray:
-        """Class probabilities (n, n_classes) in the order of ``classes_``."""
+        """Class probabilities (n, n_classes) in the order of ``classes_`` (AttributeError if the model has
+        none, e.g. an SVC without probability calibration)."""
         Z = self._select(X)
         if self.single_class_ is not None:
             return np.ones((len(Z), 1))
-        return self.model_.predict_proba(Z)
+        if not callable(getattr(self.estimator_, "predict_proba", None)):
+            raise AttributeError(f"{type(self).__name__}: {type(final_step(self.estimator_)).__name__} has no "
+                                 "predict_proba")
+        return self.estimator_.predict_proba(Z)
 
     def update(self, x: np.ndarray, k: int) -> str | None:
         if self.single_class_ is not None:
@@ -119,104 +135,6 @@ class _LearnedIsolator(Isolator):
             p = self.compiled_.proba(np.asarray(x, dtype=float)[self.columns_idx_])
             return str(self.compiled_.classes[int(np.argmax(p))])
         return super().update(x, k)
-
-
-class _TreeIsolator(_LearnedIsolator):
-    def _compile(self) -> None:
-        from fdir._trees import CompiledForest
-
-        self.compiled_ = None if self.single_class_ is not None else CompiledForest.from_sklearn(self.model_)
-
-
-class DecisionTreeIsolator(_TreeIsolator):
-    """CART multi-class decision tree.
-
-    Parameters
-    ----------
-    max_depth : int or None
-    class_weight : sklearn ``class_weight``
-    max_train : int
-        Anomalous rows used at most (class-stratified seeded subsample).
-    random_state : int
-    columns : names / patterns or None
-    """
-
-    def __init__(self, max_depth: int | None = 10, class_weight: Any = None, max_train: int = 1_000_000,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.max_depth = max_depth
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self) -> Any:
-        from sklearn.tree import DecisionTreeClassifier
-
-        return DecisionTreeClassifier(max_depth=self.max_depth, class_weight=self.class_weight,
-                                      random_state=self.random_state)
-
-
-class RandomForestIsolator(_TreeIsolator):
-    """Random-forest multi-class isolator.
-
-    Parameters
-    ----------
-    n_estimators, max_depth, min_samples_leaf, class_weight : sklearn ``RandomForestClassifier`` parameters.
-    max_train, random_state, columns : as :class:`DecisionTreeIsolator`.
-    n_jobs : int
-        Threads for fitting and batch prediction (results do not depend on it).
-    """
-
-    def __init__(self, n_estimators: int = 100, max_depth: int | None = None, min_samples_leaf: int = 1,
-                 class_weight: Any = None, max_train: int = 200_000, random_state: int = 0,
-                 columns: Any = None, n_jobs: int = 1) -> None:
-        self.n_estimators = n_estimators
-        self.max_depth = max_depth
-        self.min_samples_leaf = min_samples_leaf
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-        self.n_jobs = n_jobs
-
-    def _make(self) -> Any:
-        from sklearn.ensemble import RandomForestClassifier
-
-        return RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
-                                      min_samples_leaf=self.min_samples_leaf, class_weight=self.class_weight,
-                                      random_state=self.random_state, n_jobs=self.n_jobs)
-
-
-class SVMIsolator(_LearnedIsolator):
-    """RBF support-vector multi-class isolator on standardised features.
-
-    Parameters
-    ----------
-    C, gamma, class_weight : sklearn ``SVC`` parameters.
-    max_train : int
-        Anomalous rows used at most (the fit is quadratic in it).
-    random_state, columns : as :class:`DecisionTreeIsolator`.
-    """
-
-    def __init__(self, C: float = 1.0, gamma: Any = "scale", class_weight: Any = None, max_train: int = 5_000,
-                 random_state: int = 0, columns: Any = None) -> None:
-        self.C = C
-        self.gamma = gamma
-        self.class_weight = class_weight
-        self.max_train = max_train
-        self.random_state = random_state
-        self.columns = columns
-
-    def _make(self) -> Any:
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-        from sklearn.svm import SVC
-
-        return make_pipeline(StandardScaler(), SVC(C=self.C, gamma=self.gamma, class_weight=self.class_weight,
-                                                   random_state=self.random_state))
-
-    def predict_proba(self, X: Any) -> np.ndarray:
-        raise AttributeError("SVMIsolator has no predict_proba (SVC without probability calibration)")
 
 
 # ============================================================================================== model-based

@@ -24,7 +24,8 @@ from fdir.features import FeatureExtractor, FeatureMismatchError
 __all__ = ["DataMismatchError", "describe_difference", "load_model", "save_model"]
 
 FORMAT = "fdir-model"
-FORMAT_VERSION = 1
+#: 2: detectors and isolators are the meta classes (``ClassifierDetector(estimator=...)``, …).
+FORMAT_VERSION = 2
 
 
 class DataMismatchError(ValueError):
@@ -105,7 +106,11 @@ def load_model(path: str | Path, features: Any = None, data_hash: str | None = N
     """
     import joblib
 
-    bundle = joblib.load(path)
+    try:
+        bundle = joblib.load(path)
+    except (AttributeError, ModuleNotFoundError) as exc:
+        raise ValueError(f"{path}: saved by another version of fdir (its classes no longer exist: {exc}); "
+                         "retrain it (python -m fdir.train)") from exc
     if not (isinstance(bundle, dict) and bundle.get("format") == FORMAT):
         raise ValueError(f"{path}: not an fdir model file")
     if bundle.get("version") != FORMAT_VERSION:

@@ -1,9 +1,12 @@
 """Registries of the FDIR plug-ins: ``DETECTORS``, ``ISOLATORS``, ``RECOVERY_POLICIES``, ``FEATURE_BLOCKS``.
 
-Each maps a name to a factory (a class or a ``functools.partial`` of one) called with keyword overrides:
-``DETECTORS["dt-10"]()`` or ``DETECTORS["rf"](n_estimators=50)``. Reference entries (``perfect``,
-``simulated``) need the run's ground truth as their first argument (``labels=`` / ``targets=``); they are
-listed in ``REFERENCE``. The common tests (``tests/test_fdir_contract.py``) run over every entry.
+Each maps a name to a factory (a class, a ``functools.partial`` of one, or a :class:`fdir._base.Preset` of a
+meta-detector / meta-isolator around a named scikit-learn model) called with keyword overrides:
+``DETECTORS["dt-10"]()`` or ``DETECTORS["rf"](n_estimators=50)``. Any other model plugs in without a
+registry entry: ``ClassifierDetector(estimator=ExtraTreesClassifier())``, ``OutlierDetector(estimator=...)``.
+Reference entries (``perfect``, ``simulated``) need the run's ground truth as their first argument
+(``labels=`` / ``targets=``); they are listed in ``REFERENCE``.
+The common tests (``tests/test_fdir_contract.py``) run over every entry.
 """
 
 from __future__ import annotations
@@ -12,53 +15,57 @@ from collections.abc import Callable
 from functools import partial
 from typing import Any
 
+from fdir._base import Preset
 from fdir.detectors import (
     Chi2Gate,
-    DecisionTreeDetector,
-    ExtendedIsolationForestDetector,
-    IsolationForestDetector,
-    LOFDetector,
-    OneClassSVMDetector,
+    ClassifierDetector,
+    OutlierDetector,
     PerfectDetector,
-    RandomForestDetector,
     SimulatedDetector,
-    SVMDetector,
+    extended_isolation_forest,
 )
 from fdir.features import FEATURE_BLOCKS
 from fdir.isolators import (
-    DecisionTreeIsolator,
+    ClassifierIsolator,
     LargestNIS,
     PerfectIsolator,
-    RandomForestIsolator,
     SimulatedIsolator,
     SolutionSeparation,
-    SVMIsolator,
 )
 from fdir.recovery import Combination, Ignore, NoRecovery, Reset, Top2
 
 __all__ = ["DETECTORS", "FEATURE_BLOCKS", "ISOLATORS", "RECOVERY_POLICIES", "REFERENCE", "make"]
 
+_TREE = "sklearn.tree:DecisionTreeClassifier"
+_FOREST = "sklearn.ensemble:RandomForestClassifier"
+_SVC = "sklearn.svm:SVC"
+
+# Presets: the meta-detectors / meta-isolator around a named model (``Preset``: keyword overrides go to the meta
+# class if they are its parameters, else to the model). ``max_train`` bounds the quadratic fits (SVMs) and the
+# neighbour queries (LOF).
 DETECTORS: dict[str, Callable[..., Any]] = {
     "chi2": partial(Chi2Gate, window=1),
     "chi2-window": partial(Chi2Gate, window=20),
-    "iforest": IsolationForestDetector,
-    "eif": ExtendedIsolationForestDetector,
-    "lof": LOFDetector,
-    "ocsvm": OneClassSVMDetector,
-    "dt-5": partial(DecisionTreeDetector, max_depth=5),
-    "dt-10": partial(DecisionTreeDetector, max_depth=10),
-    "dt-20": partial(DecisionTreeDetector, max_depth=20),
-    "dt-100": partial(DecisionTreeDetector, max_depth=100),
-    "rf": RandomForestDetector,
-    "svm": SVMDetector,
+    "iforest": Preset(OutlierDetector, "sklearn.ensemble:IsolationForest", n_estimators=100),
+    "eif": Preset(OutlierDetector, extended_isolation_forest, meta_params={"higher_is_anomalous": True}),
+    "lof": Preset(OutlierDetector, "sklearn.neighbors:LocalOutlierFactor", scaled=True,
+                  meta_params={"max_train": 10_000}, n_neighbors=20, novelty=True),
+    "ocsvm": Preset(OutlierDetector, "sklearn.svm:OneClassSVM", scaled=True, meta_params={"max_train": 5_000},
+                    nu=0.01, gamma="scale"),
+    "dt-5": Preset(ClassifierDetector, _TREE, max_depth=5),
+    "dt-10": Preset(ClassifierDetector, _TREE, max_depth=10),
+    "dt-20": Preset(ClassifierDetector, _TREE, max_depth=20),
+    "dt-100": Preset(ClassifierDetector, _TREE, max_depth=100),
+    "rf": Preset(ClassifierDetector, _FOREST, meta_params={"max_train": 200_000}, n_estimators=100),
+    "svm": Preset(ClassifierDetector, _SVC, scaled=True, meta_params={"max_train": 5_000}, C=1.0, gamma="scale"),
     "simulated": SimulatedDetector,
     "perfect": PerfectDetector,
 }
 
 ISOLATORS: dict[str, Callable[..., Any]] = {
-    "dt": DecisionTreeIsolator,
-    "rf": RandomForestIsolator,
-    "svm": SVMIsolator,
+    "dt": Preset(ClassifierIsolator, _TREE, max_depth=10),
+    "rf": Preset(ClassifierIsolator, _FOREST, meta_params={"max_train": 200_000}, n_estimators=100),
+    "svm": Preset(ClassifierIsolator, _SVC, scaled=True, meta_params={"max_train": 5_000}, C=1.0, gamma="scale"),
     "largest-nis": LargestNIS,
     "solution-separation": SolutionSeparation,
     "simulated": SimulatedIsolator,

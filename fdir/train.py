@@ -82,10 +82,12 @@ def fit_component(kind: str, name: str, ds: Dataset, rows: np.ndarray, features:
     if cols is not None:
         kw["columns"] = cols
     comp = reg[name](**kw)
-    if "random_state" in comp.get_params():
+    params_all = comp.get_params(deep=True)  # a meta-detector's model parameters are ``estimator__*``
+    if "random_state" in params_all:
         comp.set_params(random_state=random_state)
-    if "n_jobs" in comp.get_params():
-        comp.set_params(n_jobs=n_jobs)
+    jobs = {k: n_jobs for k in params_all if k == "n_jobs" or k.endswith("__n_jobs")}
+    if jobs:
+        comp.set_params(**jobs)
     f = ds.frame[rows]
     y_bin = f["label"].to_numpy(dtype=np.int64)
     idx = _subsample_rows(f["target"].to_numpy(dtype=str) if kind == "isolator" else y_bin, max_rows,

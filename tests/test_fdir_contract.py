@@ -66,6 +66,8 @@ def test_detector_contract(name, data):
     sc = det.score_samples(X)
     assert dec.shape == sc.shape == (len(X),) and not np.any(np.isnan(sc))
     np.testing.assert_array_equal(pred, (dec > 0).astype(int))
+    if "estimator" in det.get_params(deep=False):  # a meta-detector preset: the fitted model is a clone
+        assert det.estimator_ is not det.estimator
     # determinism: a second fit of a clone with the same random_state gives the same decisions and scores
     twin = clone(det)
     assert twin.get_params().keys() == det.get_params().keys()
@@ -90,6 +92,8 @@ def test_isolator_contract(name, data):
     assert pred.shape == (len(X),)
     allowed = set(tgt) | set(fdir.labels.TARGET_CLASSES) | {NOMINAL}
     assert set(pred) <= allowed
+    if "estimator" in iso.get_params(deep=False):
+        assert iso.estimator_ is not iso.estimator
     twin = clone(iso).fit(X, tgt)
     np.testing.assert_array_equal(twin.predict(X), pred)
     arr = X.to_numpy()
@@ -148,3 +152,143 @@ def test_eif_needs_isotree_or_says_how(monkeypatch, data):
     monkeypatch.setattr(builtins, "__import__", fake)
     with pytest.raises(ImportError, match="pip install"):
         DETECTORS["eif"]().fit(X, y)
+
+
+# ---------------------------------------------------------------------------------------------- meta-estimators
+#: Presets whose online ``update`` must use a compiled per-sample form (DESIGN.md budget: sklearn's one-row
+#: ``predict_proba``/``score_samples`` costs 0.3–90 ms; the compiled form microseconds).
+COMPILED_PRESETS = ("dt-5", "dt-10", "dt-20", "dt-100", "rf", "iforest", "lof")
+
+
+@pytest.mark.parametrize("name", COMPILED_PRESETS)
+def test_presets_with_a_compiled_form_use_it(name, data):
+    X, y, tgt, _fx = data
+    det = _make("detector", name, y, tgt).fit(X, y)
+    compiled = det.compiled_.values() if isinstance(det.compiled_, dict) else [det.compiled_]
+    assert all(c is not None for c in compiled)
+    assert det.estimator_ is not det.estimator  # cloned in fit
+    if name in ("dt-10", "rf"):
+        iso = ISOLATORS[name.split("-")[0]](max_train=400).fit(X, tgt)
+        assert iso.compiled_ is not None
+
+
+def _check_plugged(comp, X, fit_y, kind):
+    """A model given as ``estimator=`` is cloned (the given one stays unfitted), fitted as ``estimator_``, and
+    the online form gives the batch decision."""
+    def fitted_attrs(model):  # scikit-learn's convention: fitted state ends in "_"
+        return [a for a in vars(fdir._base.final_step(model)) if a.endswith("_") and not a.startswith("_")]
+
+    assert comp.fit(X, fit_y) is comp
+    assert fitted_attrs(comp.estimator) == [] and fitted_attrs(comp.estimator_) != []
+    pred = comp.predict(X)
+    arr = X.to_numpy()
+    for k in ONLINE_ROWS:
+        expect = bool(pred[k]) if kind == "detector" else (None if pred[k] == NOMINAL else pred[k])
+        assert comp.update(arr[k], k) == expect
+    twin = clone(comp).fit(X, fit_y)
+    np.testing.assert_array_equal(twin.predict(X), pred)
+    return pred
+
+
+@pytest.mark.parametrize("model", ["extra-trees", "knn"])
+def test_any_sklearn_classifier_plugs_in(model, data):
+    """Classifiers not in the registry: ExtraTrees (compiled like the forests) and k-nearest neighbours (batch
+    path). On this run's bias windows (a 0.02 / 0.05 bias against direction noise of a few mrad, see the fixture)
+    a supervised model separates the steps it was trained on: point-wise F1 > 0.8 on the training rows, the same
+    sanity bound as ``test_learned_detectors_find_the_bias``."""
+    from sklearn.ensemble import ExtraTreesClassifier
+    from sklearn.neighbors import KNeighborsClassifier
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from fdir.detectors import ClassifierDetector
+    from fdir.isolators import ClassifierIsolator
+
+    X, y, tgt, _fx = data
+    est = (ExtraTreesClassifier(n_estimators=20) if model == "extra-trees"
+           else make_pipeline(StandardScaler(), KNeighborsClassifier(n_neighbors=5)))
+    det = ClassifierDetector(estimator=est)
+    pred = _check_plugged(det, X, y, "detector")
+    assert (det.compiled_ is not None) == (model == "extra-trees")
+    assert fdir.metrics.pointwise(y, pred)["f1"] > 0.8
+    iso = ClassifierIsolator(estimator=est)
+    pred_i = _check_plugged(iso, X, tgt, "isolator")
+    anom = y == 1
+    assert np.mean(pred_i[anom] == tgt[anom]) > 0.8
+
+
+class _MahalanobisNovelty:
+    """A duck-typed outlier model outside scikit-learn: only ``fit`` and ``score_samples`` (higher = more normal,
+    the negative squared Mahalanobis distance to the training mean)."""
+
+    def __init__(self, ridge: float = 1e-9) -> None:
+        self.ridge = ridge
+
+    def get_params(self, deep: bool = True) -> dict:
+        return {"ridge": self.ridge}
+
+    def set_params(self, **p):
+        self.ridge = p.get("ridge", self.ridge)
+        return self
+
+    def fit(self, X, y=None):
+        self.mean_ = X.mean(axis=0)
+        C = np.cov(X, rowvar=False) + self.ridge * np.eye(X.shape[1])
+        self.chol_ = np.linalg.cholesky(C)
+        return self
+
+    def score_samples(self, X):
+        from scipy.linalg import solve_triangular
+
+        z = solve_triangular(self.chol_, (X - self.mean_).T, lower=True)
+        return -np.sum(z * z, axis=0)
+
+
+class _PyodLike(_MahalanobisNovelty):
+    """PyOD's contract: ``decision_function`` higher = more anomalous, ``decision_scores_`` set by ``fit``."""
+
+    def fit(self, X, y=None):
+        super().fit(X)
+        self.decision_scores_ = self.decision_function(X)
+        return self
+
+    def decision_function(self, X):
+        return -_MahalanobisNovelty.score_samples(self, X)
+
+    score_samples = None  # PyOD models have no score_samples
+
+
+def test_outlier_detector_with_only_score_samples(data):
+    """A model with only ``score_samples`` (and a PyOD-style one with only ``decision_function``) works; the
+    threshold is the 99 % quantile of held-out nominal scores, so the flagged share of this run's nominal rows is
+    near α = 1 %: with ~500 nominal rows, ≤ 5 % (a binomial(500, 0.01) exceeds 25 with probability < 1e-8; the
+    fitted rows score lower than held-out ones, which only lowers it)."""
+    from fdir.detectors import OutlierDetector
+
+    X, y, _tgt, _fx = data
+    cols = ["innov_sun_fine_*", "innov_mag_*"]  # nominal innovations: zero-mean sensor noise
+    det = OutlierDetector(estimator=_MahalanobisNovelty(), higher_is_anomalous=False, columns=cols,
+                          split_phase=False)
+    pred = _check_plugged(det, X, y, "detector")
+    assert det.compiled_ == {0: None}  # no compiled form: the batch method on one row
+    assert np.mean(pred[y == 0]) <= 0.05
+    pyod = OutlierDetector(estimator=_PyodLike(), columns=cols, split_phase=False).fit(X, y)
+    assert pyod.method_ == "decision_function" and pyod.sign_ == 1.0  # sign read from decision_scores_
+    np.testing.assert_allclose(pyod.score_samples(X), det.score_samples(X), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="higher_is_anomalous"):
+        OutlierDetector(estimator=_MahalanobisNovelty(), columns=cols, split_phase=False).fit(X, y)
+
+
+def test_meta_estimator_errors_name_the_field(data):
+    from fdir.detectors import ClassifierDetector, OutlierDetector
+
+    X, y, _tgt, _fx = data
+    with pytest.raises(ValueError, match=r"ClassifierDetector\.estimator"):
+        ClassifierDetector().fit(X, y)
+    with pytest.raises(TypeError, match=r"OutlierDetector\.estimator"):
+        OutlierDetector(estimator=object()).fit(X, y)
+    with pytest.raises(TypeError, match="not parameters"):
+        DETECTORS["rf"](estimator=object(), n_estimators=3)
+    # keyword overrides reach the wrapped model or the meta class by name
+    det = DETECTORS["rf"](n_estimators=7, max_train=123)
+    assert det.estimator.n_estimators == 7 and det.max_train == 123
