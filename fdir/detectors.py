@@ -109,7 +109,34 @@ class Detector(FdirComponent):
 
 
 # ============================================================================================== χ² gate
-class Chi2Gate(Detector):
+class WindowedNIS:
+    """Column choice of the components that read the per-sensor NIS of a window (:class:`Chi2Gate`,
+    :class:`fdir.isolators.LargestNIS`): ``nis_<s>``/``used_<s>`` for ``window == 1``, else
+    ``nis_w<N>_<s>``/``dof_w<N>_<s>`` (:class:`fdir.features.Innovations`). Needs ``window`` and ``sensors``."""
+
+    window: int
+    sensors: tuple[str, ...] | None
+
+    def _sensor_list(self) -> tuple[str, ...]:
+        return tuple(self.sensors) if self.sensors is not None else DIRECTION_SENSORS
+
+    def _default_columns(self) -> Sequence[str]:
+        sens = self._sensor_list()
+        if self.window == 1:
+            return [f"nis_{s}" for s in sens] + [f"used_{s}" for s in sens]
+        return [f"nis_w{self.window}_{s}" for s in sens] + [f"dof_w{self.window}_{s}" for s in sens]
+
+    def _resolve_nis(self, X: Any) -> None:
+        """Check ``window`` and record the NIS and dof/used columns (one each per sensor)."""
+        who = type(self).__name__
+        if not (isinstance(self.window, int) and self.window >= 1):
+            raise ValueError(f"{who}.window: must be an integer >= 1, got {self.window!r}")
+        self._resolve_columns(X)  # type: ignore[attr-defined]
+        if len(self.columns_in_) != 2 * len(self._sensor_list()):  # type: ignore[attr-defined]
+            raise FeatureMismatchError(f"{who}: expected one NIS and one dof/used column per sensor")
+
+
+class Chi2Gate(WindowedNIS, Detector):
     """χ² gate on the NIS of the direction sensors (model-based baseline).
 
     Parameters
@@ -131,23 +158,10 @@ class Chi2Gate(Detector):
         self.sensors = sensors
         self.columns = columns
 
-    def _sensor_list(self) -> tuple[str, ...]:
-        return tuple(self.sensors) if self.sensors is not None else DIRECTION_SENSORS
-
-    def _default_columns(self) -> Sequence[str]:
-        sens = self._sensor_list()
-        if self.window == 1:
-            return [f"nis_{s}" for s in sens] + [f"used_{s}" for s in sens]
-        return [f"nis_w{self.window}_{s}" for s in sens] + [f"dof_w{self.window}_{s}" for s in sens]
-
     def fit(self, X: Any, y: Any = None) -> Chi2Gate:
-        if not (isinstance(self.window, int) and self.window >= 1):
-            raise ValueError(f"Chi2Gate.window: must be an integer >= 1, got {self.window!r}")
         alpha = _check_rate("Chi2Gate.false_alarm_rate", self.false_alarm_rate)
-        self._resolve_columns(X)
+        self._resolve_nis(X)
         m = len(self._sensor_list())
-        if len(self.columns_in_) != 2 * m:
-            raise FeatureMismatchError("Chi2Gate: expected one NIS and one dof/used column per sensor")
         self.n_sensors_ = m
         self.dof_factor_ = 2.0 if self.window == 1 else 1.0
         self.threshold_ = -math.log(alpha)

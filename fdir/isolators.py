@@ -37,7 +37,7 @@ import numpy as np
 
 from fdir._base import FdirComponent, SupervisedMeta, compiled_forest, final_step
 from fdir._chi2 import chi2_logsf, chi2_logsf_scalar
-from fdir.detectors import _steps_of, _subsample
+from fdir.detectors import WindowedNIS, _steps_of, _subsample
 from fdir.features import FeatureMismatchError
 from fdir.labels import NOMINAL
 from testbed.interfaces import DIRECTION_SENSORS
@@ -138,7 +138,7 @@ class ClassifierIsolator(SupervisedMeta, Isolator):
 
 
 # ============================================================================================== model-based
-class LargestNIS(Isolator):
+class LargestNIS(WindowedNIS, Isolator):
     """The direction sensor whose windowed NIS is most significant (smallest χ² tail probability).
 
     Parameters
@@ -154,28 +154,15 @@ class LargestNIS(Isolator):
         self.sensors = sensors
         self.columns = columns
 
-    def _sens(self) -> tuple[str, ...]:
-        return tuple(self.sensors) if self.sensors is not None else DIRECTION_SENSORS
-
-    def _default_columns(self) -> Sequence[str]:
-        s = self._sens()
-        if self.window == 1:
-            return [f"nis_{x}" for x in s] + [f"used_{x}" for x in s]
-        return [f"nis_w{self.window}_{x}" for x in s] + [f"dof_w{self.window}_{x}" for x in s]
-
     def fit(self, X: Any, y: Any = None) -> LargestNIS:
-        if not (isinstance(self.window, int) and self.window >= 1):
-            raise ValueError(f"LargestNIS.window: must be an integer >= 1, got {self.window!r}")
-        self._resolve_columns(X)
-        if len(self.columns_in_) != 2 * len(self._sens()):
-            raise FeatureMismatchError("LargestNIS: expected one NIS and one dof column per sensor")
-        self.classes_ = np.asarray(self._sens(), dtype=object)
+        self._resolve_nis(X)
+        self.classes_ = np.asarray(self._sensor_list(), dtype=object)
         return self
 
     def scores(self, X: Any) -> np.ndarray:
         """Per sensor significance ``−ln P(χ²_dof > NIS)`` (n, n_sensors); 0 where a sensor has no data."""
         Z = self._select(X)
-        m = len(self._sens())
+        m = len(self._sensor_list())
         nis = Z[:, :m]
         dof = Z[:, m:] * (2.0 if self.window == 1 else 1.0)
         return -chi2_logsf(nis, dof)
@@ -183,15 +170,15 @@ class LargestNIS(Isolator):
     def predict(self, X: Any) -> np.ndarray:
         sc = self.scores(X)
         best = np.argmax(sc, axis=1)
-        names = np.asarray(self._sens(), dtype=object)
+        names = np.asarray(self._sensor_list(), dtype=object)
         return np.where(sc.max(axis=1) > 0, names[best], NOMINAL).astype(object)
 
     def update(self, x: np.ndarray, k: int) -> str | None:
-        m = len(self._sens())
+        m = len(self._sensor_list())
         z = np.asarray(x, dtype=float)[self.columns_idx_]
         f = 2.0 if self.window == 1 else 1.0
         best, best_s = None, 0.0
-        for i, name in enumerate(self._sens()):
+        for i, name in enumerate(self._sensor_list()):
             dof = int(round(z[m + i] * f))
             if dof <= 0:
                 continue
