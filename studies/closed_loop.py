@@ -3,7 +3,7 @@
 ``python -m studies.closed_loop [--orbits X] [--seeds N] [--jobs J] [--scheduler tcp://…]
 [--anomalies a,b,…] [--pipelines a,b,…] [--out DIR] [--full]``
 
-Each run simulates the truth with an onboard object (:class:`EstimatorOnboard`) passed to
+Each run simulates the truth with the library's onboard loop (:class:`fdir.onboard.OnboardPipeline`) passed to
 ``testbed.simulator.simulate(..., onboard=...)``: measurements → pipeline (FDIR + estimator, or a bare
 estimator) → :class:`testbed.controller.Controller` on the *estimate* → wheel and magnetorquer commands. So an
 estimation error moves the real attitude, which the pointing metric (:func:`testbed.metrics.pointing_metric_deg`,
@@ -30,12 +30,7 @@ from studies import _fdir_common as fc
 from studies.estimator_vs_anomaly import BURN_IN_S, simulate_cell
 from studies.estimator_vs_anomaly import CASES as EVA_CASES
 from testbed import metrics
-from testbed.actuators import ReactionWheels
-from testbed.controller import Controller
-from testbed.interfaces import Commands, Controls, Measurements
-from testbed.replay import initial_estimate
 from testbed.runner import Cell, PipelineSpec, run_study
-from testbed.scenario import Scenario
 from testbed.telemetry import Telemetry
 
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
@@ -62,67 +57,11 @@ TABLES = [
 ]
 
 
-class EstimatorOnboard:
-    """An onboard loop for :func:`testbed.simulator.simulate`: pipeline/estimator → controller on the estimate.
-
-    Parameters
-    ----------
-    estimator : Estimator or fdir.Pipeline
-        Anything with ``reset(t_s, q_bo, omega_bi_b, P0)`` and ``step(k, meas, ctrl) -> Estimate``.
-    scenario : Scenario
-        The run's scenario (controller tuning, onboard inertia, wheels, initial state and error sizes).
-    rng : numpy.random.Generator
-        Draws the initial estimation error (as :func:`testbed.replay.initial_estimate`).
-    """
-
-    def __init__(self, estimator: Any, scenario: Scenario, rng: np.random.Generator) -> None:
-        self.estimator = estimator
-        self.scenario = scenario
-        self.rng = rng
-        dt = scenario.time.dt_s
-        self.controller = Controller(scenario.controller, scenario.spacecraft.inertia, dt)
-        self.wheels = ReactionWheels(scenario.actuators.wheels, dt)
-        self.estimates: list[Any] = []
-        self.cpu_s: list[float] = []
-
-    def _initial(self, meas: Measurements) -> None:
-        """Reset the estimator from the scenario's initial truth plus the seeded error."""
-        from testbed.attitude import quat_normalize, quat_to_dcm
-
-        init = self.scenario.initial
-        q0 = quat_normalize(np.asarray(init.q_bo, dtype=float))
-        w0 = np.asarray(init.omega_bo_b_rad_s, dtype=float) + quat_to_dcm(q0)[:, 1] * (-meas.omega_o_rad_s)
-        q, w, P = initial_estimate({"q_bo": q0[None], "omega_bi_b": w0[None]}, self.rng,  # type: ignore[arg-type]
-                                   init.estimate_attitude_error_deg, init.estimate_rate_error_deg_s)
-        self.estimator.reset(meas.t_s, q, w, P)
-
-    def step(self, k: int, meas: Measurements, ctrl: Controls) -> Commands:
-        """Estimate, then command from the estimate."""
-        clock = time.process_time
-        t0 = clock()
-        if k == 0:
-            self._initial(meas)
-        est = self.estimator.step(k, meas, ctrl)
-        out = self.controller.command(k, est.q_bo, est.omega_bi_b, self.wheels.to_body(meas.wheel_h_Nms),
-                                      meas.eclipse, meas.refs_o["sun_fine"], meas.omega_o_rad_s, meas.mag_ref_o_T)
-        self.cpu_s.append(clock() - t0)
-        self.estimates.append(est)
-        return Commands(self.wheels.distribute(out.wheel_torque_b), out.dipole_b, out.mode, out.q_c)
-
-
-def _closed_loop_history(onboard: EstimatorOnboard, tel: Telemetry) -> Any:
-    from estimators.run import EstimateHistory
-
-    est = onboard.estimator.estimator if hasattr(onboard.estimator, "history") else onboard.estimator
-    params = est.get_params() if hasattr(est, "get_params") else {}
-    return EstimateHistory.from_estimates(np.arange(tel.n_steps), tel["t_s"], onboard.estimates,
-                                          np.asarray(onboard.cpu_s), params, type(est).__name__)
-
-
 def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, out: Path | None = None) -> dict[str, Any]:
     """Fly the pipeline in the closed loop and replay it on the reference telemetry; one row."""
     import anomalies
     import fdir
+    from fdir.onboard import OnboardPipeline
     from testbed.simulator import simulate
 
     sc = cell.scenario.replace(seed=cell.seed)
@@ -135,15 +74,15 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, out: Path | Non
     obj = fc.build_pipeline(pipeline.params, tel, rng_seed=cell.seed)
     if isinstance(obj, fdir.Pipeline):
         obj = obj.clone()
-    onboard = EstimatorOnboard(obj, sc, np.random.default_rng([cell.seed, 0x5EED]))
+    onboard = OnboardPipeline(obj, sc, np.random.default_rng([cell.seed, 0x5EED]))
     t0 = time.perf_counter()
     cl = simulate(sc, anomalies=anomalies.from_scenario(sc), onboard=onboard)
     row["closed_loop_wall_s"] = time.perf_counter() - t0
-    hist = _closed_loop_history(onboard, cl)
+    oh = onboard.history()
     # the closed-loop run scored like a replay (its own labels, its own truth)
-    closed = fc.evaluate_run(cell, pipeline, cl, out / "series" if out else None, hist_override=hist)
-    if hasattr(obj, "history"):
-        fh = obj.history()
+    closed = fc.evaluate_run(cell, pipeline, cl, out / "series" if out else None, hist_override=oh.estimates)
+    if oh.fdir is not None:
+        fh = oh.fdir
         lab = fdir.step_labels(cl)[0]
         from fdir import metrics as fm
 
