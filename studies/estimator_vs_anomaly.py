@@ -220,59 +220,41 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
 
 # ---------------------------------------------------------------------------------------------- figures
 def figures(df: pd.DataFrame, cases: list[str], pipelines: list[str], out: Path) -> None:
-    from studies.plotting import plt, shade_eclipse
+    """Per case, error versus time of every pipeline (median over seeds and band, :func:`studies.plotting.
+    error_band_figure`; burn-in, anomaly window and eclipses shaded); a heat map of the median RMS."""
+    from studies.plotting import error_band_figure, heatmap
 
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    seed0 = df["seed"].min()
+    ok = df[df["status"] == "ok"]
     for case in cases:
-        fig, ax = plt.subplots(figsize=(10, 4))
-        shaded = False
+        runs: dict[str, np.ndarray] = {}
+        t = eclipse = active = None
+        seeds: list[int] = []
         for p in pipelines:
-            sel = df[(df["case"] == case) & (df["pipeline"] == p) & (df["seed"] == seed0) & (df["status"] == "ok")]
-            if sel.empty:
+            sel = ok[(ok["case"] == case) & (ok["pipeline"] == p)].sort_values("seed")
+            files = [out / "series" / f"{key}__{p}.npz" for key in sel["cell_key"]]
+            series = [np.load(f) for f in files if f.exists()]
+            if not series or any(len(d["t_s"]) != len(series[0]["t_s"]) for d in series):
                 continue
-            f = out / "series" / f"{sel['cell_key'].iloc[0]}__{p}.npz"
-            if not f.exists():
-                continue
-            d = np.load(f)
-            t = d["t_s"] / 60.0
-            if not shaded:
-                shade_eclipse(ax, t, d["eclipse"])
-                if d["active"].any():
-                    ax.fill_between(t, 1e-3, 1e3, where=d["active"], color="orange", alpha=0.25, lw=0,
-                                    label="anomaly active")
-                shaded = True
-            ax.semilogy(t, np.maximum(d["err_deg"], 1e-3), lw=0.8, label=p)
-        ax.set_ylim(1e-3, 1e3)
-        ax.set_xlabel("time (min); grey: eclipse")
-        ax.set_ylabel("attitude error (deg)")
-        ax.set_title(f"{case} (seed {seed0})")
-        ax.legend(fontsize=7, ncol=4, loc="upper right")
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(fig_dir / f"error_{case}.png", dpi=100)
-        plt.close(fig)
-    # heat map of the median RMS
+            runs[p] = np.stack([d["err_deg"] for d in series])
+            if t is None:
+                t, eclipse = series[0]["t_s"], series[0]["eclipse"]
+                active = np.any([d["active"] for d in series], axis=0)
+                seeds = [int(s) for s in sel["seed"]]
+        if t is None:
+            continue
+        error_band_figure(t, runs, eclipse=eclipse, active=active, burn_in_s=BURN_IN_S,
+                          title=f"{case}: attitude error, {len(seeds)} seed(s) ({min(seeds)}–{max(seeds)})",
+                          path=fig_dir / f"error_{case}.png")
     med = np.full((len(cases), len(pipelines)), np.nan)
     for i, c in enumerate(cases):
         for j, p in enumerate(pipelines):
-            sel = df[(df["case"] == c) & (df["pipeline"] == p) & (df["status"] == "ok")]
+            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
             if not sel.empty:
                 med[i, j] = np.median(sel["rms_deg"].astype(float))
-    fig, ax = plt.subplots(figsize=(1.2 * len(pipelines) + 3, 0.45 * len(cases) + 2))
-    im = ax.imshow(np.log10(np.maximum(med, 1e-3)), cmap="viridis", aspect="auto")
-    for i in range(len(cases)):
-        for j in range(len(pipelines)):
-            if np.isfinite(med[i, j]):
-                ax.text(j, i, f"{med[i, j]:.2g}", ha="center", va="center", fontsize=7, color="w")
-    ax.set_xticks(range(len(pipelines)), pipelines, rotation=30, ha="right")
-    ax.set_yticks(range(len(cases)), cases)
-    fig.colorbar(im, ax=ax, label="log10 median RMS error (deg)")
-    ax.set_title("Attitude error RMS, median over seeds")
-    fig.tight_layout()
-    fig.savefig(fig_dir / "heatmap_rms.png", dpi=110)
-    plt.close(fig)
+    heatmap(med, cases, pipelines, title="Attitude error RMS after the burn-in, median over seeds",
+            colorbar="median RMS error (deg)", path=fig_dir / "heatmap_rms.png")
 
 
 # ---------------------------------------------------------------------------------------------- main
