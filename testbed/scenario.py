@@ -637,10 +637,39 @@ def load(path: str | Path) -> Scenario:
 
 
 def dumps(scenario: Scenario) -> str:
-    """TOML text of a scenario (round-trips through :func:`loads`)."""
+    """TOML text of a scenario (round-trips through :func:`loads`); arrays of numbers on one line each."""
     import tomli_w
 
-    return tomli_w.dumps(scenario.to_dict())
+    return _inline_arrays(tomli_w.dumps(scenario.to_dict()))
+
+
+def _inline_arrays(text: str, width: int = 110) -> str:
+    """Join tomli_w's one-item-per-line arrays of scalars (and of such arrays) onto one line up to ``width``."""
+    lines = text.split("\n")
+    changed = True
+    while changed:
+        changed = False
+        out: list[str] = []
+        i = 0
+        while i < len(lines):
+            ln = lines[i]
+            j = i + 1
+            while (ln.endswith("[") and j < len(lines) and lines[j].endswith(",")
+                   and not lines[j].lstrip().startswith("]")):  # items complete on their own line
+                j += 1
+            closing = lines[j].strip() if j < len(lines) else ""
+            items = [x.strip().rstrip(",") for x in lines[i + 1:j]]
+            if ln.endswith("[") and j > i + 1 and closing in ("]", "],"):
+                joined = ln + ", ".join(items) + closing
+                if len(joined) <= width:
+                    out.append(joined)
+                    i = j + 1
+                    changed = True
+                    continue
+            out.append(ln)
+            i += 1
+        lines = out
+    return "\n".join(lines)
 
 
 def dump(scenario: Scenario, path: str | Path) -> None:
