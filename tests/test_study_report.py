@@ -85,8 +85,8 @@ def test_table_of_contents_links_every_heading(built):
     toc = _section(text, "## Contents")
     for study in report.STUDIES:
         assert f"- [Study {study}](#study-{study})" in toc
-    assert "    - [Attitude error RMS (deg), after the 300 s burn-in](#attitude-error-rms-deg-after-the-300-s-burn-in)" \
-        in toc
+    entry = "    - [Attitude error RMS (deg), after the 300 s burn-in](#attitude-error-rms-deg-after-the-300-s-burn-in)"
+    assert entry in toc
     assert "- [Scenario (TOML)](#scenario-toml)" in toc
     anchors = re.findall(r"\(#([^)]+)\)", toc)
     ids = set(re.findall(r" id='([^']+)'", html))
