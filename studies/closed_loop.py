@@ -140,12 +140,13 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
 
 
 def _figure(df: pd.DataFrame, cases: list[str], pipes: list[str], out: Path) -> None:
-    """Bar chart: closed-loop versus replay pointing and estimation metrics (median over seeds)."""
+    """Bar chart: closed-loop versus replay pointing and estimation metrics (median over seeds, whiskers: the
+    interquartile range); the legend below the axes."""
     from studies.plotting import plt
 
     ok = df[df["status"] == "ok"]
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 0.4 * len(cases) * len(pipes) / 3 + 3))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.4 * len(cases) * len(pipes) / 3 + 3.4))
     for ax, (cl, rp, title) in zip(axes, (("pointing_metric_mean_deg", "replay_pointing_metric_mean_deg",
                                             "pointing metric (deg)"),
                                            ("estimation_metric_mean_deg", "replay_estimation_metric_mean_deg",
@@ -157,17 +158,20 @@ def _figure(df: pd.DataFrame, cases: list[str], pipes: list[str], out: Path) -> 
                 if sel.empty:
                     continue
                 labels.append(f"{c} / {p}")
-                a.append(float(sel[cl].median()))
-                b.append(float(sel[rp].median()))
+                a.append(np.quantile(sel[cl].astype(float), (0.25, 0.5, 0.75)))
+                b.append(np.quantile(sel[rp].astype(float), (0.25, 0.5, 0.75)))
         y = np.arange(len(labels))
-        ax.barh(y - 0.2, a, 0.4, label="closed loop")
-        ax.barh(y + 0.2, b, 0.4, label="replay")
+        for off, q, name in ((-0.2, np.array(a).reshape(-1, 3), "closed loop"),
+                             (0.2, np.array(b).reshape(-1, 3), "replay (controller on the truth)")):
+            ax.barh(y + off, q[:, 1], 0.4, xerr=np.abs(q[:, [0, 2]].T - q[:, 1]), label=name,
+                    error_kw={"lw": 0.8, "capsize": 2})
         ax.set_yticks(y, labels, fontsize=6)
         ax.set_xscale("log")
-        ax.set_xlabel(title + ", median over seeds")
-        ax.legend(fontsize=7)
+        ax.set_xlabel(title + ", median over seeds (whiskers: IQR)")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(out / "figures" / "closed_vs_replay.png", dpi=100)
     plt.close(fig)
 
