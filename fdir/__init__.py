@@ -1,11 +1,13 @@
 """FDIR: features, detectors, isolators, recovery policies, the online pipeline, training data and metrics.
 
 * :mod:`fdir.features` — raw vectors, the thesis's DMD residual, innovations / NIS, LOF score; batch and online.
-* :mod:`fdir.detectors`, :mod:`fdir.isolators` — scikit-learn-style detectors (χ² gate, isolation forests, LOF,
-  one-class SVM, trees, forests, SVM, simulated and perfect references) and isolators (learned, largest NIS,
-  leave-one-out solution separation, references).
+* :mod:`fdir.detectors`, :mod:`fdir.isolators` — scikit-learn-style detectors (χ² gate; the meta-detectors
+  ``OutlierDetector`` and ``ClassifierDetector`` around any outlier model or classifier: isolation forests, LOF,
+  one-class SVM, trees, forests, SVM presets; simulated and perfect references) and isolators (the meta-isolator
+  ``ClassifierIsolator``, largest NIS, leave-one-out solution separation, references).
 * :mod:`fdir.recovery` — none, ignore, combination, reset, top-2.
 * :mod:`fdir.pipeline` — :class:`Pipeline` (an Estimator-like wrapper) and :func:`run`.
+* :mod:`fdir.onboard` — :class:`~fdir.onboard.OnboardPipeline`: FDIR + estimator + controller for the closed loop.
 * :mod:`fdir.dataset`, :mod:`fdir.train`, :mod:`fdir.persistence` — the labelled training database
   (``python -m fdir.build_dataset``), model fitting (``python -m fdir.train``), saving and checked loading.
 * :mod:`fdir.metrics` — point-wise, event-wise (ESA-corrected) and isolation metrics.
