@@ -74,7 +74,8 @@ def error_band_figure(t_s: np.ndarray, runs: Mapping[str, np.ndarray], *, eclips
     t_s : ndarray (N,)
         Time since the run start (s); drawn in minutes.
     runs : mapping str -> ndarray (n_runs, N)
-        Per pipeline, the error of each run (deg; the same runs, e.g. seeds, for every pipeline).
+        Per pipeline, the error of each run (deg; the same runs, e.g. seeds, for every pipeline); a non-finite
+        value (a diverged estimate) is drawn at 180°.
     eclipse, active : ndarray (N,) of bool, optional
         Eclipse flag and anomaly-active flag (shaded: grey, orange).
     burn_in_s : float
@@ -102,7 +103,9 @@ def error_band_figure(t_s: np.ndarray, runs: Mapping[str, np.ndarray], *, eclips
     n_runs, what = 0, ""
     lows = []
     for i, (name, arr) in enumerate(runs.items()):
-        arr = np.maximum(np.atleast_2d(np.asarray(arr, dtype=float)), FLOOR_DEG)
+        arr = np.atleast_2d(np.asarray(arr, dtype=float))
+        # a non-finite error (diverged estimate) is drawn at 180°, the largest attitude error there is
+        arr = np.maximum(np.where(np.isfinite(arr), arr, 180.0), FLOOR_DEG)
         med, lo, hi, what = band_of(arr)
         lows.append(np.nanpercentile(lo, 1.0))
         n_runs = arr.shape[0]
