@@ -457,48 +457,72 @@ def _steps_of(X: Any, n_labels: int, who: str) -> np.ndarray:
     return k
 
 
-class _ReferenceDetector(Detector):
-    """Base of the detectors that read ground-truth labels (reference cases only)."""
+class ReferenceMixin:
+    """What the reference (oracle) detectors and isolators share: they read the run's ground truth, the
+    constructor argument named by ``truth_field`` (1-D, one entry per step), need no training and accept any
+    feature layout; the decision of step ``k`` is ``decisions_[k]`` (made by ``_prepare``)."""
 
     is_oracle: ClassVar[bool] = True
+    truth_field: ClassVar[str]
 
-    def _labels(self) -> np.ndarray:
-        lab = np.asarray(self.labels)
-        if lab.ndim != 1:
-            raise ValueError(f"{type(self).__name__}.labels: must be a 1-D array of the run's step labels")
-        return lab.astype(bool)
+    def _truth(self) -> np.ndarray:
+        v = np.asarray(getattr(self, self.truth_field))
+        if v.ndim != 1:
+            raise ValueError(f"{type(self).__name__}.{self.truth_field}: must be a 1-D array of the run's step "
+                             f"{self.truth_field}")
+        return v
 
-    def fit(self, X: Any, y: Any = None) -> _ReferenceDetector:
-        self._resolve_columns(X)
+    @abc.abstractmethod
+    def _prepare(self) -> None:
+        """Set ``decisions_`` (N,) from the truth."""
+
+    def fit(self, X: Any, y: Any = None) -> Any:
+        self._resolve_columns(X)  # type: ignore[attr-defined]
         self._prepare()
-        self.threshold_ = 0.5
         return self
 
-    def _prepare(self) -> None:
-        self.decisions_ = self._labels()
-
-    def _ensure(self) -> None:
+    def _decisions_at(self, X: Any) -> np.ndarray:
+        """The decisions of the steps of the rows of X (:func:`_steps_of`)."""
         if not hasattr(self, "decisions_"):
             self._prepare()
-            self.threshold_ = 0.5
+        return self.decisions_[_steps_of(X, len(self.decisions_), type(self).__name__)]
 
-    def score_samples(self, X: Any) -> np.ndarray:
-        self._ensure()
-        return self.decisions_[_steps_of(X, len(self.decisions_), type(self).__name__)].astype(float)
-
-    def update(self, x: np.ndarray, k: int) -> bool:
-        self._ensure()
-        return bool(self.decisions_[k])
+    def _decision(self, k: int) -> Any:
+        if not hasattr(self, "decisions_"):
+            self._prepare()
+        return self.decisions_[k]
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "columns_idx_"):
-            # a reference detector needs no training: accept any feature layout
+            # a reference component needs no training: accept any feature layout
             self.columns_idx_ = np.zeros(0, dtype=np.intp)
             self.feature_names_in_ = np.zeros(0, dtype=object)
             self.columns_in_ = np.zeros(0, dtype=object)
             self.n_features_in_ = 0
             self._positional_ = False
-            self._any_layout_ = True
+
+
+def check_accuracy(who: str, a: Any) -> float:
+    """``accuracy`` of a simulated reference component, checked to lie in [0, 1]."""
+    if not (isinstance(a, int | float) and 0.0 <= a <= 1.0):
+        raise ValueError(f"{who}.accuracy: must be in [0, 1], got {a!r}")
+    return float(a)
+
+
+class _ReferenceDetector(ReferenceMixin, Detector):
+    """Base of the detectors that read ground-truth labels (reference cases only)."""
+
+    truth_field: ClassVar[str] = "labels"
+
+    def _prepare(self) -> None:
+        self.decisions_ = self._truth().astype(bool)
+        self.threshold_ = 0.5
+
+    def score_samples(self, X: Any) -> np.ndarray:
+        return self._decisions_at(X).astype(float)
+
+    def update(self, x: np.ndarray, k: int) -> bool:
+        return bool(self._decision(k))
 
 
 class PerfectDetector(_ReferenceDetector):
@@ -534,12 +558,11 @@ class SimulatedDetector(_ReferenceDetector):
         self.random_state = random_state
 
     def _prepare(self) -> None:
-        a = self.accuracy
-        if not (isinstance(a, int | float) and 0.0 <= a <= 1.0):
-            raise ValueError(f"SimulatedDetector.accuracy: must be in [0, 1], got {a!r}")
-        lab = self._labels()
+        a = check_accuracy("SimulatedDetector", self.accuracy)
+        lab = self._truth().astype(bool)
         flip = np.random.default_rng(self.random_state).random(len(lab)) >= a
         self.decisions_ = lab ^ flip
+        self.threshold_ = 0.5
 
 
 def extended_isolation_forest(ndim: int = 2, ntrees: int = 100, sample_size: int = 256, **params: Any) -> Any:

@@ -37,7 +37,7 @@ import numpy as np
 
 from fdir._base import FdirComponent, SupervisedMeta, compiled_forest, final_step
 from fdir._chi2 import chi2_logsf, chi2_logsf_scalar
-from fdir.detectors import WindowedNIS, _steps_of, _subsample
+from fdir.detectors import ReferenceMixin, WindowedNIS, _subsample, check_accuracy
 from fdir.features import FeatureMismatchError
 from fdir.labels import NOMINAL
 from testbed.interfaces import DIRECTION_SENSORS
@@ -255,42 +255,17 @@ class SolutionSeparation(Isolator):
 
 
 # ============================================================================================== references
-class _ReferenceIsolator(Isolator):
-    is_oracle: ClassVar[bool] = True
-
-    def _targets(self) -> np.ndarray:
-        t = np.asarray(self.targets, dtype=object)
-        if t.ndim != 1:
-            raise ValueError(f"{type(self).__name__}.targets: must be a 1-D array of the run's step targets")
-        return t
-
-    def fit(self, X: Any, y: Any = None) -> _ReferenceIsolator:
-        self._resolve_columns(X)
-        self._prepare()
-        return self
+class _ReferenceIsolator(ReferenceMixin, Isolator):
+    truth_field: ClassVar[str] = "targets"
 
     def _prepare(self) -> None:
-        self.decisions_ = self._targets()
-
-    def _ensure(self) -> None:
-        if not hasattr(self, "decisions_"):
-            self._prepare()
-
-    def _check_fitted(self) -> None:
-        if not hasattr(self, "columns_idx_"):
-            self.columns_idx_ = np.zeros(0, dtype=np.intp)
-            self.feature_names_in_ = np.zeros(0, dtype=object)
-            self.columns_in_ = np.zeros(0, dtype=object)
-            self.n_features_in_ = 0
-            self._positional_ = False
+        self.decisions_ = self._truth().astype(object)
 
     def predict(self, X: Any) -> np.ndarray:
-        self._ensure()
-        return self.decisions_[_steps_of(X, len(self.decisions_), type(self).__name__)]
+        return self._decisions_at(X)
 
     def update(self, x: np.ndarray, k: int) -> str | None:
-        self._ensure()
-        t = self.decisions_[k]
+        t = self._decision(k)
         return None if t == NOMINAL else str(t)
 
 
@@ -330,10 +305,8 @@ class SimulatedIsolator(_ReferenceIsolator):
         self.random_state = random_state
 
     def _prepare(self) -> None:
-        a = self.accuracy
-        if not (isinstance(a, int | float) and 0.0 <= a <= 1.0):
-            raise ValueError(f"SimulatedIsolator.accuracy: must be in [0, 1], got {a!r}")
-        t = self._targets()
+        a = check_accuracy("SimulatedIsolator", self.accuracy)
+        t = self._truth().astype(object)
         rng = np.random.default_rng(self.random_state)
         wrong = rng.random(len(t)) >= a
         pick = rng.random(len(t))
