@@ -17,6 +17,10 @@ way round. The body receives ``−N_w`` (Eq 3.11). Modes:
 
 Momentum dumping (Eq 4.18–4.19 with the sign fixed): in nadir mode, ``dump_delay_s`` after entering it,
 ``e = −K_w (h_w − h_ref)`` and ``m = (B × e)/|B|²`` so that ``m × B = e⊥``.
+
+The law is one numba kernel, :func:`control_law`, with the mode history in a small state array; the compiled truth
+loop (:mod:`testbed.truth_loop`) calls it directly and :class:`Controller` wraps it for Python callers (the
+simulator's hook path and the closed-loop onboard pipelines).
 """
 
 from __future__ import annotations
@@ -25,25 +29,54 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from testbed.kernels import dcm_from_quat, quat_from_dcm, quat_product
 from testbed.scenario import ControllerConfig
-from testbed.vec3 import cross, dot, norm
 
-__all__ = ["MODE_NADIR", "MODE_SUN", "ControlOutput", "Controller", "sun_following_dcm"]
+__all__ = ["MODE_NADIR", "MODE_OFF", "MODE_SUN", "ControlOutput", "Controller", "control_law", "sun_following_dcm"]
 
 MODE_NADIR = 0
 MODE_SUN = 1
+MODE_OFF = -1  # the controller switched off (``simulate(..., control=False)``): zero commands
 
 
-def _triad(a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
+@njit(cache=True)
+def _cross(a, b):
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@njit(cache=True)
+def _triad(a1, a2):
     """Orthonormal triad (rows) from a primary and a secondary direction (3,)."""
-    t1 = a1 / norm(a1)
-    t2 = cross(t1, a2)
-    n2 = norm(t2)
-    t2 = t2 / n2
-    t3 = cross(t1, t2)
-    return np.array([t1, t2, t3])
+    t1 = a1 / math.sqrt(a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2])
+    t2 = _cross(t1, a2)
+    t2 = t2 / math.sqrt(t2[0] * t2[0] + t2[1] * t2[1] + t2[2] * t2[2])
+    t3 = _cross(t1, t2)
+    T = np.empty((3, 3))
+    for j in range(3):
+        T[0, j] = t1[j]
+        T[1, j] = t2[j]
+        T[2, j] = t3[j]
+    return T
+
+
+@njit(cache=True)
+def _sun_following_dcm(sun_o, body_triad):
+    y_o = np.array([0.0, 1.0, 0.0])
+    c = _cross(sun_o, y_o)
+    if math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) < 1e-6:
+        y_o = np.array([1.0, 0.0, 0.0])
+    T_o = _triad(sun_o, y_o)  # rows: triad in ORC
+    A = np.empty((3, 3))  # T_b.T @ T_o
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = body_triad[0, i] * T_o[0, j] + body_triad[1, i] * T_o[1, j] + body_triad[2, i] * T_o[2, j]
+    return A
 
 
 def sun_following_dcm(sun_o: np.ndarray, sun_axis_b: np.ndarray, normal_axis_b: np.ndarray,
@@ -65,12 +98,91 @@ def sun_following_dcm(sun_o: np.ndarray, sun_axis_b: np.ndarray, normal_axis_b: 
         ``A_bo`` with ``A_bo @ sun_o = sun_axis_b`` and ``A_bo @ y_o`` as close to ``normal_axis_b`` as the
         first condition allows (TRIAD).
     """
-    y_o = np.array([0.0, 1.0, 0.0])
-    if norm(cross(sun_o, y_o)) < 1e-6:
-        y_o = np.array([1.0, 0.0, 0.0])
-    T_o = _triad(sun_o, y_o)  # rows: triad in ORC
-    T_b = _triad(sun_axis_b, normal_axis_b) if body_triad is None else body_triad  # rows: same triad in body
-    return T_b.T @ T_o
+    f = np.asarray
+    T_b = _triad(f(sun_axis_b, dtype=float), f(normal_axis_b, dtype=float)) if body_triad is None else body_triad
+    return _sun_following_dcm(f(sun_o, dtype=float), f(T_b, dtype=float))
+
+
+@njit(cache=True)
+def control_law(k, q_bo, omega_bi_b, h_w_b, eclipse, sun_o, omega_o_rad_s, mag_o_T, J, kp, kd, k_w, h_ref,
+                dump_delay_steps, body_triad, state, n_w_out, dipole_out, q_c_out):
+    """Wheel torque and dipole commands of step ``k`` (module docstring), written to the ``*_out`` arrays.
+
+    Parameters
+    ----------
+    k : int
+        Step index.
+    q_bo : ndarray (4,)
+        Attitude used for control (estimate, or truth in the reference loop).
+    omega_bi_b : ndarray (3,)
+        Body rate used for control (rad/s).
+    h_w_b : ndarray (3,)
+        Measured wheel momentum as a body vector (N·m·s).
+    eclipse : bool
+        Modelled eclipse flag: nadir pointing in eclipse, sun following in sunlight.
+    sun_o : ndarray (3,)
+        Modelled unit sun direction in ORC (used in sunlight).
+    omega_o_rad_s : float
+        Orbit rate.
+    mag_o_T : ndarray (3,)
+        Modelled field in ORC (T), rotated to body with ``q_bo`` for the dumping law.
+    J : ndarray (3, 3)
+        Onboard inertia (kg·m²). ``kp``, ``kd``, ``k_w``: gains; ``h_ref`` (3,) the dumping target (N·m·s).
+    dump_delay_steps : int
+        Steps in nadir mode before dumping starts.
+    body_triad : ndarray (3, 3)
+        TRIAD of the sun axis and the normal axis in body (rows).
+    state : ndarray (2,) of int64
+        Mode history ``[mode, step of the last mode change]``, updated in place (``[-2, 0]`` before the first
+        step).
+    n_w_out, dipole_out : ndarray (3,)
+        Commanded wheel motor torque ``N_w`` as a body vector (N·m) and dipole (A·m², before coil saturation).
+    q_c_out : ndarray (4,)
+        Commanded ``q_bo``.
+
+    Returns
+    -------
+    int
+        The mode (``MODE_NADIR`` or ``MODE_SUN``).
+    """
+    mode = 0 if eclipse else 1
+    if mode != state[0]:
+        state[0] = mode
+        state[1] = k
+    A_bo = dcm_from_quat(q_bo)
+    w_ref = np.zeros(3)
+    if mode == 0:
+        q_c = np.array([0.0, 0.0, 0.0, 1.0])
+        for j in range(3):
+            w_ref[j] = A_bo[j, 1] * (-omega_o_rad_s)  # A_bo @ [0, -ω_o, 0]
+    else:
+        q_c = quat_from_dcm(_sun_following_dcm(sun_o, body_triad))
+    # q_err = q ⊗ q_c⁻¹, short way round
+    q_err = quat_product(q_bo, np.array([-q_c[0], -q_c[1], -q_c[2], q_c[3]]))
+    sgn = 1.0 if q_err[3] >= 0.0 else -1.0
+    e = sgn * q_err[:3]
+    dw = omega_bi_b - w_ref
+    H = np.empty(3)
+    for i in range(3):
+        H[i] = J[i, 0] * omega_bi_b[0] + J[i, 1] * omega_bi_b[1] + J[i, 2] * omega_bi_b[2] + h_w_b[i]
+    gyro = _cross(omega_bi_b, H)
+    for i in range(3):
+        n_w_out[i] = (kp * (J[i, 0] * e[0] + J[i, 1] * e[1] + J[i, 2] * e[2])
+                      + kd * (J[i, 0] * dw[0] + J[i, 1] * dw[1] + J[i, 2] * dw[2]) - gyro[i])
+        dipole_out[i] = 0.0
+    if mode == 0 and k - state[1] >= dump_delay_steps:
+        B_b = np.empty(3)
+        for i in range(3):
+            B_b[i] = A_bo[i, 0] * mag_o_T[0] + A_bo[i, 1] * mag_o_T[1] + A_bo[i, 2] * mag_o_T[2]
+        b2 = B_b[0] * B_b[0] + B_b[1] * B_b[1] + B_b[2] * B_b[2]
+        if b2 > 0.0:
+            err = -k_w * (h_w_b - h_ref)
+            m = _cross(B_b, err)
+            for i in range(3):
+                dipole_out[i] = m[i] / b2
+    for j in range(4):
+        q_c_out[j] = q_c[j]
+    return mode
 
 
 @dataclass(slots=True)
@@ -84,7 +196,7 @@ class ControlOutput:
 
 
 class Controller:
-    """Quaternion-feedback wheel controller with magnetorquer momentum dumping.
+    """Quaternion-feedback wheel controller with magnetorquer momentum dumping (:func:`control_law`).
 
     Parameters
     ----------
@@ -97,7 +209,7 @@ class Controller:
 
     def __init__(self, config: ControllerConfig, inertia: np.ndarray, dt_s: float) -> None:
         self.config = config
-        self.J = np.asarray(inertia, dtype=float)
+        self.J = np.ascontiguousarray(inertia, dtype=float)
         self.kp = 2.0 * config.omega_n_rad_s**2
         self.kd = 2.0 * config.zeta * config.omega_n_rad_s
         self.dt_s = dt_s
@@ -110,55 +222,25 @@ class Controller:
 
     def reset(self) -> None:
         """Forget the mode history (a new run)."""
-        self.mode_: int | None = None
-        self.mode_since_k_: int = 0
-        self.q_c_sun_: np.ndarray | None = None
+        self.state_ = np.array([-2, 0], dtype=np.int64)
+
+    @property
+    def mode_(self) -> int | None:
+        """Current mode (``None`` before the first command)."""
+        return None if self.state_[0] == -2 else int(self.state_[0])
+
+    @property
+    def mode_since_k_(self) -> int:
+        """Step index of the last mode change."""
+        return int(self.state_[1])
 
     def command(self, k: int, q_bo: np.ndarray, omega_bi_b: np.ndarray, h_w_b: np.ndarray, eclipse: bool,
                 sun_o: np.ndarray, omega_o_rad_s: float, mag_o_T: np.ndarray) -> ControlOutput:
-        """Wheel torque and dipole commands for step ``k``.
-
-        Parameters
-        ----------
-        k : int
-            Step index.
-        q_bo : ndarray (4,)
-            Attitude used for control (estimate, or truth in the reference loop).
-        omega_bi_b : ndarray (3,)
-            Body rate used for control (rad/s).
-        h_w_b : ndarray (3,)
-            Measured wheel momentum as a body vector (N·m·s).
-        eclipse : bool
-            Modelled eclipse flag: nadir pointing in eclipse, sun following in sunlight.
-        sun_o : ndarray (3,)
-            Modelled unit sun direction in ORC (used in sunlight).
-        omega_o_rad_s : float
-            Orbit rate.
-        mag_o_T : ndarray (3,)
-            Modelled field in ORC (T), rotated to body with ``q_bo`` for the dumping law.
-        """
-        mode = MODE_NADIR if eclipse else MODE_SUN
-        if mode != self.mode_:
-            self.mode_ = mode
-            self.mode_since_k_ = k
-        A_bo = dcm_from_quat(q_bo)
-        if mode == MODE_NADIR:
-            q_c = np.array([0.0, 0.0, 0.0, 1.0])
-            w_ref = A_bo[:, 1] * (-omega_o_rad_s)  # A_bo @ [0, -ω_o, 0]
-        else:
-            q_c = quat_from_dcm(sun_following_dcm(sun_o, self.sun_axis_b, self.normal_axis_b, self.body_triad))
-            w_ref = np.zeros(3)
-        # q_err = q ⊗ q_c⁻¹, short way round
-        q_err = quat_product(q_bo, np.array([-q_c[0], -q_c[1], -q_c[2], q_c[3]]))
-        e = q_err[:3] if q_err[3] >= 0.0 else -q_err[:3]
-        J = self.J
-        Jw = J @ omega_bi_b
-        n_w = self.kp * (J @ e) + self.kd * (J @ (omega_bi_b - w_ref)) - cross(omega_bi_b, Jw + h_w_b)
-        dipole = np.zeros(3)
-        if mode == MODE_NADIR and k - self.mode_since_k_ >= self.dump_delay_steps:
-            B_b = A_bo @ mag_o_T
-            b2 = dot(B_b, B_b)
-            if b2 > 0.0:
-                err = -self.config.k_w * (h_w_b - self.h_ref)
-                dipole = cross(B_b, err) / b2
-        return ControlOutput(n_w, dipole, q_c, mode)
+        """Wheel torque and dipole commands for step ``k`` (arguments as :func:`control_law`)."""
+        n_w, dipole, q_c = np.empty(3), np.empty(3), np.empty(4)
+        f = np.asarray
+        mode = control_law(k, f(q_bo, dtype=float), f(omega_bi_b, dtype=float), f(h_w_b, dtype=float),
+                           bool(eclipse), f(sun_o, dtype=float), float(omega_o_rad_s), f(mag_o_T, dtype=float),
+                           self.J, self.kp, self.kd, self.config.k_w, self.h_ref, self.dump_delay_steps,
+                           self.body_triad, self.state_, n_w, dipole, q_c)
+        return ControlOutput(n_w, dipole, q_c, int(mode))

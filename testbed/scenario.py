@@ -236,6 +236,13 @@ class DirectionSensorConfig:
     ``boresight_b`` and ``fov_half_deg`` define its field of view (``fov_half_deg = 180`` means
     unlimited); ``active_size_m`` is the size of its active area (sun sensors: for the reflection model),
     perpendicular to the boresight.
+
+    Realism (fixed per run; all off by default, so the thesis preset is unchanged; the model is in
+    :mod:`testbed.sensors`): ``misalignment_rad`` a body-frame rotation vector ``θ`` — the sensor measures
+    ``R(θ) v_true`` (``R`` the active rotation, Rodrigues); ``bias`` added to the unit vector before noise and
+    normalisation; ``quantisation_bits`` per axis over [−1, 1] (magnetometer: over ±``saturation``; 0 = off);
+    ``saturation`` the magnetometer's per-axis field limit (T, 0 = none); ``residual_field_b_T`` the
+    spacecraft's own field at the magnetometer (T, body), added to the Earth field before normalisation.
     """
 
     enabled: bool = True
@@ -244,6 +251,11 @@ class DirectionSensorConfig:
     boresight_b: Vec3 = (0.0, 0.0, 1.0)
     fov_half_deg: float = 180.0
     active_size_m: tuple[float, float] = (0.0, 0.0)
+    misalignment_rad: Vec3 = (0.0, 0.0, 0.0)
+    bias: Vec3 = (0.0, 0.0, 0.0)
+    quantisation_bits: int = 0
+    saturation: float = 0.0
+    residual_field_b_T: Vec3 = (0.0, 0.0, 0.0)
 
     def _check(self, prefix: str) -> None:
         _positive(f"{prefix}.sigma", self.sigma, strict=False)
@@ -254,6 +266,33 @@ class DirectionSensorConfig:
             raise ScenarioError(f"{prefix}.fov_half_deg: must be in (0, 180], got {self.fov_half_deg!r}")
         for s in self.active_size_m:
             _positive(f"{prefix}.active_size_m", s, strict=False)
+        self._check_realism(prefix)
+
+    def _check_realism(self, prefix: str) -> None:
+        """The realism fields (docs/scenario.md "Sensor realism"); all off in the thesis preset."""
+        _vec3(f"{prefix}.misalignment_rad", self.misalignment_rad)
+        if math.sqrt(sum(c * c for c in self.misalignment_rad)) >= math.pi:
+            raise ScenarioError(f"{prefix}.misalignment_rad: rotation angle must be < π rad, "
+                                f"got {self.misalignment_rad!r}")
+        _vec3(f"{prefix}.bias", self.bias)
+        if math.sqrt(sum(c * c for c in self.bias)) >= 1.0:
+            raise ScenarioError(f"{prefix}.bias: must be shorter than the unit vector it is added to "
+                                f"(|bias| < 1), got {self.bias!r}")
+        bits = self.quantisation_bits
+        if isinstance(bits, bool) or not isinstance(bits, int) or not 0 <= bits <= 52:
+            raise ScenarioError(f"{prefix}.quantisation_bits: must be an integer in 0..52 (0 = off), got {bits!r}")
+        _positive(f"{prefix}.saturation", self.saturation, strict=False)
+        _vec3(f"{prefix}.residual_field_b_T", self.residual_field_b_T)
+        is_mag = prefix.endswith("magnetometer")
+        if not is_mag and self.saturation != 0.0:
+            raise ScenarioError(f"{prefix}.saturation: only the magnetometer has a field limit (tesla); "
+                                f"must be 0 here, got {self.saturation!r}")
+        if not is_mag and any(c != 0.0 for c in self.residual_field_b_T):
+            raise ScenarioError(f"{prefix}.residual_field_b_T: only the magnetometer sees a residual field; "
+                                f"must be (0, 0, 0) here, got {self.residual_field_b_T!r}")
+        if is_mag and bits > 0 and self.saturation <= 0.0:
+            raise ScenarioError(f"{prefix}.quantisation_bits: the magnetometer quantises over ±saturation; "
+                                f"set {prefix}.saturation > 0 (tesla) too")
 
 
 @dataclass(frozen=True)
@@ -327,7 +366,12 @@ class SensorsConfig:
 
 @dataclass(frozen=True)
 class WheelsConfig:
-    """Reaction wheels (Sinclair RW-0.06 in the preset): one row of ``axes_b``/``positions_m`` per wheel."""
+    """Reaction wheels (Sinclair RW-0.06 in the preset): one row of ``axes_b``/``positions_m`` per wheel.
+
+    Truth-only errors (fixed per run; ``None`` = none, the preset): ``torque_scale`` a per-wheel scale factor on
+    the applied motor torque (1 = exact), ``axis_misalignment_rad`` a body rotation vector per wheel that turns
+    its true spin axis away from ``axes_b`` (the onboard software keeps the nominal ``axes_b``).
+    """
 
     axes_b: tuple[Vec3, ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     positions_m: tuple[Vec3, ...] = ((0.05, 0.0, 0.0), (0.0, 0.05, 0.0), (0.0, 0.0, 0.05))
@@ -336,6 +380,8 @@ class WheelsConfig:
     torque_max_Nm: float = 0.005
     static_imbalance_kg_m: float = 2.08e-7
     dynamic_imbalance_kg_m2: float = 2.08e-9
+    torque_scale: tuple[float, ...] | None = None
+    axis_misalignment_rad: tuple[Vec3, ...] | None = None
 
     def __post_init__(self) -> None:
         if len(self.axes_b) != len(self.positions_m):
@@ -348,19 +394,48 @@ class WheelsConfig:
             _positive(f"actuators.wheels.{name}", getattr(self, name))
         for name in ("static_imbalance_kg_m", "dynamic_imbalance_kg_m2"):
             _positive(f"actuators.wheels.{name}", getattr(self, name), strict=False)
+        _check_actuator_errors("actuators.wheels", len(self.axes_b), self.torque_scale, "torque_scale",
+                               self.axis_misalignment_rad)
 
 
 @dataclass(frozen=True)
 class MagnetorquerConfig:
-    """Magnetorquers along ``axes_b`` with a dipole limit (A·m²) each."""
+    """Magnetorquers along ``axes_b`` with a dipole limit (A·m²) each.
+
+    Truth-only errors (fixed per run; ``None`` = none, the preset): ``dipole_scale`` a per-coil scale factor on
+    the produced dipole, ``axis_misalignment_rad`` a body rotation vector per coil turning its true axis away
+    from ``axes_b`` (the onboard software keeps the nominal axes).
+    """
 
     axes_b: tuple[Vec3, ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     m_max_Am2: float = 0.2
+    dipole_scale: Vec3 | None = None
+    axis_misalignment_rad: tuple[Vec3, ...] | None = None
 
     def __post_init__(self) -> None:
         for i, a in enumerate(self.axes_b):
             _unit_direction(f"actuators.magnetorquers.axes_b[{i}]", a)
         _positive("actuators.magnetorquers.m_max_Am2", self.m_max_Am2)
+        _check_actuator_errors("actuators.magnetorquers", len(self.axes_b), self.dipole_scale, "dipole_scale",
+                               self.axis_misalignment_rad)
+
+
+def _check_actuator_errors(prefix: str, n: int, scale: tuple[float, ...] | None, scale_name: str,
+                           misalignment: tuple[Vec3, ...] | None) -> None:
+    """Scale factors (one per unit, finite, > 0) and axis misalignments (one rotation vector per unit, < π)."""
+    if scale is not None:
+        if len(scale) != n:
+            raise ScenarioError(f"{prefix}.{scale_name}: need one value per axis in axes_b ({n}), got {len(scale)}")
+        for i, c in enumerate(scale):
+            _positive(f"{prefix}.{scale_name}[{i}]", c)
+    if misalignment is not None:
+        if len(misalignment) != n:
+            raise ScenarioError(f"{prefix}.axis_misalignment_rad: need one rotation vector per axis in axes_b "
+                                f"({n}), got {len(misalignment)}")
+        for i, m in enumerate(misalignment):
+            _vec3(f"{prefix}.axis_misalignment_rad[{i}]", m)
+            if math.sqrt(sum(c * c for c in m)) >= math.pi:
+                raise ScenarioError(f"{prefix}.axis_misalignment_rad[{i}]: rotation angle must be < π rad, got {m!r}")
 
 
 @dataclass(frozen=True)

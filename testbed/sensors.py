@@ -10,12 +10,29 @@ Validity (an invalid measurement is a flag and a NaN vector, never a zero vector
   IR sensor, thesis §5.2.2);
 * magnetometer: always.
 
+Realism (``DirectionSensorConfig`` fields, fixed per run, all off in the thesis preset). With ``v`` the true
+vector (the magnetometer: the Earth field plus the spacecraft's residual field ``B_res`` at the sensor, in T),
+``R = R(θ_mis)`` the active rotation of the misalignment rotation vector (Rodrigues) and ``b`` the bias::
+
+    s = R v                          the sensor frame is turned by θ_mis: FOV checks use s, the face check v
+    x = s/|s| + b + σ n              bias and noise on the unit vector (n ~ N(0, I₃), pre-drawn)
+    magnetometer with saturation L:  x ← clip(|s| x, −L, L) per axis  (tesla), then quantised over ±L
+    otherwise:                       x ← x/|x|, then quantised over ±1
+    measured = x/|x|
+
+Quantisation with ``n`` bits over ±L rounds each axis to the nearest multiple of the LSB ``2L/2ⁿ`` (mid-tread,
+clipped to ±L), so it moves each axis by at most LSB/2 before the final normalisation. With everything off the
+formula is the thesis's ``normalise(v/|v| + σ n)`` to the last bit.
+
 The star tracker measures ``q_bi`` with a rotation-vector noise of σ per axis; valid when its boresight is
 more than ``sun_exclusion_deg`` from the sun (or in eclipse) and more than ``earth_exclusion_deg`` from the
 earth limb. The gyro measures ``ω_bi + b + n`` with a random-walk bias; the tachometer each wheel's momentum.
 
 All noise is drawn before the run, once per sensor from its own child of the scenario's seed sequence, so
 switching one sensor on or off does not change another sensor's noise.
+
+The per-step formulas are numba kernels (:func:`direction_measurement`, :func:`sees`), used by both simulator
+paths (:mod:`testbed.truth_loop`) and by :class:`DirectionSensor`.
 """
 
 from __future__ import annotations
@@ -24,12 +41,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from testbed.attitude import quat_mul, rotvec_to_quat
+from testbed.attitude import quat_mul, quat_to_dcm, rotvec_to_quat
 from testbed.scenario import DirectionSensorConfig, SensorsConfig
-from testbed.vec3 import dot, norm
 
-__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "mount_face_normal"]
+__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "direction_measurement", "mount_face_normal",
+           "quantise", "rotation_matrix", "sees", "star_tracker_measurement", "star_tracker_valid"]
 
 # fixed child indices of the scenario seed sequence (stable across sensor selections)
 SENSOR_STREAMS = {"sun_fine": 0, "sun_coarse": 1, "nadir": 2, "mag": 3, "star": 4, "gyro": 5, "tacho": 6,
@@ -47,9 +65,97 @@ def mount_face_normal(position_m: tuple[float, float, float], body_size_m: tuple
     return n
 
 
+def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Active rotation matrix ``R`` (3, 3) of a rotation vector ``θ = Φ e`` (rad): ``R v`` turns ``v`` by Φ about e.
+
+    ``R = A(q(θ))ᵀ`` with the thesis attitude matrix (Eq 3.10, passive) of :func:`testbed.attitude.rotvec_to_quat`.
+    """
+    return np.ascontiguousarray(quat_to_dcm(rotvec_to_quat(np.asarray(rotvec, dtype=float))).T)
+
+
+@njit(cache=True)
+def quantise(x, full_scale, bits):
+    """Round each axis of ``x`` (3,) in place to the nearest multiple of ``2 full_scale / 2**bits``, clipped to
+    ±``full_scale`` (mid-tread ADC); ``bits = 0`` leaves ``x`` unchanged."""
+    if bits <= 0:
+        return
+    lsb = 2.0 * full_scale / 2.0**bits
+    for j in range(3):
+        v = lsb * np.rint(x[j] / lsb)
+        x[j] = min(max(v, -full_scale), full_scale)
+
+
+@njit(cache=True)
+def sees(v, R, boresight, cos_fov, fov_limited, face, has_face):
+    """Field-of-view check of a direction sensor for the true direction ``v`` (3,) in body.
+
+    The boresight cone is checked on the sensed direction ``R v`` (the misaligned sensor frame), the mounting
+    face on ``v`` itself (the body blocks rays from behind the face the sensor sits on).
+    """
+    if fov_limited:
+        c = 0.0
+        for i in range(3):
+            c += (R[i, 0] * v[0] + R[i, 1] * v[1] + R[i, 2] * v[2]) * boresight[i]
+        if c <= cos_fov:
+            return False
+    if has_face and v[0] * face[0] + v[1] * face[1] + v[2] * face[2] <= 0.0:
+        return False
+    return True
+
+
+@njit(cache=True)
+def direction_measurement(v, R, bias, sigma, noise, bits, saturation, out):
+    """The measured unit vector of a direction sensor (module docstring), written to ``out`` (3,).
+
+    Parameters
+    ----------
+    v : ndarray (3,)
+        True vector in body, any length (the magnetometer: field plus residual field, T).
+    R : ndarray (3, 3)
+        Misalignment rotation (identity when aligned).
+    bias, noise : ndarray (3,)
+        Bias (unit-vector units) and the step's standard-normal draw.
+    sigma : float
+        Noise standard deviation (unit-vector units).
+    bits : int
+        Quantisation bits per axis (0 = off).
+    saturation : float
+        Per-axis limit in the units of ``v`` (magnetometer, T); 0 = none.
+
+    Returns
+    -------
+    bool
+        False when the result has no direction (zero vector): the measurement is invalid.
+    """
+    s0 = R[0, 0] * v[0] + R[0, 1] * v[1] + R[0, 2] * v[2]
+    s1 = R[1, 0] * v[0] + R[1, 1] * v[1] + R[1, 2] * v[2]
+    s2 = R[2, 0] * v[0] + R[2, 1] * v[1] + R[2, 2] * v[2]
+    n = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+    if not n > 0.0:
+        return False
+    out[0] = s0 / n + bias[0] + sigma * noise[0]
+    out[1] = s1 / n + bias[1] + sigma * noise[1]
+    out[2] = s2 / n + bias[2] + sigma * noise[2]
+    if saturation > 0.0:
+        for j in range(3):
+            out[j] = min(max(n * out[j], -saturation), saturation)
+        quantise(out, saturation, bits)
+    elif bits > 0:
+        m = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+        for j in range(3):
+            out[j] /= m
+        quantise(out, 1.0, bits)
+    m = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    if not m > 0.0:
+        return False
+    for j in range(3):
+        out[j] /= m
+    return True
+
+
 @dataclass
 class DirectionSensor:
-    """A unit-vector sensor: noise σ, boresight and field of view, the face it is mounted on.
+    """A unit-vector sensor: noise σ, boresight and field of view, the face it is mounted on, its realism.
 
     Parameters
     ----------
@@ -64,22 +170,30 @@ class DirectionSensor:
     face_normal_b: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        b = np.asarray(self.config.boresight_b, dtype=float)
+        c = self.config
+        b = np.asarray(c.boresight_b, dtype=float)
         self.boresight_b = b / np.linalg.norm(b)
-        self.cos_fov = math.cos(math.radians(self.config.fov_half_deg))
-        self.sigma = self.config.sigma
+        self.cos_fov = math.cos(math.radians(c.fov_half_deg))
+        self.fov_limited = c.fov_half_deg < 180.0
+        self.sigma = c.sigma
+        self.R = rotation_matrix(c.misalignment_rad) if any(c.misalignment_rad) else np.eye(3)
+        self.bias = np.asarray(c.bias, dtype=float)
+        self.residual_field_b_T = np.asarray(c.residual_field_b_T, dtype=float)
+        self.face = np.zeros(3) if self.face_normal_b is None else np.asarray(self.face_normal_b, dtype=float)
 
     def in_fov(self, v_b: np.ndarray) -> bool:
         """Is the unit direction ``v_b`` inside the field of view (and in front of the mounting face)?"""
-        if self.config.fov_half_deg < 180.0 and dot(v_b, self.boresight_b) <= self.cos_fov:
-            return False
-        return not (self.face_normal_b is not None and dot(v_b, self.face_normal_b) <= 0.0)
+        return bool(sees(np.asarray(v_b, dtype=float), self.R, self.boresight_b, self.cos_fov, self.fov_limited,
+                         self.face, self.face_normal_b is not None))
 
     def noisy(self, v_b: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """``normalise(v/|v| + σ n)``: the measured unit vector for a true vector ``v_b`` (any length)."""
-        u = v_b / norm(v_b)
-        m = u + self.sigma * noise
-        return m / norm(m)
+        """The measured unit vector for a true vector ``v_b`` (any length) and a standard-normal draw (3,)."""
+        out = np.empty(3)
+        if not direction_measurement(np.asarray(v_b, dtype=float), self.R, self.bias, self.sigma,
+                                     np.asarray(noise, dtype=float), self.config.quantisation_bits,
+                                     self.config.saturation, out):
+            out[:] = np.nan
+        return out
 
 
 class SensorNoise:
@@ -115,5 +229,22 @@ class SensorNoise:
 
 
 def star_tracker_measurement(q_bi: np.ndarray, noise_rotvec: np.ndarray) -> np.ndarray:
-    """Measured ``q_bi``: the truth rotated by a small body-frame noise rotation vector (rad), shape (4,)."""
+    """Measured ``q_bi``: the truth rotated by a small body-frame noise rotation vector (rad), shape (..., 4)."""
     return quat_mul(rotvec_to_quat(noise_rotvec), q_bi)
+
+
+def star_tracker_valid(boresight_b: np.ndarray, sun_b: np.ndarray, nadir_b: np.ndarray, eclipse: np.ndarray,
+                       earth_angular_radius_rad: np.ndarray, sun_exclusion_deg: float, earth_exclusion_deg: float
+                       ) -> np.ndarray:
+    """Star-tracker validity (bool, shape (...)): boresight clear of the sun (or eclipse) and of the earth limb.
+
+    ``sun_b``, ``nadir_b`` unit vectors (..., 3) in body; angles by the atan2 form of
+    :func:`testbed.vec3.angle_between`.
+    """
+    def angle(v: np.ndarray) -> np.ndarray:
+        c = np.cross(boresight_b, v)
+        return np.arctan2(np.sqrt(np.sum(c * c, axis=-1)), v @ boresight_b)
+
+    sun_ok = np.asarray(eclipse, dtype=bool) | (angle(sun_b) > math.radians(sun_exclusion_deg))
+    earth_ok = angle(nadir_b) > np.asarray(earth_angular_radius_rad) + math.radians(earth_exclusion_deg)
+    return sun_ok & earth_ok
