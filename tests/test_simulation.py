@@ -2,11 +2,12 @@
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from testbed.attitude import angle_between_attitudes_deg, quat_mul, rotvec_to_quat
+from testbed.attitude import angle_between_attitudes_deg, quat_mul, quat_to_dcm, rotvec_to_quat
 from testbed.environment import precompute
 from testbed.interfaces import DIRECTION_SENSORS, Commands
 from testbed.replay import replay
@@ -264,3 +265,126 @@ def test_environment_reused_matches_fresh():
     s = scenario(30.0)
     env = precompute(s)
     np.testing.assert_array_equal(simulate(s, env=env)["q_bo"], simulate(s)["q_bo"])
+
+
+# ------------------------------------------------------------------ the compiled loop and the readable loop
+REFERENCE = Path(__file__).parent / "data" / "reference_telemetry.npz"
+# round-off only: the stored file was written by the simulator before the stage kernels replaced numpy's 3×3
+# products (BLAS, possibly fused multiply-adds) with written-out sums; each op differs by ≲ 1 ulp and the controlled
+# loop does not amplify it over 400 steps (measured ≈ 1e-15), so 1e-12 of each array's largest magnitude is
+# round-off with a wide margin and far below any physical effect (noise σ ≥ 1e-3)
+ROUND_OFF = 1e-12
+
+
+def assert_same_telemetry(new, ref, keys, rel=ROUND_OFF, what=""):
+    for k in keys:
+        a, b = np.asarray(new[k]), np.asarray(ref[k])
+        if b.dtype == bool or b.dtype.kind in "iu":
+            np.testing.assert_array_equal(a, b, err_msg=f"{what} {k}")
+            continue
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=f"{what} {k}: NaN pattern")
+        scale = np.nanmax(np.abs(b)) if np.isfinite(b).any() else 0.0
+        if scale > 0.0:
+            np.testing.assert_allclose(np.nan_to_num(a), np.nan_to_num(b), rtol=0.0, atol=rel * scale,
+                                       err_msg=f"{what} {k}")
+
+
+@pytest.mark.parametrize("case", ["preset", "eclipse", "hooks"])
+def test_reproduces_reference_telemetry(case):
+    """The thesis preset (and a window with eclipse entry, dumping and three anomaly hooks) as the simulator gave it
+    before the compiled loop (tools/make_reference_telemetry.py, commit 1694f09)."""
+    import anomalies
+    from testbed.scenario import loads
+
+    d = np.load(REFERENCE)
+    sc = loads(str(d[f"{case}__scenario_toml"]))
+    tel = simulate(sc, anomalies=anomalies.from_scenario(sc))
+    keys = [f.split("__", 1)[1] for f in d.files if f.startswith(case + "__") and not f.endswith("scenario_toml")]
+    assert len(keys) >= 25
+    assert_same_telemetry(tel, {k: d[f"{case}__{k}"] for k in keys}, keys, what=case)
+    if case != "preset":
+        assert (tel["mode"] == 0).any() and (tel["mode"] == 1).any()  # both controller modes are exercised
+        assert np.abs(tel["dipole_cmd_b"]).max() > 0.0  # and the dumping law
+
+
+def _realistic(duration_s=400.0, start_offset_s=2800.0, **changes):
+    """A window with sunlight, eclipse entry and dumping; every realism field and the star tracker and gyro on."""
+    base = Scenario()
+    sn = base.sensors
+    sensors = dataclasses.replace(
+        sn,
+        fine_sun=dataclasses.replace(sn.fine_sun, misalignment_rad=(1e-3, -2e-3, 5e-4), bias=(1e-3, 0.0, -1e-3),
+                                     quantisation_bits=10),
+        coarse_sun=dataclasses.replace(sn.coarse_sun, quantisation_bits=6),
+        nadir=dataclasses.replace(sn.nadir, misalignment_rad=(0.0, 3e-3, 0.0)),
+        magnetometer=dataclasses.replace(sn.magnetometer, saturation=3e-5, quantisation_bits=12,
+                                         residual_field_b_T=(2e-7, -1e-7, 3e-7), bias=(0.0, 2e-3, 0.0)),
+        star_tracker=dataclasses.replace(sn.star_tracker, enabled=True),
+        gyro=dataclasses.replace(sn.gyro, enabled=True))
+    act = base.actuators
+    actuators = dataclasses.replace(
+        act,
+        wheels=dataclasses.replace(act.wheels, torque_scale=(1.02, 0.97, 1.0),
+                                   axis_misalignment_rad=((0.0, 5e-3, 0.0), (0.0, 0.0, 0.0), (-4e-3, 0.0, 2e-3))),
+        magnetorquers=dataclasses.replace(act.magnetorquers, dipole_scale=(0.9, 1.1, 1.0),
+                                          axis_misalignment_rad=((0.0, 0.0, 0.02), (0.01, 0.0, 0.0), (0.0, 0.0, 0.0))))
+    return scenario(duration_s, start_offset_s=start_offset_s, sensors=sensors, actuators=actuators,
+                    disturbances=dataclasses.replace(base.disturbances, wheel_imbalance=True), **changes)
+
+
+@pytest.mark.parametrize("control", [True, False])
+def test_compiled_and_readable_loops_agree(control):
+    """Where both apply (no hooks, no onboard), the compiled loop and the readable loop give the same telemetry,
+    every realism field on (both paths honour them)."""
+    s = _realistic()
+    env = precompute(s)
+    fast = simulate(s, env=env, control=control)
+    slow = simulate(s, env=env, control=control, loop="python")
+    assert set(fast.arrays) == set(slow.arrays)
+    assert_same_telemetry(fast, slow, sorted(fast.arrays), what=f"control={control}")
+    assert fast["star_valid"].any() and np.isfinite(fast["gyro"]).all()
+
+
+def test_control_off_is_a_dynamics_only_run():
+    """control=False: zero commands, no mode, no commanded attitude; torque-free (gravity gradient and aerodynamics
+    off) the inertial angular momentum of body + wheels is conserved (RK4 at 0.1 s: ≲ 1e-12 relative per orbit
+    fraction; 1e-9 bounds it)."""
+    base = Scenario()
+    s = scenario(600.0, initial=dataclasses.replace(base.initial, omega_bo_b_rad_s=(0.01, -0.02, 0.015),
+                                                    wheel_momentum_Nms=(0.01, 0.0, -0.005)),
+                 disturbances=dataclasses.replace(base.disturbances, gravity_gradient=False, aerodynamic=False))
+    tel = simulate(s, control=False)
+    assert tel.meta["control"] is False
+    assert np.all(tel["wheel_torque_cmd"] == 0.0) and np.all(tel["dipole_cmd_b"] == 0.0)
+    assert np.all(tel["mode"] == -1) and np.isnan(tel["q_c"]).all()
+    J = base.spacecraft.inertia
+    H_b = tel["omega_bi_b"] @ J.T + tel["h_w"] @ np.asarray(base.actuators.wheels.axes_b, dtype=float)
+    A_bi = quat_to_dcm(tel["q_bi"])
+    H_i = np.einsum("nji,nj->ni", A_bi, H_b)
+    np.testing.assert_allclose(H_i, np.broadcast_to(H_i[0], H_i.shape), rtol=0.0, atol=1e-9 * np.linalg.norm(H_i[0]))
+    with pytest.raises(ValueError, match="control=False"):
+        simulate(s, control=False, onboard=object())
+
+
+def test_orbit_is_passed_to_precompute(monkeypatch):
+    """simulate(orbit=...) hands the orbit source to precompute (it is passed only when given)."""
+    import testbed.simulator as sim
+
+    seen = {}
+    real = sim.precompute
+
+    def fake(scenario, **kw):
+        seen.update(kw)
+        return real(scenario)
+
+    monkeypatch.setattr(sim, "precompute", fake)
+    s = scenario(20.0)
+    sim.simulate(s)
+    assert seen == {}
+    marker = object()
+    sim.simulate(s, orbit=marker)
+    assert seen == {"orbit": marker}
+    with pytest.raises(ValueError, match="env"):
+        sim.simulate(s, env=real(s), orbit=marker)
+    with pytest.raises(ValueError, match="compiled"):
+        sim.simulate(s, anomalies=[_WheelStop()], loop="compiled")
