@@ -298,8 +298,16 @@ def test_reproduces_reference_telemetry(case):
 
     d = np.load(REFERENCE)
     sc = loads(str(d[f"{case}__scenario_toml"]))
-    tel = simulate(sc, anomalies=anomalies.from_scenario(sc))
-    keys = [f.split("__", 1)[1] for f in d.files if f.startswith(case + "__") and not f.endswith("scenario_toml")]
+    # the run's inputs: today's environment with the stored magnetic fields, so a change of how IGRF is evaluated
+    # (issue 16: a coarse time grid, ≤ 1 nT from the dense evaluation) leaves this comparison about the loop
+    env = precompute(sc)
+    fields = {f: d[f"{case}__env_{f}"] for f in ("B_i_T", "mag_o_ref_T")}
+    for f, stored in fields.items():
+        np.testing.assert_allclose(getattr(env, f), stored, rtol=0.0, atol=1e-9, err_msg=f)  # 1 nT
+    env = dataclasses.replace(env, **fields)
+    tel = simulate(sc, anomalies=anomalies.from_scenario(sc), env=env)
+    keys = [f.split("__", 1)[1] for f in d.files if f.startswith(case + "__")
+            and not f.endswith("scenario_toml") and "__env_" not in f]
     assert len(keys) >= 25
     assert_same_telemetry(tel, {k: d[f"{case}__{k}"] for k in keys}, keys, what=case)
     if case != "preset":

@@ -15,6 +15,10 @@ rebuilt in the test with ``anomalies.from_scenario``):
   (truth side and plant side), ``bias`` on the magnetometer (measurement side, from 100 s) and
   ``wheel_failure`` of the y wheel (plant side, from 250 s).
 
+Each run also stores its environment's magnetic fields (``B_i_T`` truth, ``mag_o_ref_T`` onboard): the test
+runs the simulator on exactly these fields, so a later change of how the field is evaluated (the IGRF time grid,
+≤ 1 nT) does not move the comparison, which is about the loop.
+
 The file was first written by the simulator *before* the compiled truth loop replaced the per-step Python
 loop (commit 1694f09), so the test shows that the change moved nothing beyond round-off. Regenerate it only
 when a change of the simulated physics is intended, and say so in the commit.
@@ -33,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import anomalies  # noqa: E402
+from testbed.environment import precompute  # noqa: E402
 from testbed.scenario import AnomalySpec, Scenario, dumps  # noqa: E402
 from testbed.simulator import simulate  # noqa: E402
 
@@ -68,9 +73,12 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     out: dict[str, np.ndarray] = {}
     for name, sc in cases().items():
-        tel = simulate(sc, anomalies=anomalies.from_scenario(sc))
+        env = precompute(sc)
+        tel = simulate(sc, anomalies=anomalies.from_scenario(sc), env=env)
         assert tel.n_steps == N_STEPS, tel.n_steps
         out[f"{name}__scenario_toml"] = np.array(dumps(sc))
+        out[f"{name}__env_B_i_T"] = np.asarray(env.B_i_T)
+        out[f"{name}__env_mag_o_ref_T"] = np.asarray(env.mag_o_ref_T)
         for k in KEYS:
             out[f"{name}__{k}"] = np.asarray(tel[k])
         for lab in tel.meta["labels"]:
