@@ -47,11 +47,13 @@ def scenario(n_orbits: float) -> Scenario:
 def bench(n_orbits: float, python_loop: bool = False) -> dict[str, float]:
     """One timed run: precompute + simulate, then the parts (set-up, compiled loop alone, readable loop)."""
     s = scenario(n_orbits)
+    c0 = time.process_time()
     t0 = time.perf_counter()
     env = precompute(s)
     t1 = time.perf_counter()
     tel = simulate(s, env=env)
     t2 = time.perf_counter()
+    c2 = time.process_time()
     plan = build_plan(s, env)
     t3 = time.perf_counter()
     _, out = _allocate(plan)
@@ -62,7 +64,7 @@ def bench(n_orbits: float, python_loop: bool = False) -> dict[str, float]:
     n = tel.n_steps
     r = {"orbits": n_orbits, "steps": n, "precompute_s": t1 - t0, "simulate_s": t2 - t1, "setup_s": t3 - t2,
          "loop_s": t4 - t3, "us_per_step": (t4 - t3) / n * 1e6, "sim_s_per_wall_s": n * tel.dt_s / (t2 - t0),
-         "python_us_per_step": float("nan")}
+         "sim_s_per_cpu_s": n * tel.dt_s / (c2 - c0), "python_us_per_step": float("nan")}
     if python_loop:
         t5 = time.perf_counter()
         simulate(s, env=env, loop="python")
@@ -102,11 +104,12 @@ def main(argv: list[str] | None = None) -> None:
     med["python_us_per_step"] = runs[0]["python_us_per_step"]
     rows = [med] + [bench(n) for n in args.orbits[1:]]
     head = (f"{'orbits':>7} {'steps':>8} {'precompute s':>13} {'simulate s':>11} {'set-up s':>9} {'loop s':>8} "
-            f"{'loop µs/step':>13} {'sim s / wall s':>15}")
+            f"{'loop µs/step':>13} {'sim s / wall s':>15} {'sim s / CPU s':>14}")
     print(head)
     for r in rows:
         print(f"{r['orbits']:7.1f} {r['steps']:8d} {r['precompute_s']:13.3f} {r['simulate_s']:11.3f} "
-              f"{r['setup_s']:9.3f} {r['loop_s']:8.3f} {r['us_per_step']:13.1f} {r['sim_s_per_wall_s']:15.0f}")
+              f"{r['setup_s']:9.3f} {r['loop_s']:8.3f} {r['us_per_step']:13.1f} {r['sim_s_per_wall_s']:15.0f} "
+              f"{r['sim_s_per_cpu_s']:14.0f}")
     print(f"readable Python loop (hook path), first run: {med['python_us_per_step']:.1f} µs/step")
     loop_only = med["steps"] * 1.0 / (med["simulate_s"])
     print(f"simulate alone (no precompute): {loop_only:.0f} sim s / wall s")
@@ -140,13 +143,13 @@ def _section(rows: list[dict[str, float]], med: dict[str, float], bsk: list[dict
         f"{args.repeats} runs.",
         "",
         "| orbits | steps | precompute [s] | simulate [s] | of which set-up [s] | loop [s] | loop [µs/step] | "
-        "sim s / wall s |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "sim s / wall s | sim s / CPU s |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(f"| {r['orbits']:g} | {r['steps']:,} | {r['precompute_s']:.3f} | {r['simulate_s']:.3f} | "
                      f"{r['setup_s']:.3f} | {r['loop_s']:.3f} | {r['us_per_step']:.1f} | "
-                     f"{r['sim_s_per_wall_s']:,.0f} |")
+                     f"{r['sim_s_per_wall_s']:,.0f} | {r['sim_s_per_cpu_s']:,.0f} |")
     lines += ["", f"`simulate` alone (no precompute): {loop_only:,.0f} sim s / wall s. The readable Python loop "
               f"(the hook path, same stage functions, used with anomalies or an onboard pipeline): "
               f"{med['python_us_per_step']:.0f} µs/step."]
