@@ -1,13 +1,15 @@
 """The truth side's per-step stages, and the reference loop compiled over all steps.
 
-One step of the closed loop is four named stages, each a numba function on plain arrays:
+One step of the closed loop is five named stages, each a numba function on plain arrays:
 
 ``true_vectors``  truth ``q_bi`` → ``A_bo`` and the noise-free body vectors (sun, nadir, field);
 ``sense``         body vectors → direction-sensor outputs and validity (:mod:`testbed.sensors`);
 ``decide``        the reference onboard software: :func:`testbed.controller.control_law` on the true state
                   (or zero commands with the controller off) → per-wheel torques and a dipole;
-``actuate``       wheel and coil saturation and the actuators' truth errors (:mod:`testbed.actuators`), then the
-                  magnetic and aerodynamic torques (:mod:`testbed.disturbances`) → torques held over the step;
+``saturate``      wheel torque and momentum limits, coil limits and the actuators' truth errors
+                  (:mod:`testbed.actuators`) → applied wheel torques and the produced dipole;
+``actuate``       the magnetic and aerodynamic torques (:mod:`testbed.disturbances`) → the external torque held
+                  over the step;
 ``integrate``     :func:`testbed.dynamics.rk4_step` to ``k + 1``.
 
 :func:`run` is the reference loop (no anomaly hooks, controller on the true state) as one compiled loop over all
@@ -42,7 +44,7 @@ from testbed.dynamics import rk4_step
 from testbed.kernels import aero_torque, dcm_from_quat, quat_product
 from testbed.sensors import direction_measurement, sees
 
-__all__ = ["actuate", "decide", "integrate", "run", "sense", "true_vectors"]
+__all__ = ["actuate", "decide", "integrate", "run", "saturate", "sense", "true_vectors"]
 
 SUN_FINE, SUN_COARSE, NADIR, MAG = 0, 1, 2, 3
 
