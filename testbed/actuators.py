@@ -15,6 +15,8 @@ simulator paths (:mod:`testbed.truth_loop`) and by the classes here.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -37,7 +39,11 @@ def saturate_wheel_torques(torque_cmd, h_w, scale, torque_max, h_max, dt_s, out)
     """Applied motor torques (n_w,) into ``out``: ``scale · cmd`` after the torque limit and the momentum limit
     over one step (a wheel at its momentum limit accepts no torque that pushes it further)."""
     for i in range(torque_cmd.shape[0]):
-        tau = min(max(scale[i] * torque_cmd[i], -torque_max), torque_max)
+        x = scale[i] * torque_cmd[i]
+        if math.isnan(x):  # a NaN command stays NaN (the simulator then stops on a non-finite state)
+            out[i] = x
+            continue
+        tau = min(max(x, -torque_max), torque_max)
         hi = (h_max - h_w[i]) / dt_s
         lo = (-h_max - h_w[i]) / dt_s
         out[i] = min(max(tau, min(lo, 0.0)), max(hi, 0.0))
@@ -54,7 +60,8 @@ def coil_dipole(dipole_cmd_b, pinv, m_max, scale, axes_b, out):
         out[j] = 0.0
     for i in range(pinv.shape[0]):
         c = pinv[i, 0] * dipole_cmd_b[0] + pinv[i, 1] * dipole_cmd_b[1] + pinv[i, 2] * dipole_cmd_b[2]
-        c = scale[i] * min(max(c, -m_max), m_max)
+        if not math.isnan(c):  # a NaN command stays NaN
+            c = scale[i] * min(max(c, -m_max), m_max)
         for j in range(3):
             out[j] += c * axes_b[i, j]
 

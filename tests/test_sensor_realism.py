@@ -303,3 +303,23 @@ def test_coil_scale_and_misalignment_in_the_produced_dipole():
     np.testing.assert_allclose(tel["magnetic_torque_b"], np.cross(tel["dipole_applied_b"], tel["mag_true_b_T"]),
                                rtol=0.0, atol=1e-20)
 
+
+
+def test_nan_command_is_not_saturated_into_a_torque():
+    """A NaN command (a diverged onboard estimate) stays NaN through the limits, so the run stops on a non-finite
+    state instead of flying a saturated torque."""
+    from testbed.interfaces import Commands
+
+    wheels = ReactionWheels(Scenario().actuators.wheels, 1.0)
+    out = wheels.saturate(np.array([np.nan, 1.0, -1.0]), np.zeros(3))
+    assert np.isnan(out[0]) and out[1] == wheels.torque_max and out[2] == -wheels.torque_max
+    assert np.isnan(Magnetorquers(Scenario().actuators.magnetorquers).saturate(np.array([np.nan, 0.0, 0.0]))).any()
+
+    class Diverged:
+        def step(self, k, meas, ctrl):
+            return Commands(np.full(3, np.nan) if k >= 5 else np.zeros(3), np.zeros(3))
+
+    base = Scenario()
+    s = base.replace(time=dataclasses.replace(base.time, duration_s=20.0))
+    with pytest.raises(FloatingPointError, match="non-finite truth state at step 6"):
+        simulate(s, onboard=Diverged())
