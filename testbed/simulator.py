@@ -222,7 +222,7 @@ class _ReadableLoop:
         self.meas_hooks = [h for h in hooks if hasattr(h, "measurement_side")]
         self.plant_hooks = [h for h in hooks if hasattr(h, "plant_side")]
         self.labels = [np.zeros(plan.n_steps, dtype=bool) for _ in hooks]
-        self.in_loop_star_gyro = onboard is not None or bool(self.meas_hooks)
+        self.needs_measurements = onboard is not None or bool(self.meas_hooks)
         self.sigma = {s: plan.sensors[s].sigma for s in DIRECTION_SENSORS}
         self.ctrl_state = np.array([-2, 0], dtype=np.int64)
         self.ctrl_prev = Controls(np.zeros(3), np.zeros(3), np.zeros(3))
@@ -243,7 +243,7 @@ class _ReadableLoop:
             # 2. sensors, generic anomalies on the measurements
             stages.sense(k, sensed, truth[0].copy(), bool(ecl[k]), p.sens, p.direction_noise, meas, valid)
             a["wheel_h_meas"][k] = h_w + p.noise.tacho[k]
-            m = self._measurements(k) if self.in_loop_star_gyro else None
+            m = self._measurements(k) if self.needs_measurements else None
             # 3. onboard software
             tau_cmd, dip_cmd = self._decide(k, q_bi, q_io[k], w, m)
             # 4. actuators, plant anomalies, torques
@@ -403,7 +403,7 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     else:
         rl = _ReadableLoop(plan, a, out, hooks, onboard)
         rl.run()
-        labels, star_gyro_done = rl.labels, rl.in_loop_star_gyro
+        labels, star_gyro_done = rl.labels, rl.needs_measurements
     _star_and_gyro(plan, a, star_gyro_done)
     return _telemetry(plan, a, hooks, labels, onboard is not None)
 
