@@ -43,6 +43,8 @@ class Anomaly:
     kind: ClassVar[str] = "generic"
     targets: ClassVar[tuple[str, ...]] = ()
     default_target: ClassVar[str] = ""
+    #: The parameter that sets the anomaly's size (scaled by ``dispersions.anomaly_size_scale``), or None.
+    size_parameter: ClassVar[str | None] = None
 
     target: str = ""
     onset_s: float = 0.0

@@ -84,6 +84,7 @@ class Bias(SensorFault):
     """Constant additive bias ``b`` in body (unit-vector units: 0.05 ≈ 2.9°)."""
 
     name: ClassVar[str] = "bias"
+    size_parameter: ClassVar[str | None] = "magnitude"
     magnitude: float = 0.05
     direction_b: tuple[float, float, float] | None = None
 
@@ -106,6 +107,7 @@ class Drift(SensorFault):
     """Bias growing linearly from the onset at ``rate_per_s`` (unit-vector units per second)."""
 
     name: ClassVar[str] = "drift"
+    size_parameter: ClassVar[str | None] = "rate_per_s"
     rate_per_s: float = 5e-5
     direction_b: tuple[float, float, float] | None = None
 
@@ -129,6 +131,7 @@ class NoiseIncrease(SensorFault):
     """White noise raised to ``factor`` times the sensor's σ (thesis author: ×3–10)."""
 
     name: ClassVar[str] = "noise"
+    size_parameter: ClassVar[str | None] = "factor"
     factor: float = 5.0
 
     def __post_init__(self) -> None:
@@ -215,6 +218,7 @@ class Spikes(_EventFault):
     """Outliers: on a fraction of steps the vector is rotated by ``angle_deg`` about a random perpendicular axis."""
 
     name: ClassVar[str] = "spikes"
+    size_parameter: ClassVar[str | None] = "angle_deg"
     angle_deg: float = 30.0
 
     def __post_init__(self) -> None:

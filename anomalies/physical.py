@@ -108,6 +108,7 @@ class PanelDipole(Anomaly):
     """The solar panels' current loops as a magnetic dipole (thesis §5.3): field at the magnetometer and torque."""
 
     name: ClassVar[str] = "panel_dipole"
+    size_parameter: ClassVar[str | None] = "current_scale"
     kind: ClassVar[str] = "physical"
     targets: ClassVar[tuple[str, ...]] = ("mag",)
     default_target: ClassVar[str] = "mag"

@@ -23,7 +23,7 @@ from anomalies.physical import MoonOnHorizon, PanelDipole, Reflection
 from anomalies.wheels import WheelFailure, WheelOscillation, WheelRamp
 from testbed.scenario import AnomalySpec, Scenario
 
-__all__ = ["ANOMALIES", "from_scenario", "from_spec", "make"]
+__all__ = ["ANOMALIES", "from_scenario", "from_spec", "make", "size_parameter"]
 
 ANOMALIES: dict[str, type[Anomaly]] = {
     cls.name: cls
@@ -74,3 +74,18 @@ def from_scenario(scenario: Scenario) -> list[Anomaly]:
     return out
 
 
+
+
+def size_parameter(name: str) -> tuple[str, float] | None:
+    """The size parameter of anomaly ``name`` and its default, for ``dispersions.anomaly_size_scale``
+    (:func:`testbed.dispersions.disperse`); ``None`` for an anomaly without one (e.g. stuck, dropout)."""
+    if name not in ANOMALIES:
+        raise AnomalyError(f"anomalies.name: unknown anomaly {name!r} (known: {', '.join(sorted(ANOMALIES))})")
+    cls = ANOMALIES[name]
+    key = cls.size_parameter
+    if key is None:
+        return None
+    import dataclasses
+
+    default = {f.name: f.default for f in dataclasses.fields(cls)}[key]
+    return key, float(default)

@@ -34,6 +34,7 @@ __all__ = [
     "AnomalySpec",
     "ControllerConfig",
     "DirectionSensorConfig",
+    "DispersionsConfig",
     "DisturbancesConfig",
     "EnvironmentConfig",
     "GyroConfig",
@@ -43,7 +44,9 @@ __all__ = [
     "PanelConfig",
     "Scenario",
     "ScenarioError",
+    "SensorDispersion",
     "SensorsConfig",
+    "SensorsDispersion",
     "SpacecraftConfig",
     "StarTrackerConfig",
     "TimeConfig",
@@ -145,8 +148,10 @@ class EnvironmentConfig:
     external_field_nT: float = 0.0
     eclipse_model: Literal["cylindrical", "conical"] = "cylindrical"
     halve_density_in_eclipse: bool = True
+    density_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        _positive("environment.density_scale", self.density_scale)
         for name in ("igrf_truth_max_degree", "igrf_onboard_max_degree"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or not 1 <= v <= 13):
@@ -205,9 +210,16 @@ class SpacecraftConfig:
     inertia_kg_m2: tuple[Vec3, Vec3, Vec3] = ((0.4, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, 0.0, 0.3))
     body_size_m: Vec3 = (0.3, 0.3, 0.4)
     panels: tuple[PanelConfig, ...] = field(default_factory=_thesis_panels)
+    onboard_inertia_kg_m2: tuple[Vec3, Vec3, Vec3] | None = None
 
     def __post_init__(self) -> None:
         _positive("spacecraft.mass_kg", self.mass_kg)
+        if self.onboard_inertia_kg_m2 is not None:
+            Jo = np.asarray(self.onboard_inertia_kg_m2, dtype=float)
+            if Jo.shape != (3, 3) or not np.all(np.isfinite(Jo)) or not np.allclose(Jo, Jo.T, atol=1e-12) \
+                    or np.linalg.eigvalsh(Jo).min() <= 0.0:
+                raise ScenarioError("spacecraft.onboard_inertia_kg_m2: must be a finite, symmetric, positive "
+                                    "definite 3x3 matrix")
         J = np.asarray(self.inertia_kg_m2, dtype=float)
         if J.shape != (3, 3):
             raise ScenarioError(f"spacecraft.inertia_kg_m2: must be 3x3, got shape {J.shape}")
@@ -413,8 +425,10 @@ class DisturbancesConfig:
     sigma_t: float = 0.8
     sigma_n: float = 0.8
     exit_velocity_ratio: float = 0.8
+    cp_offset_m: Vec3 = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        _vec3("disturbances.cp_offset_m", self.cp_offset_m)
         for name in ("sigma_t", "sigma_n"):
             v = getattr(self, name)
             _finite(f"disturbances.{name}", v)
@@ -441,6 +455,127 @@ class InitialConfig:
         _finite("initial.wheel_momentum_Nms", self.wheel_momentum_Nms)
         _positive("initial.estimate_attitude_error_deg", self.estimate_attitude_error_deg, strict=False)
         _positive("initial.estimate_rate_error_deg_s", self.estimate_rate_error_deg_s, strict=False)
+
+
+@dataclass(frozen=True)
+class SensorDispersion:
+    """Per-run fixed errors of one direction sensor, drawn by :mod:`testbed.dispersions` (1σ values).
+
+    ``misalignment_deg``: σ of each component of the mounting rotation vector; ``bias``: σ of each component
+    of the additive bias on the unit vector (dimensionless, ≈ rad for small values).
+    """
+
+    misalignment_deg: float = 0.0
+    bias: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive("dispersions.sensors.*.misalignment_deg", self.misalignment_deg, strict=False)
+        _positive("dispersions.sensors.*.bias", self.bias, strict=False)
+
+
+@dataclass(frozen=True)
+class SensorsDispersion:
+    """:class:`SensorDispersion` of each direction sensor, plus the magnetometer's residual spacecraft field."""
+
+    fine_sun: SensorDispersion = field(default_factory=SensorDispersion)
+    coarse_sun: SensorDispersion = field(default_factory=SensorDispersion)
+    nadir: SensorDispersion = field(default_factory=SensorDispersion)
+    magnetometer: SensorDispersion = field(default_factory=SensorDispersion)
+    residual_field_nT: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive("dispersions.sensors.residual_field_nT", self.residual_field_nT, strict=False)
+
+
+def _range(name: str, value: tuple[float, float], lo: float = 0.0) -> None:
+    _finite(name, value)
+    if len(value) != 2 or not lo <= value[0] <= value[1]:
+        raise ScenarioError(f"{name}: must be [min, max] with {lo} <= min <= max, got {value!r}")
+
+
+@dataclass(frozen=True)
+class DispersionsConfig:
+    """What a run varies beyond the sensor noise (DESIGN.md "Version 2: what a run varies").
+
+    Every quantity is drawn per run from the run's seed by :func:`testbed.dispersions.disperse` and applied
+    before the simulation; a zero width leaves it at the scenario's value. Distributions (documented with
+    their sources in docs/studies.md, "Dispersions"):
+
+    - ``epoch_span_days``: the TLE epoch moved by U(0, span) days (the orbit elements kept, so β and the moon
+      geometry change); ``raan_span_deg``: RAAN + U(−span/2, span/2); ``arg_latitude``: mean anomaly
+      U(0°, 360°) (the initial argument of latitude of a near-circular orbit);
+    - ``initial_attitude``: the truth q_bo uniform on SO(3); ``initial_rate_deg_s``: σ per axis of ω_bo;
+    - ``estimate_attitude_error_deg`` / ``estimate_rate_error_deg_s``: [min, max] of the initial estimation
+      error magnitude, U(min, max) (the estimators' P0 follows the drawn value);
+    - ``density_scale_ln_sigma``: σ of ln(density scale) (``environment.density_scale``);
+      ``cp_offset_m``: σ per axis of the centre-of-pressure offset (``disturbances.cp_offset_m``);
+      ``accommodation``: [min, max] of U for σt and σn each;
+    - ``inertia_principal_frac``: σ of the relative error of each truth principal moment against the onboard
+      model; ``inertia_axes_deg``: σ per component of the rotation of the truth principal axes (the onboard
+      software keeps the nominal inertia, ``spacecraft.onboard_inertia_kg_m2``);
+    - ``sensors``: per-sensor misalignment and bias, magnetometer residual field (:class:`SensorsDispersion`);
+    - ``wheel_torque_scale`` / ``coil_dipole_scale``: σ of the relative scale-factor error per actuator;
+      ``wheel_misalignment_deg`` / ``coil_misalignment_deg``: σ per component of each axis' rotation;
+    - ``anomaly_onset``: onset U over the run (sunlit, eclipse and transitions all occur);
+      ``anomaly_duration_frac``: duration U(min, max) × run length; ``anomaly_size_scale``: the anomaly's size
+      parameter × U(min, max) (for anomalies with an onset / a size parameter; geometric anomalies keep theirs).
+
+    ``stream`` separates the run sets (DESIGN.md: training, tuning and evaluation by generator stream): the
+    same seed in two streams gives independent draws.
+    """
+
+    enabled: bool = True
+    stream: Literal["evaluation", "tuning", "training"] = "evaluation"
+    epoch_span_days: float = 0.0
+    raan_span_deg: float = 0.0
+    arg_latitude: bool = False
+    initial_attitude: bool = False
+    initial_rate_deg_s: float = 0.0
+    estimate_attitude_error_deg: tuple[float, float] | None = None
+    estimate_rate_error_deg_s: tuple[float, float] | None = None
+    density_scale_ln_sigma: float = 0.0
+    cp_offset_m: float = 0.0
+    accommodation: tuple[float, float] | None = None
+    inertia_principal_frac: float = 0.0
+    inertia_axes_deg: float = 0.0
+    sensors: SensorsDispersion = field(default_factory=SensorsDispersion)
+    wheel_torque_scale: float = 0.0
+    wheel_misalignment_deg: float = 0.0
+    coil_dipole_scale: float = 0.0
+    coil_misalignment_deg: float = 0.0
+    anomaly_onset: bool = False
+    anomaly_duration_frac: tuple[float, float] | None = None
+    anomaly_size_scale: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.stream not in ("evaluation", "tuning", "training"):
+            raise ScenarioError(
+                f"dispersions.stream: must be 'evaluation', 'tuning' or 'training', got {self.stream!r}")
+        for name in ("epoch_span_days", "raan_span_deg", "initial_rate_deg_s", "density_scale_ln_sigma",
+                     "cp_offset_m", "inertia_principal_frac", "inertia_axes_deg", "wheel_torque_scale",
+                     "wheel_misalignment_deg", "coil_dipole_scale", "coil_misalignment_deg"):
+            _positive(f"dispersions.{name}", getattr(self, name), strict=False)
+        if self.raan_span_deg > 360.0:
+            raise ScenarioError(f"dispersions.raan_span_deg: at most 360, got {self.raan_span_deg!r}")
+        if self.inertia_principal_frac >= 0.3:
+            raise ScenarioError("dispersions.inertia_principal_frac: must be < 0.3 (a 1σ error of 30 % is no "
+                                f"longer a dispersion of one design), got {self.inertia_principal_frac!r}")
+        for name in ("estimate_attitude_error_deg", "estimate_rate_error_deg_s"):
+            v = getattr(self, name)
+            if v is not None:
+                _range(f"dispersions.{name}", v)
+        if self.accommodation is not None:
+            _range("dispersions.accommodation", self.accommodation)
+            if self.accommodation[1] > 1.0:
+                raise ScenarioError(
+                    f"dispersions.accommodation: coefficients lie in [0, 1], got {self.accommodation!r}")
+        if self.anomaly_duration_frac is not None:
+            _range("dispersions.anomaly_duration_frac", self.anomaly_duration_frac)
+            if self.anomaly_duration_frac[1] > 1.0:
+                raise ScenarioError("dispersions.anomaly_duration_frac: a fraction of the run, at most 1, got "
+                                    f"{self.anomaly_duration_frac!r}")
+        if self.anomaly_size_scale is not None:
+            _range("dispersions.anomaly_size_scale", self.anomaly_size_scale)
 
 
 @dataclass(frozen=True)
@@ -501,6 +636,7 @@ class Scenario:
     disturbances: DisturbancesConfig = field(default_factory=DisturbancesConfig)
     initial: InitialConfig = field(default_factory=InitialConfig)
     anomalies: tuple[AnomalySpec, ...] = ()
+    dispersions: DispersionsConfig | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:

@@ -357,6 +357,8 @@ def precompute(scenario: Scenario, *, timings: dict[str, float] | None = None) -
         raise EnvironmentPrecomputeError(f"environment.altitude_m: {exc}") from exc
     if env_cfg.halve_density_in_eclipse:
         rho = np.where(eclipse, 0.5 * rho, rho)
+    if env_cfg.density_scale != 1.0:  # a run's density-model error (testbed.dispersions)
+        rho = rho * env_cfg.density_scale
     clock.lap("density")
 
     fields: dict[str, np.ndarray] = {
