@@ -42,9 +42,13 @@ __all__ = [
     "chi2_band",
     "diverged",
     "estimation_metric_deg",
+    "events",
+    "independent_directions",
     "nees",
     "nees_band_fraction",
     "nis_band_fraction",
+    "per_event_rms_deg",
+    "phase_rms_deg",
     "pointing_metric_deg",
     "summary",
     "time_to_recover_s",
@@ -230,3 +234,71 @@ def time_to_recover_s(err_deg: ArrayLike, t_s: ArrayLike, anomaly_end_s: float, 
         if t[en - 1] - t[s0] >= hold_s:
             return float(t[s0] - anomaly_end_s)
     return float("inf")
+
+
+def phase_rms_deg(err_deg: ArrayLike, eclipse: ArrayLike, mask: ArrayLike | None = None) -> dict[str, float]:
+    """RMS error (deg) in sunlight and in eclipse separately, over the steps of ``mask``.
+
+    Parameters
+    ----------
+    err_deg, eclipse : array_like of shape (N,)
+    mask : array_like of bool, shape (N,), or None (all steps)
+
+    Returns
+    -------
+    dict with ``sunlit_rms``, ``eclipse_rms`` (NaN where the phase has no step in ``mask``) and the step counts
+    ``sunlit_n``, ``eclipse_n``.
+    """
+    e = np.asarray(err_deg, dtype=float)
+    m = _mask(e.shape[0], mask)
+    ecl = np.asarray(eclipse, dtype=bool)
+    out: dict[str, float] = {}
+    for name, sel in (("sunlit", m & ~ecl), ("eclipse", m & ecl)):
+        n = int(sel.sum())
+        out[f"{name}_rms"] = float(np.sqrt(np.mean(e[sel] ** 2))) if n else float("nan")
+        out[f"{name}_n"] = float(n)
+    return out
+
+
+def events(active: ArrayLike) -> list[tuple[int, int]]:
+    """The events of a label: maximal runs of active steps, as (start, end) step indices (end exclusive)."""
+    starts, ends = _runs(np.asarray(active, dtype=bool))
+    return [(int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
+
+
+def per_event_rms_deg(err_deg: ArrayLike, active: ArrayLike, mask: ArrayLike | None = None) -> FloatArray:
+    """RMS error (deg) of each event of ``active`` (an intermittent anomaly's occurrences), restricted to
+    ``mask``; events with no step in ``mask`` are left out. Shape (n_events,)."""
+    e = np.asarray(err_deg, dtype=float)
+    m = _mask(e.shape[0], mask)
+    out = []
+    for s, en in events(active):
+        sel = m[s:en]
+        if sel.any():
+            out.append(float(np.sqrt(np.mean(e[s:en][sel] ** 2))))
+    return np.asarray(out, dtype=float)
+
+
+def independent_directions(valid: dict[str, ArrayLike], star_valid: ArrayLike | None = None) -> NDArray[np.intp]:
+    """Number of independent reference directions measured at each step, shape (N,).
+
+    The two sun sensors measure one direction (the sun), the earth sensor the nadir, the magnetometer the
+    field; a star tracker fixes the whole attitude (counts 2). Fewer than 2 leaves a rotation about the one
+    measured vector unobservable from that step's measurements alone.
+    """
+    sun = np.zeros(0, dtype=bool)
+    for key in ("sun_fine", "sun_coarse"):
+        if key in valid:
+            v = np.asarray(valid[key], dtype=bool)
+            sun = v if sun.size == 0 else (sun | v)
+    count = sun.astype(np.intp) if sun.size else None
+    for key in ("nadir", "mag"):
+        if key in valid:
+            v = np.asarray(valid[key], dtype=bool).astype(np.intp)
+            count = v if count is None else count + v
+    if star_valid is not None:
+        s = 2 * np.asarray(star_valid, dtype=bool).astype(np.intp)
+        count = s if count is None else count + s
+    if count is None:
+        raise ValueError("independent_directions.valid: no direction sensor given")
+    return count

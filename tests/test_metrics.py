@@ -103,3 +103,35 @@ def test_time_to_recover():
     err2 = np.full(400, 5.0)
     err2[360:] = 0.1
     assert M.time_to_recover_s(err2, t, 120.0, 0.2) == np.inf
+
+
+def test_phase_rms_splits_sunlit_and_eclipse():
+    from testbed.metrics import phase_rms_deg
+
+    err = np.array([1.0, 1.0, 3.0, 3.0, 5.0])
+    ecl = np.array([False, False, True, True, True])
+    out = phase_rms_deg(err, ecl, mask=np.array([True, True, True, True, False]))
+    assert out["sunlit_rms"] == 1.0 and out["eclipse_rms"] == 3.0
+    assert (out["sunlit_n"], out["eclipse_n"]) == (2.0, 2.0)
+    assert np.isnan(phase_rms_deg(err, np.zeros(5, bool))["eclipse_rms"])
+
+
+def test_events_and_per_event_rms():
+    from testbed.metrics import events, per_event_rms_deg
+
+    act = np.array([0, 1, 1, 0, 0, 1, 0, 1, 1, 1], bool)
+    assert events(act) == [(1, 3), (5, 6), (7, 10)]
+    err = np.array([0, 3, 4, 0, 0, 2, 0, 1, 1, 1], float)
+    np.testing.assert_allclose(per_event_rms_deg(err, act), [np.sqrt(12.5), 2.0, 1.0])
+    # an event outside the mask is left out
+    mask = np.ones(10, bool)
+    mask[5] = False
+    np.testing.assert_allclose(per_event_rms_deg(err, act, mask), [np.sqrt(12.5), 1.0])
+
+
+def test_independent_directions_counts_the_sun_once():
+    from testbed.metrics import independent_directions
+
+    valid = {"sun_fine": [1, 1, 0, 0], "sun_coarse": [1, 0, 0, 0], "nadir": [0, 0, 1, 0], "mag": [1, 1, 1, 1]}
+    np.testing.assert_array_equal(independent_directions(valid), [2, 2, 2, 1])
+    np.testing.assert_array_equal(independent_directions(valid, star_valid=[0, 0, 0, 1]), [2, 2, 2, 3])
