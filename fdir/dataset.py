@@ -93,8 +93,17 @@ class RunSpec:
 
 
 def _scenario(base: Scenario, seed: int, n_orbits: float) -> Scenario:
-    return base.replace(seed=int(seed), time=dataclasses.replace(base.time, n_orbits=float(n_orbits),
-                                                                  duration_s=None))
+    """The run's scenario; a base with ``[dispersions]`` is drawn in the **training** stream
+    (:mod:`testbed.dispersions`), so no training run shares its geometry with a tuning or evaluation run."""
+    s = base.replace(seed=int(seed), time=dataclasses.replace(base.time, n_orbits=float(n_orbits),
+                                                               duration_s=None))
+    if s.dispersions is not None and s.dispersions.enabled:
+        from anomalies.registry import size_parameter
+        from testbed.dispersions import disperse
+
+        s, _ = disperse(s.replace(dispersions=dataclasses.replace(s.dispersions, stream="training")),
+                        size_parameter)
+    return s
 
 
 def run_specs(seeds: Sequence[int], n_orbits: float = 1.0, names: Sequence[str] | None = None,

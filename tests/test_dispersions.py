@@ -179,3 +179,15 @@ def test_bad_dispersion_fields_are_named():
         quantity_rng(0, "nope", "epoch")
     with pytest.raises(ScenarioError, match=r"anomaly_size_scale"):
         disperse(_scn(anomalies=(AnomalySpec.from_mapping({"name": "bias"}),)))
+
+
+def test_training_database_runs_are_drawn_in_the_training_stream():
+    """fdir's labelled database on a dispersed base: every run's geometry comes from the training stream, so
+    none shares a TLE (epoch, RAAN, phase) with an evaluation run of any seed used by the studies."""
+    from fdir.dataset import _scenario
+
+    base = _scn(0)
+    train = {_scenario(base, seed, 1.0).orbit for seed in list(range(20)) + list(range(10_000, 10_020))}
+    evaluation = {disperse(_scn(seed), size_parameter)[0].orbit for seed in range(50)}
+    assert len(train) == 40 and not train & evaluation
+    assert all(_scenario(base, 0, 1.0).dispersions is None for _ in range(1))
