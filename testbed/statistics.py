@@ -29,9 +29,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 from scipy import stats
 
-__all__ = ["MedianCI", "PairedResult", "compare_table", "format_cell", "holm", "median_ci", "paired_comparison"]
+__all__ = [
+    "MedianCI",
+    "PairedResult",
+    "cell_table",
+    "compare_table",
+    "format_cell",
+    "holm",
+    "median_ci",
+    "paired_comparison",
+    "paired_verdicts",
+]
 
 
 def _clean(x: np.ndarray | Sequence[float], name: str) -> np.ndarray:
@@ -232,3 +243,79 @@ def format_cell(x: np.ndarray | Sequence[float], digits: int = 2, confidence: fl
     m = median_ci(x, confidence)
     star = "" if m.coverage >= confidence else "*"
     return f"{m.median:.{digits}f} [{m.low:.{digits}f}–{m.high:.{digits}f}]{star}"
+
+
+# ------------------------------------------------------------------------------------------ tables
+def cell_table(df: pd.DataFrame, value: str, rows: str, cols: str, row_order: Sequence[str] | None = None,
+               col_order: Sequence[str] | None = None, digits: int = 2, confidence: float = 0.95) -> pd.DataFrame:
+    """A study table: one cell per (row, column), ``median [CI of the median]`` over the runs of that cell.
+
+    Parameters
+    ----------
+    df : DataFrame
+        One row per run and pipeline, with columns ``value``, ``rows`` and ``cols``; failed runs are
+        excluded by the caller and counted separately.
+    value, rows, cols : str
+        The metric column and the columns naming table rows (e.g. the anomaly case) and columns (pipelines).
+
+    Returns
+    -------
+    DataFrame of str
+        Cells ``"m [lo–hi]"`` (``*`` where n < 6 cannot reach the confidence), a column ``n`` (runs per cell;
+        a range if cells differ) and missing cells as ``"—"``.
+    """
+    r_order = list(row_order) if row_order is not None else list(dict.fromkeys(df[rows]))
+    c_order = list(col_order) if col_order is not None else list(dict.fromkeys(df[cols]))
+    out = pd.DataFrame(index=r_order, columns=[*c_order, "n"], dtype=object)
+    for r in r_order:
+        ns = []
+        for c in c_order:
+            v = df.loc[(df[rows] == r) & (df[cols] == c), value].to_numpy(dtype=float)
+            v = v[np.isfinite(v)]
+            out.loc[r, c] = format_cell(v, digits, confidence) if v.size else "—"
+            if v.size:
+                ns.append(v.size)
+        out.loc[r, "n"] = "—" if not ns else (str(ns[0]) if min(ns) == max(ns) else f"{min(ns)}–{max(ns)}")
+    return out
+
+
+def paired_verdicts(df: pd.DataFrame, value: str, rows: str, cols: str, run: str | Sequence[str],
+                    pairs: Sequence[tuple[str, str]], rng: np.random.Generator,
+                    row_order: Sequence[str] | None = None, alpha: float = 0.05, unit: str = "°",
+                    n_resamples: int = 4999) -> pd.DataFrame:
+    """Paired verdicts of pipeline pairs per table row, Holm-corrected over every comparison of the table.
+
+    Parameters
+    ----------
+    df : DataFrame
+        As for :func:`cell_table`, plus the column(s) ``run`` identifying a run (e.g. the seed): the two sides
+        of a comparison are matched on it, and runs missing on either side are dropped (and counted).
+    pairs : sequence of (a, b)
+        Column values compared, difference ``a − b``.
+
+    Returns
+    -------
+    DataFrame
+        One row per (table row, pair): ``row``, ``a``, ``b``, ``n``, ``median_diff``, ``ci_low``, ``ci_high``,
+        ``p``, ``p_holm``, ``verdict``.
+    """
+    run_cols = [run] if isinstance(run, str) else list(run)
+    r_order = list(row_order) if row_order is not None else list(dict.fromkeys(df[rows]))
+    jobs, meta = [], []
+    for r in r_order:
+        sub = df[df[rows] == r]
+        for a, b in pairs:
+            xa = sub[sub[cols] == a].set_index(run_cols)[value]
+            xb = sub[sub[cols] == b].set_index(run_cols)[value]
+            both = xa.index.intersection(xb.index)
+            va, vb = xa.loc[both].to_numpy(float), xb.loc[both].to_numpy(float)
+            ok = np.isfinite(va) & np.isfinite(vb)
+            if ok.sum() == 0:
+                continue
+            jobs.append((a, va[ok], b, vb[ok]))
+            meta.append(r)
+    res = compare_table(jobs, rng, alpha=alpha, n_resamples=n_resamples) if jobs else []
+    return pd.DataFrame([{"row": m, "a": x.a, "b": x.b, "n": x.n, "median_diff": x.median_diff,
+                          "ci_low": x.ci_low, "ci_high": x.ci_high, "p": x.p, "p_holm": x.p_adj,
+                          "verdict": x.verdict(unit)} for m, x in zip(meta, res, strict=True)],
+                        columns=["row", "a", "b", "n", "median_diff", "ci_low", "ci_high", "p", "p_holm", "verdict"])

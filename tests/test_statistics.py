@@ -124,3 +124,28 @@ def test_bad_input_is_named():
         median_ci([1.0], confidence=1.5)
     with pytest.raises(ValueError, match=r"holm\.p"):
         holm([0.5, 1.5])
+
+
+def test_cell_table_and_paired_verdicts_on_a_study_frame():
+    import pandas as pd
+
+    from testbed.statistics import cell_table, paired_verdicts
+
+    rng = np.random.default_rng(6)
+    rows = []
+    for seed in range(12):
+        base = rng.lognormal(np.log(0.3), 0.3)
+        for case, shift in (("nominal", 1.0), ("reflection", 3.0)):
+            rows.append({"case": case, "pipeline": "mekf", "seed": seed, "rms": base * shift})
+            rows.append({"case": case, "pipeline": "mekf-huber", "seed": seed, "rms": base * 1.01})
+    rows.append({"case": "nominal", "pipeline": "mekf-huber", "seed": 99, "rms": 5.0})  # unpaired: dropped
+    df = pd.DataFrame(rows)
+    tab = cell_table(df, "rms", "case", "pipeline", digits=2)
+    assert list(tab.columns) == ["mekf", "mekf-huber", "n"]
+    assert tab.loc["nominal", "n"] == "12–13" and tab.loc["reflection", "n"] == "12"
+    v = paired_verdicts(df, "rms", "case", "pipeline", "seed", [("mekf-huber", "mekf")], rng, n_resamples=999)
+    assert list(v["row"]) == ["nominal", "reflection"]
+    assert v.loc[v.row == "nominal", "n"].item() == 12
+    assert v.loc[v.row == "reflection", "verdict"].item().startswith("mekf-huber lower than mekf")
+    # 1 % systematic difference with no noise is found too (it is real), with its tiny median difference
+    assert v.loc[v.row == "nominal", "median_diff"].item() > 0
