@@ -109,7 +109,11 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
     wcfg = scenario.actuators.wheels
     dist = scenario.disturbances
     surfaces = surfaces_of(sc)
-    controller = Controller(scenario.controller, J, dt)
+    # the centre of pressure's offset from the centre of mass (a run's dispersion) shifts every moment arm
+    cp_centres = np.ascontiguousarray(surfaces.centre_m + np.asarray(dist.cp_offset_m, dtype=float))
+    # the controller is onboard software: it knows the design inertia, not the run's truth
+    J_onboard = np.asarray(sc.onboard_inertia_kg_m2, dtype=float) if sc.onboard_inertia_kg_m2 is not None else J
+    controller = Controller(scenario.controller, J_onboard, dt)
     root = np.random.SeedSequence(scenario.seed)
     ss_sensors, ss_anomalies = root.spawn(2)
     noise = SensorNoise(scenario.sensors, N, wheels.n, ss_sensors, dt)
@@ -131,7 +135,7 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
             np.ascontiguousarray(wheels.axes_pinv), wheels.axes_b)
     act = (wheels.torque_scale, float(wcfg.torque_max_Nm), float(wcfg.h_max_Nms), float(dt), coils.axes_pinv,
            float(coils.m_max), coils.dipole_scale, coils.axes_b, coils.unit_scale, coils.true_axes_b,
-           bool(dist.aerodynamic), surfaces.area_m2, surfaces.normal_b, surfaces.centre_m, float(dist.sigma_t),
+           bool(dist.aerodynamic), surfaces.area_m2, surfaces.normal_b, cp_centres, float(dist.sigma_t),
            float(dist.sigma_n), float(dist.exit_velocity_ratio))
     e1, e2 = wheel_radial_axes(wheels.true_axes_b)
     dyn = (float(dt), int(scenario.time.substeps), J, np.linalg.inv(J), wheels.true_axes_b, MU_EARTH_M3_S2,

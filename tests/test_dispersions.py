@@ -191,3 +191,54 @@ def test_training_database_runs_are_drawn_in_the_training_stream():
     evaluation = {disperse(_scn(seed), size_parameter)[0].orbit for seed in range(50)}
     assert len(train) == 40 and not train & evaluation
     assert all(_scenario(base, 0, 1.0).dispersions is None for _ in range(1))
+
+
+def test_centre_of_pressure_offset_shifts_every_moment_arm():
+    """The simulator's aerodynamic torque with an offset equals Eq 3.20 (testbed.disturbances, the one
+    implementation) with every surface centre shifted by the offset; round-off tolerance."""
+    from testbed.attitude import quat_to_dcm
+    from testbed.disturbances import OMEGA_EARTH_RAD_S, Surfaces, aerodynamic_torque, surfaces_of
+    from testbed.environment import precompute
+    from testbed.simulator import simulate
+
+    base = sc.thesis(duration_s=60.0)
+    off = (0.01, -0.02, 0.005)
+    s = base.replace(disturbances=dataclasses.replace(base.disturbances, cp_offset_m=off))
+    tel0, tel = simulate(base), simulate(s)
+    env = precompute(s)
+    k = 30
+    A_bi = quat_to_dcm(tel["q_bi"][k])
+    v_rel_i = np.cross([0.0, 0.0, OMEGA_EARTH_RAD_S], env.r_i_m[k]) - env.v_i_m_s[k]
+    surf = surfaces_of(s.spacecraft)
+    shifted = Surfaces(surf.area_m2, surf.normal_b, surf.centre_m + np.asarray(off))
+    ref = aerodynamic_torque(A_bi @ v_rel_i, float(env.density_kg_m3[k]), shifted, s.disturbances.sigma_t,
+                             s.disturbances.sigma_n, s.disturbances.exit_velocity_ratio)
+    np.testing.assert_allclose(tel["aero_torque_b"][k], ref, rtol=1e-9, atol=1e-18)
+    assert not np.allclose(tel0["aero_torque_b"][k], tel["aero_torque_b"][k])
+
+
+def test_onboard_inertia_is_what_the_controller_uses():
+    from testbed.simulator import simulate
+
+    base = sc.thesis(duration_s=120.0)
+    same = base.replace(spacecraft=dataclasses.replace(base.spacecraft,
+                                                       onboard_inertia_kg_m2=base.spacecraft.inertia_kg_m2))
+    np.testing.assert_array_equal(simulate(base)["wheel_torque_cmd"], simulate(same)["wheel_torque_cmd"])
+    other = base.replace(spacecraft=dataclasses.replace(
+        base.spacecraft, onboard_inertia_kg_m2=((0.44, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, 0.0, 0.3))))
+    assert not np.allclose(simulate(base)["wheel_torque_cmd"], simulate(other)["wheel_torque_cmd"])
+
+
+def test_a_dispersed_run_simulates_with_every_drawn_field():
+    from testbed.dispersions import dispersed
+    from testbed.simulator import simulate
+
+    s, rec = disperse(dispersed(duration_s=60.0).replace(seed=5), size_parameter)
+    assert s.dispersions is None
+    for key in ("epoch_shift_days", "raan_deg", "density_scale", "sigma_t", "inertia_00_kg_m2",
+                "fine_sun_misalignment_deg", "coarse_sun_bias_x", "mag_residual_x_nT", "wheel0_torque_scale",
+                "coil2_misalignment_deg"):
+        assert key in rec, key
+    tel = simulate(s)
+    assert np.all(np.isfinite(tel["q_bo"]))
+    assert sc.loads(tel.meta["scenario_toml"]) == s
