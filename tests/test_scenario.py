@@ -85,3 +85,9 @@ def test_partial_toml_takes_preset_defaults():
 def test_malformed_toml():
     with pytest.raises(sc.ScenarioError, match="TOML"):
         sc.loads("[time\n")
+
+
+def test_shipped_dispersed_toml_is_the_preset():
+    from testbed.dispersions import dispersed
+
+    assert sc.load(ROOT / "scenarios" / "dispersed.toml") == dispersed()
