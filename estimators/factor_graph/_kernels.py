@@ -473,6 +473,73 @@ def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_o
     return _q_from_dcm(R_pred.T.copy()), b_pred, propagate_cov(P, Phi, Qd), Qd, c
 
 
+# --------------------------------------------------------------------------------- one call per step
+@_jit
+def dyn_step_predict(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
+                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H):
+    """:func:`dyn_time_update` then :func:`predicted_innovations` of the step's ``n`` direction measurements
+    against that prediction, in one compiled call (the estimator's per-step path). Returns ``(q⁻, ω⁻, P⁻, Q_d,
+    c)``; the innovations are written into ``innov, S3, nis, Y, H`` as by :func:`predicted_innovations`."""
+    q_pred, w_pred, P_pred, Qd, c = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
+                                                    torque_psd, attitude_psd, tach_sigma, A_oi0, A_oi1)
+    predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
+    return q_pred, w_pred, P_pred, Qd, c
+
+
+@_jit
+def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3,
+                      nis, Y, H):
+    """:func:`gyro_time_update` then :func:`predicted_innovations`, in one compiled call (as
+    :func:`dyn_step_predict`)."""
+    q_pred, b_pred, P_pred, Qd, c = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
+    predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
+    return q_pred, b_pred, P_pred, Qd, c
+
+
+@_jit
+def newest_marginal(P_prev, H1, H2, H3, H4, Qd, Lam):
+    """Joint marginal (6, 6) of the newest state of a chain from that of the previous one, in the linear system
+    iSAM2 solves (factors linearised at their linearisation points).
+
+    The factor between the two states, linearised, ``e ≈ e₀ + A δ₁ + B δ₂`` with ``A = [H1 H2]`` and
+    ``B = [H3 H4]`` (6, 6 each, the Jacobians iSAM2 linearised it with) and Gaussian noise ``Q_d``; the previous
+    state's marginal ``P_prev``; the information ``Lam`` (6, 6) of the new state's measurement factors at its
+    linearisation point (robust weights included). Eliminating ``δ₁``: ``P⁻ = B⁻¹ (A P_prev Aᵀ + Q_d) B⁻ᵀ``,
+    then ``P = (P⁻⁻¹ + Λ)⁻¹``, computed on the correlation matrix of ``P⁻`` (``P⁻ = D C D``,
+    ``P = D (C⁻¹ + D Λ D)⁻¹ D``) so that attitude (rad²) and rate ((rad/s)²) blocks of very different size do
+    not cost accuracy. Also a prior (``H1 = H2 = 0``, ``Q_d`` its covariance, ``B`` its Jacobian) and a second
+    measurement epoch on the same state (``A = B = I``, ``Q_d = 0``).
+    """
+    A = np.empty((6, 6))
+    B = np.empty((6, 6))
+    for i in range(6):
+        for j in range(3):
+            A[i, j] = H1[i, j]
+            A[i, 3 + j] = H2[i, j]
+            B[i, j] = H3[i, j]
+            B[i, 3 + j] = H4[i, j]
+    M = propagate_cov(P_prev, A, Qd)
+    Y = np.linalg.solve(B, M)
+    Pm = np.linalg.solve(B, Y.T.copy()).T.copy()
+    d = np.empty(6)
+    for i in range(6):
+        d[i] = math.sqrt(Pm[i, i])
+    C = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            C[i, j] = Pm[i, j] / (d[i] * d[j])
+    info = chol_solve(C, np.eye(6))
+    for i in range(6):
+        for j in range(6):
+            info[i, j] += d[i] * Lam[i, j] * d[j]
+    Pc = chol_solve(info, np.eye(6))
+    P = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            P[i, j] = 0.5 * (Pc[i, j] + Pc[j, i]) * d[i] * d[j]
+    return P
+
+
 # --------------------------------------------------------------------------------- joint prior
 @_jit
 def prior_factor(R, x, R0, x0):

@@ -65,13 +65,17 @@ from testbed.interfaces import Controls, Estimate, Measurements
 __all__ = ["SOLVERS", "W_MIN", "FactorGraphEstimator"]
 
 SOLVERS = ("isam2", "batch")
+COVARIANCES = ("recursive", "isam2")
 MODES = ("auto", "dynamics", "gyro")
 GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 # A GNC weight below this leaves the factor out of the graph (σ/√w would overflow the whitening).
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
-# Smoother lag (s) while a step is added to the iSAM2 smoother (phase 1): long enough to marginalise nothing.
-_NO_MARGINALISATION_S = 1e12
+_EYE6 = np.eye(6)
+_ZERO6 = np.zeros((6, 6))
+_ZERO63 = np.zeros((6, 3))
+_EYE63 = np.vstack([np.eye(3), np.zeros((3, 3))])
+_EYE63B = np.vstack([np.zeros((3, 3)), np.eye(3)])
 
 
 def _symbol(c: str, k: int) -> int:
@@ -217,6 +221,15 @@ class FactorGraphEstimator(EstimatorBase):
         Levenberg–Marquardt iterations per step at most (batch solver).
     smoothed_covariance : bool
         Also compute the marginal covariance of the state leaving the window (costs a marginal per step).
+    covariance : {"recursive", "isam2"}
+        How the newest state's 6×6 marginal is obtained (iSAM2 solver): ``"recursive"`` (default) carries it
+        from step to step through the linearised process and measurement factors
+        (:func:`~estimators.factor_graph._kernels.newest_marginal`; equal to iSAM2's to round-off), and asks
+        iSAM2 (``jointMarginalCovariance``) only on steps where its linear system may have changed otherwise
+        (a relinearisation, a factor removed); ``"isam2"``: ask iSAM2 every step (the check of the former).
+    marginalize_every : int
+        Marginalise the states older than ``t_k − lag_s`` every this many steps (iSAM2 solver; 1: every step,
+        the window holds ``lag_s`` exactly; M > 1: up to M − 1 more states, and they leave in groups).
     """
 
     def __init__(self, inertia_kg_m2: Any = None, lag_s: float = 20.0, solver: str = "isam2",
@@ -227,7 +240,8 @@ class FactorGraphEstimator(EstimatorBase):
                  attitude_psd_rad2_s: float = 0.0, tachometer_sigma_Nms: float = 1e-6, substeps: int = 1,
                  model: str = "auto", gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
                  gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), batch_max_iterations: int = 10,
-                 smoothed_covariance: bool = False) -> None:
+                 smoothed_covariance: bool = False, covariance: str = "recursive",
+                 marginalize_every: int = 1) -> None:
         self.inertia_kg_m2 = inertia_kg_m2
         self.lag_s = lag_s
         self.solver = solver
@@ -249,6 +263,8 @@ class FactorGraphEstimator(EstimatorBase):
         self.gyro_bias_sigma0_rad_s = gyro_bias_sigma0_rad_s
         self.batch_max_iterations = batch_max_iterations
         self.smoothed_covariance = smoothed_covariance
+        self.covariance = covariance
+        self.marginalize_every = marginalize_every
 
     # ------------------------------------------------------------------------------------------ config
     def _validate(self) -> None:
@@ -272,7 +288,9 @@ class FactorGraphEstimator(EstimatorBase):
         positive("gnc_weight_tol")
         if positive("gnc_mu_step") <= 1.0:
             raise ValueError(f"gnc_mu_step: must be > 1, got {self.gnc_mu_step!r}")
-        for name in ("substeps", "gnc_max_iter", "batch_max_iterations"):
+        if self.covariance not in COVARIANCES:
+            raise ValueError(f"covariance: must be one of {COVARIANCES}, got {self.covariance!r}")
+        for name in ("substeps", "gnc_max_iter", "batch_max_iterations", "marginalize_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
@@ -308,7 +326,7 @@ class FactorGraphEstimator(EstimatorBase):
             p.setFactorization("QR")
             p.enablePartialRelinearizationCheck = True
             p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(float(self.wildfire_threshold)))
-            return gtsam.IncrementalFixedLagSmoother(float(self.lag_s), p)
+            return gtsam.ISAM2(p)
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.batch_max_iterations)
         return gtsam.BatchFixedLagSmoother(float(self.lag_s), lm)
@@ -343,6 +361,10 @@ class FactorGraphEstimator(EstimatorBase):
         self.rows_ = _Rows()
         self.Rwin_ = np.zeros((64, 3, 3))
         self.kwin_ = np.zeros(64, dtype=np.int64)
+        self.lin_: tuple[np.ndarray, ...] | None = None  # Jacobians the newest process/prior factor was linearised with
+        self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
+        self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
+        self.n_marg_ = 0  # steps since the last marginalisation
 
     def _start(self, meas: Measurements) -> None:
         has_gyro = meas.gyro_rad_s is not None
@@ -372,20 +394,118 @@ class FactorGraphEstimator(EstimatorBase):
             self.noise_[key] = nm
         return nm
 
-    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray
+    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray, n: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's) and the factor constants over
-        ``dt`` (:func:`estimators.factor_graph._kernels.dyn_time_update` / ``gyro_time_update``)."""
+        ``dt`` (:func:`estimators.factor_graph._kernels.dyn_time_update` / ``gyro_time_update``), and the
+        predicted innovations of the ``n`` direction rows in ``Vb_, Vo_, sig_`` (one compiled call)."""
         if self.mode_ == 0:
-            return _fk.dyn_time_update(
+            return _fk.dyn_step_predict(
                 self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
                 self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
                 self.n_gg_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
-                float(self.tachometer_sigma_Nms), self.A_oi_, A_oi)
-        return _fk.gyro_time_update(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
-                                    float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi)
+                float(self.tachometer_sigma_Nms), self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_,
+                self.S3_, self.nis_, self.Y_, self.H_)
+        return _fk.gyro_step_predict(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now,
+                                     float(self.gyro_sigma_rad_s), float(self.gyro_bias_walk_rad_s_sqrt_s),
+                                     self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_, self.S3_,
+                                     self.nis_, self.Y_, self.H_)
+
+    def _innovations(self, q: np.ndarray, P: np.ndarray, n: int) -> None:
+        """Predicted innovations of the ``n`` direction rows against ``(q, P)`` (no time update: dt = 0)."""
+        _fk.predicted_innovations(_tk.dcm_from_quat(q), np.ascontiguousarray(P[:3, :3]), self.Vb_, self.Vo_,
+                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
+
+    def _update_isam2(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                      meas_graph: gtsam.NonlinearFactorGraph, st: _State, new_state: bool, first_row: int,
+                      cutoff: float, smoothed: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One iSAM2 update with the step's factors, the estimate of the newest state, its marginal, and the
+        marginalisation of the states older than ``cutoff`` (see the module docstring): returns
+        ``(R_ob, x, P)`` of the newest state; the states leaving go to ``smoothed``."""
+        sm = self.smoother_
+        rows = self.rows_
+        exact = self.covariance == "isam2" or self.exact_next_
+        self.n_marg_ += 1
+        leaving: list[_State] = []
+        if self.n_marg_ >= self.marginalize_every:
+            self.n_marg_ = 0
+            while self.window_ and self.window_[0].t < cutoff:
+                leaving.append(self.window_.popleft())
+        lin_before = self.lin_
+        if leaving and self.exact_next_:
+            # a relinearisation may re-eliminate the oldest states: order the window chronologically so that
+            # the states leaving stay leaves of the Bayes tree (what marginalizeLeaves needs)
+            result = sm.update(graph, values, [], self._chronological_groups(leaving))
+        else:
+            # the new factors' variables are ordered last: the newest state lands in the root clique
+            result = sm.update(graph, values)
+        slots = result.getNewFactorsIndices()
+        j = 1 if new_state else 0  # slot 0: the process (or prior) factor
+        for i in range(first_row, rows.tail):
+            if rows.w[i] >= W_MIN:
+                rows.slot[i] = slots[j]
+                j += 1
+        R_k, x_k = self._estimate_of(st)
+        # ------------------------------------------------ the newest state's marginal
+        if exact or (new_state and self.lin_ is lin_before):
+            P_k = self._marginal(st)
+        else:
+            Lam = np.zeros((6, 6))
+            if meas_graph.size() > 0:
+                Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
+            if new_state:
+                H1, H2, H3, H4 = self.lin_
+                Qd = self.Qd_
+            else:  # a second epoch on the same state
+                H1, H2, H3, H4 = _EYE63, _EYE63B, _EYE63, _EYE63B
+                Qd = _ZERO6
+            P_k = _fk.newest_marginal(self.P_, H1, H2, H3, H4, Qd, Lam)
+        if new_state:
+            self.theta_ = values
+        # ------------------------------------------------ marginalisation
+        for old in leaving:
+            smoothed.append(self._smoothed(old))
+        if leaving:
+            keys = gtsam.KeyList()
+            for old in leaving:
+                keys.push_back(old.kx)
+                keys.push_back(old.kv)
+            sm.marginalizeLeaves(keys)
+            rows.drop_before(self.window_[0].k)
+        if self.gnc_:
+            regraph, remove, changed = self._gnc_window()
+            if remove or changed:
+                result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
+                for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
+                    rows.slot[i] = slot
+                R_k, x_k = self._estimate_of(st)
+                P_k = self._marginal(st)
+        # iSAM2 relinearises a variable at the next update when its delta reaches the threshold (∞-norm);
+        # the 2-norm of the whole delta bounds every one: below it, the linear system stays as it is
+        self.exact_next_ = sm.getDelta().norm() >= float(self.relinearize_threshold)
+        return R_k, x_k, P_k
+
+    def _chronological_groups(self, first: list[_State]) -> gtsam.KeyGroupMap:
+        """iSAM2 ordering constraints (ccolamd groups): the states ``first`` (those leaving, or the oldest)
+        eliminated first, the newest state last (the root clique), the rest between (as
+        ``IncrementalFixedLagSmoother`` does, plus the newest last)."""
+        groups = gtsam.KeyGroupMap()
+        skip = {old.kx for old in first}
+        for old in first:
+            groups.insert2(old.kx, 0)
+            groups.insert2(old.kv, 0)
+        newest = self.window_[-1]
+        for st in self.window_:
+            if st.kx in skip:
+                continue
+            g = 2 if st is newest else 1
+            groups.insert2(st.kx, g)
+            groups.insert2(st.kv, g)
+        return groups
 
     def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray) -> gtsam.CustomFactor:
+        """The process factor between ``prev`` and ``new`` (``CustomFactor``, the numba residual and Jacobians).
+        Each linearisation leaves its Jacobians in ``self.lin_`` (the covariance recursion reads them)."""
         kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
         J, Jinv = self.J_, self.Jinv_
         if self.mode_ == 0:
@@ -399,6 +519,7 @@ class FactorGraphEstimator(EstimatorBase):
                     H[1] = H2
                     H[2] = H3
                     H[3] = H4
+                    self.lin_ = (H1, H2, H3, H4)
                 return e
         else:
             fac = _fk.gyro_factor
@@ -411,12 +532,20 @@ class FactorGraphEstimator(EstimatorBase):
                     H[1] = H2
                     H[2] = H3
                     H[3] = H4
+                    self.lin_ = (H1, H2, H3, H4)
                 return e
 
-        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(Qd), [kx0, kv0, kx1, kv1], error)
+        nm = gtsam.noiseModel.Gaussian.Covariance(Qd)
+        # the covariance the factor whitens with: GTSAM's Gaussian.Covariance (smart=True) makes a diagonal
+        # model when every off-diagonal entry is below 1e-9 in absolute value, which Q_d's are (see the docs)
+        self.Qd_ = nm.covariance()
+        return gtsam.CustomFactor(nm, [kx0, kv0, kx1, kv1], error)
 
     @staticmethod
-    def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray) -> gtsam.CustomFactor:
+    def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray,
+                      sink: FactorGraphEstimator | None = None) -> gtsam.CustomFactor:
+        """Joint prior on ``(R, x)`` (``CustomFactor``); with ``sink``, each linearisation leaves its Jacobians
+        in ``sink.lin_`` as ``(0, 0, H_R, H_x)`` (the form of :func:`_kernels.newest_marginal`)."""
         R0 = _tk.dcm_from_quat(q).T.copy()
         x0 = np.array(x, dtype=float)
         kx, kv = st.kx, st.kv
@@ -427,9 +556,14 @@ class FactorGraphEstimator(EstimatorBase):
             if H is not None:
                 H[0] = H1
                 H[1] = H2
+                if sink is not None:
+                    sink.lin_ = (_ZERO63, _ZERO63, H1, H2)
             return e
 
-        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(P), [kx, kv], error)
+        nm = gtsam.noiseModel.Gaussian.Covariance(P)
+        if sink is not None:
+            sink.Qd_ = nm.covariance()
+        return gtsam.CustomFactor(nm, [kx, kv], error)
 
     def _estimate_of(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
         """Current ``(R_ob matrix, x)`` of a window state."""
@@ -440,7 +574,7 @@ class FactorGraphEstimator(EstimatorBase):
         """Joint marginal covariance (6, 6) of ``(R, x)`` of a window state, right perturbation on R."""
         keys = [st.kx, st.kv]
         if self.solver == "isam2":
-            P = self.smoother_.getISAM2().jointMarginalCovariance(keys).fullMatrix()
+            P = self.smoother_.jointMarginalCovariance(keys).fullMatrix()
         else:
             sm = self.smoother_
             P = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate()).jointMarginalCovariance(keys).fullMatrix()
@@ -497,20 +631,28 @@ class FactorGraphEstimator(EstimatorBase):
             else:
                 rejected.append("star")
 
+        isam = self.solver == "isam2"
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         stamps: dict[int, float] = {}
-        # ---------------------------------------------------------------- prediction and the new state
+        # ---------------------------------------------------------------- prediction, innovations (before adding)
+        n = len(used)
+        for i in range(n):
+            _, v_b, v_o, s = used[i]
+            self.Vb_[i] = v_b
+            self.Vo_[i] = v_o
+            self.sig_[i] = s
         new_state = first or dt > 0.0
         if new_state:
             if dt > 0.0:
-                q_pred, x_pred, P_pred, Qd, c = self._predict(dt, ctrl, A_oi, g_now)
+                q_pred, x_pred, P_pred, Qd, c = self._predict(dt, ctrl, A_oi, g_now, n)
             else:
                 q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
+                self._innovations(q_pred, P_pred, n)
             st = _State(int(k), t, _symbol("x", k), _symbol("w" if self.mode_ == 0 else "b", k),
                         g_now if self.mode_ == 1 else None)
             if first:
-                graph.add(self._prior_factor(st, q_pred, x_pred, P_pred))
+                graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
             else:
                 graph.add(self._process_factor(self.newest_, st, Qd, c))
             values.insert(st.kx, _R_of_q(q_pred))
@@ -522,15 +664,8 @@ class FactorGraphEstimator(EstimatorBase):
         else:  # a second measurement epoch at the same time: the same state
             st = self.newest_
             q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
-        # ---------------------------------------------------------------- innovations, before adding
-        n = len(used)
+            self._innovations(q_pred, P_pred, n)
         names = [u[0] for u in used]
-        for i, (_, v_b, v_o, s) in enumerate(used):
-            self.Vb_[i] = v_b
-            self.Vo_[i] = v_o
-            self.sig_[i] = s
-        _fk.predicted_innovations(_tk.dcm_from_quat(q_pred), np.ascontiguousarray(P_pred[:3, :3]), self.Vb_,
-                                  self.Vo_, self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
         innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
         S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
         nis = {nm: float(self.nis_[i]) for i, nm in enumerate(names)}
@@ -545,48 +680,34 @@ class FactorGraphEstimator(EstimatorBase):
             names.append("star")
         # ---------------------------------------------------------------- measurement factors
         w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
-            else np.ones(len(names))
+            else None
         rows = self.rows_
         first_row = rows.tail
-        for i, (nm, v_b, v_o, s) in enumerate(used):
-            j = rows.append(st.k, nm, 2, s, float(w_new[i]), vb=v_b, vo=v_o)
-            if w_new[i] >= W_MIN:
-                graph.add(self._row_factor(j, st.kx))
+        meas_graph = gtsam.NonlinearFactorGraph() if isam else None  # the step's measurement factors alone
+        for i in range(n):
+            nm, v_b, v_o, s = used[i]
+            w = 1.0 if w_new is None else float(w_new[i])
+            j = rows.append(st.k, nm, 2, s, w, vb=v_b, vo=v_o)
+            if w >= W_MIN:
+                f = self._row_factor(j, st.kx)
+                graph.add(f)
+                if isam:
+                    meas_graph.add(f)
         if star_q is not None:
-            j = rows.append(st.k, "star", 3, star_sigma, float(w_new[n]), Rm=_tk.dcm_from_quat(star_q).T.copy())
-            if w_new[n] >= W_MIN:
-                graph.add(self._row_factor(j, st.kx))
+            w = 1.0 if w_new is None else float(w_new[n])
+            j = rows.append(st.k, "star", 3, star_sigma, w, Rm=_tk.dcm_from_quat(star_q).T.copy())
+            if w >= W_MIN:
+                f = self._row_factor(j, st.kx)
+                graph.add(f)
+                if isam:
+                    meas_graph.add(f)
         # ---------------------------------------------------------------- update
         cutoff = t - float(self.lag_s)
         smoothed: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
         sm = self.smoother_
-        if self.solver == "isam2":
-            # phase 1: add the step with the marginalisation deferred, so that iSAM2 orders the variables of
-            # the new factors last (the newest state lands in the root clique: its marginal is cheap)
-            sm.setSmootherLag(_NO_MARGINALISATION_S)
-            sm.update(graph, values, stamps)
-            slots = sm.getISAM2Result().getNewFactorsIndices()
-            j = 1 if new_state else 0  # slot 0: the process (or prior) factor
-            for i in range(first_row, rows.tail):
-                if rows.w[i] >= W_MIN:
-                    rows.slot[i] = slots[j]
-                    j += 1
-            R_k, x_k = self._estimate_of(st)
-            P_k = self._marginal(st)
-            # the states leaving the window, with their last (smoothed) estimate
-            while self.window_ and self.window_[0].t < cutoff:
-                smoothed.append(self._smoothed(self.window_.popleft()))
-            rows.drop_before(self.window_[0].k)
-            # phase 2: marginalise them (GNC: with the re-weighted window factors)
-            regraph, remove, changed = self._gnc_window() if self.gnc_ else (gtsam.NonlinearFactorGraph(), [], [])
-            sm.setSmootherLag(float(self.lag_s))
-            sm.update(regraph, gtsam.Values(), {}, remove)
-            if remove or changed:
-                slots = sm.getISAM2Result().getNewFactorsIndices()
-                for i, slot in zip(changed, slots, strict=True):
-                    rows.slot[i] = slot
-                R_k, x_k = self._estimate_of(st)
-                P_k = self._marginal(st)
+        if isam:
+            R_k, x_k, P_k = self._update_isam2(graph, values, meas_graph, st, new_state, first_row, cutoff,
+                                               smoothed)
         else:
             while self.window_ and self.window_[0].t < cutoff:
                 smoothed.append(self._smoothed(self.window_.popleft()))
@@ -724,4 +845,5 @@ class FactorGraphEstimator(EstimatorBase):
 
     def n_factors(self) -> int:
         """Number of factor slots held by the smoother (bounded when ``findUnusedFactorSlots`` reuses them)."""
-        return int(self.smoother_.getFactors().size())
+        sm = self.smoother_
+        return int(sm.getFactorsUnsafe().size() if self.solver == "isam2" else sm.getFactors().size())
