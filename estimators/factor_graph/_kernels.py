@@ -497,6 +497,47 @@ def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_
 
 
 @_jit
+def _solve_into(B, X):
+    """``B⁻¹ X`` for a general square ``B`` (n, n), ``X`` (n, m), by Gaussian elimination with partial
+    pivoting (small dense systems without LAPACK's call overhead)."""
+    n = B.shape[0]
+    m = X.shape[1]
+    A = B.copy()
+    Y = X.copy()
+    for c in range(n):
+        p = c
+        big = abs(A[c, c])
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > big:
+                big = abs(A[r, c])
+                p = r
+        if p != c:
+            for j in range(n):
+                t = A[c, j]
+                A[c, j] = A[p, j]
+                A[p, j] = t
+            for j in range(m):
+                t = Y[c, j]
+                Y[c, j] = Y[p, j]
+                Y[p, j] = t
+        piv = A[c, c]
+        for r in range(c + 1, n):
+            f = A[r, c] / piv
+            if f != 0.0:
+                for j in range(c, n):
+                    A[r, j] -= f * A[c, j]
+                for j in range(m):
+                    Y[r, j] -= f * Y[c, j]
+    for c in range(n - 1, -1, -1):
+        for j in range(m):
+            s = Y[c, j]
+            for k in range(c + 1, n):
+                s -= A[c, k] * Y[k, j]
+            Y[c, j] = s / A[c, c]
+    return Y
+
+
+@_jit
 def newest_marginal(P_prev, H1, H2, H3, H4, Qd, Lam):
     """Joint marginal (6, 6) of the newest state of a chain from that of the previous one, in the linear system
     iSAM2 solves (factors linearised at their linearisation points).
@@ -519,15 +560,15 @@ def newest_marginal(P_prev, H1, H2, H3, H4, Qd, Lam):
             B[i, j] = H3[i, j]
             B[i, 3 + j] = H4[i, j]
     M = propagate_cov(P_prev, A, Qd)
-    Y = np.linalg.solve(B, M)
-    Pm = np.linalg.solve(B, Y.T.copy()).T.copy()
+    Y = _solve_into(B, M)
+    Pm = _solve_into(B, Y.T.copy()).T.copy()
     d = np.empty(6)
     for i in range(6):
         d[i] = math.sqrt(Pm[i, i])
     C = np.empty((6, 6))
     for i in range(6):
         for j in range(6):
-            C[i, j] = Pm[i, j] / (d[i] * d[j])
+            C[i, j] = 0.5 * (Pm[i, j] + Pm[j, i]) / (d[i] * d[j])
     info = chol_solve(C, np.eye(6))
     for i in range(6):
         for j in range(6):
@@ -538,6 +579,64 @@ def newest_marginal(P_prev, H1, H2, H3, H4, Qd, Lam):
         for j in range(6):
             P[i, j] = 0.5 * (Pc[i, j] + Pc[j, i]) * d[i] * d[j]
     return P
+
+
+# GTSAM's ``noiseModel.Gaussian.Covariance(Q)`` (smart=True) returns a diagonal model when every off-diagonal
+# entry of Q is at most this in absolute value (gtsam/linear/NoiseModel.cpp).
+GTSAM_SMART_DIAGONAL_TOL = 1e-9
+
+
+@_jit
+def process_whitening(Q):
+    """Whitening ``W`` (6, 6) (``e_w = W e``, ``WᵀW = Q_used⁻¹``) of a process factor of covariance ``Q`` as
+    GTSAM would whiten it, and ``Q_used``: the diagonal of ``Q`` when every off-diagonal entry is within
+    :data:`GTSAM_SMART_DIAGONAL_TOL` (GTSAM's ``Gaussian.Covariance`` with smart=True, what the graph used
+    before the whitening moved here), else ``Q`` itself (``W = L⁻¹``, ``Q = L Lᵀ``). ``ok`` is False when a
+    variance is not > 0 (GTSAM would make a constrained model: the caller keeps GTSAM's model then).
+
+    Returns ``(W, Q_used, ok)``.
+    """
+    n = Q.shape[0]
+    diagonal = True
+    for i in range(n):
+        for j in range(n):
+            if i != j and abs(Q[i, j]) > GTSAM_SMART_DIAGONAL_TOL:
+                diagonal = False
+    W = np.zeros((n, n))
+    Qu = np.zeros((n, n))
+    for i in range(n):
+        if not Q[i, i] > 0.0:
+            return W, Qu, False
+    if diagonal:
+        for i in range(n):
+            Qu[i, i] = Q[i, i]
+            W[i, i] = 1.0 / math.sqrt(Q[i, i])
+        return W, Qu, True
+    for i in range(n):
+        for j in range(n):
+            Qu[i, j] = 0.5 * (Q[i, j] + Q[j, i])
+    L = np.linalg.cholesky(Qu)
+    W = _solve_into(L, np.eye(n))
+    return W, Qu, True
+
+
+@_jit
+def _whiten(W, e, H1, H2, H3, H4):
+    return _mv(W, e), _mm(W, H1), _mm(W, H2), _mm(W, H3), _mm(W, H4)
+
+
+@_jit
+def dyn_factor_whitened(R1, w1, R2, w2, c, J, Jinv, W):
+    """:func:`dyn_factor` whitened by ``W`` (:func:`process_whitening`): ``(W e, W H1, …, W H4)``."""
+    e, H1, H2, H3, H4 = dyn_factor(R1, w1, R2, w2, c, J, Jinv)
+    return _whiten(W, e, H1, H2, H3, H4)
+
+
+@_jit
+def gyro_factor_whitened(R1, b1, R2, b2, c, W):
+    """:func:`gyro_factor` whitened by ``W`` (:func:`process_whitening`)."""
+    e, H1, H2, H3, H4 = gyro_factor(R1, b1, R2, b2, c)
+    return _whiten(W, e, H1, H2, H3, H4)
 
 
 # --------------------------------------------------------------------------------- joint prior

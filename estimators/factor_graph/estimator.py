@@ -72,6 +72,7 @@ GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
 _EYE6 = np.eye(6)
+_UNIT6 = gtsam.noiseModel.Unit.Create(6)
 _ZERO6 = np.zeros((6, 6))
 _ZERO63 = np.zeros((6, 3))
 _EYE63 = np.vstack([np.eye(3), np.zeros((3, 3))])
@@ -83,9 +84,11 @@ def _symbol(c: str, k: int) -> int:
 
 
 def _R_of_q(q: np.ndarray) -> gtsam.Rot3:
-    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` — :func:`estimators.rot3.quat_to_rot3` on the compiled twin of the
-    attitude matrix (35 µs → 3 µs; ``tests/test_factor_graph.py`` checks the two agree)."""
-    return gtsam.Rot3(_tk.dcm_from_quat(q).T.copy())
+    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` of a unit ``q_bo`` — :func:`estimators.rot3.quat_to_rot3` through
+    GTSAM's Hamilton ``Rot3.Quaternion(w = q4, x = q1, y = q2, z = q3)`` (the scalar-last Markley ``q_bo`` and
+    the Hamilton quaternion of ``R_ob`` have the same components; ``tests/test_factor_graph.py`` checks the two
+    agree to 1e-15). 35 µs → 2 µs."""
+    return gtsam.Rot3.Quaternion(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
 
 
 def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
@@ -447,7 +450,7 @@ class FactorGraphEstimator(EstimatorBase):
                 j += 1
         R_k, x_k = self._estimate_of(st)
         # ------------------------------------------------ the newest state's marginal
-        if exact or (new_state and self.lin_ is lin_before):
+        if exact or (new_state and (self.lin_ is lin_before or self.Qd_ is None)):
             P_k = self._marginal(st)
         else:
             Lam = np.zeros((6, 6))
@@ -505,15 +508,24 @@ class FactorGraphEstimator(EstimatorBase):
 
     def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray) -> gtsam.CustomFactor:
         """The process factor between ``prev`` and ``new`` (``CustomFactor``, the numba residual and Jacobians).
-        Each linearisation leaves its Jacobians in ``self.lin_`` (the covariance recursion reads them)."""
+
+        The residual is whitened in the kernel (:func:`_kernels.process_whitening`: as GTSAM's
+        ``Gaussian.Covariance(Q_d)`` whitens, so the factor carries a shared unit noise model instead of a new
+        GTSAM model per step); GTSAM's own model only if a variance is not > 0 (a constrained model). Each
+        linearisation leaves its (whitened) Jacobians in ``self.lin_`` for the covariance recursion."""
         kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
         J, Jinv = self.J_, self.Jinv_
+        W, _, ok = _fk.process_whitening(Qd)
+        if not ok:
+            self.Qd_ = None  # no recursion through a constrained model: the marginal comes from iSAM2
+            return self._process_factor_gtsam_noise(prev, new, Qd, c)
+        self.Qd_ = _EYE6
         if self.mode_ == 0:
-            fac = _fk.dyn_factor
+            fac = _fk.dyn_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
                 e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c, J, Jinv)
+                                        v.atVector(kv1), c, J, Jinv, W)
                 if H is not None:
                     H[0] = H1
                     H[1] = H2
@@ -522,11 +534,11 @@ class FactorGraphEstimator(EstimatorBase):
                     self.lin_ = (H1, H2, H3, H4)
                 return e
         else:
-            fac = _fk.gyro_factor
+            fac = _fk.gyro_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
                 e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c)
+                                        v.atVector(kv1), c, W)
                 if H is not None:
                     H[0] = H1
                     H[1] = H2
@@ -535,11 +547,27 @@ class FactorGraphEstimator(EstimatorBase):
                     self.lin_ = (H1, H2, H3, H4)
                 return e
 
-        nm = gtsam.noiseModel.Gaussian.Covariance(Qd)
-        # the covariance the factor whitens with: GTSAM's Gaussian.Covariance (smart=True) makes a diagonal
-        # model when every off-diagonal entry is below 1e-9 in absolute value, which Q_d's are (see the docs)
-        self.Qd_ = nm.covariance()
-        return gtsam.CustomFactor(nm, [kx0, kv0, kx1, kv1], error)
+        return gtsam.CustomFactor(_UNIT6, [kx0, kv0, kx1, kv1], error)
+
+    def _process_factor_gtsam_noise(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray
+                                    ) -> gtsam.CustomFactor:
+        """The process factor with GTSAM's noise model of ``Q_d`` (unwhitened kernels)."""
+        kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
+        J, Jinv = self.J_, self.Jinv_
+        dyn = self.mode_ == 0
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            R1, x1, R2, x2 = v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1)
+            e, H1, H2, H3, H4 = _fk.dyn_factor(R1, x1, R2, x2, c, J, Jinv) if dyn else \
+                _fk.gyro_factor(R1, x1, R2, x2, c)
+            if H is not None:
+                H[0] = H1
+                H[1] = H2
+                H[2] = H3
+                H[3] = H4
+            return e
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(Qd), [kx0, kv0, kx1, kv1], error)
 
     @staticmethod
     def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray,
@@ -655,8 +683,8 @@ class FactorGraphEstimator(EstimatorBase):
                 graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
             else:
                 graph.add(self._process_factor(self.newest_, st, Qd, c))
-            values.insert(st.kx, _R_of_q(q_pred))
-            values.insert(st.kv, np.ascontiguousarray(x_pred))
+            values.insert(st.kx, rot3=_R_of_q(q_pred))  # by keyword: pybind11 skips the other overloads
+            values.insert(st.kv, vector=np.ascontiguousarray(x_pred))
             stamps[st.kx] = t
             stamps[st.kv] = t
             self.window_.append(st)
