@@ -5,7 +5,10 @@ once per module.
 """
 
 import dataclasses
+import importlib.util
+import json
 import math
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -389,7 +392,7 @@ def test_batch_solve_agrees_with_long_lag_smoother(relin, tol_deg):
     lm = gtsam.LevenbergMarquardtParams()
     lm.setRelativeErrorTol(1e-12)
     lm.setAbsoluteErrorTol(1e-12)
-    batch = gtsam.LevenbergMarquardtOptimizer(sm.getFactors(), sm.calculateEstimate(), lm).optimize()
+    batch = gtsam.LevenbergMarquardtOptimizer(sm.getFactorsUnsafe(), sm.calculateEstimate(), lm).optimize()
     err = [attitude_error_deg(q, rot3_to_quat(batch.atRot3(gtsam.symbol("x", k)))) for k, q, _ in inc]
     assert max(err) < tol_deg, max(err)
     if relin == 1e-2:
@@ -417,7 +420,7 @@ def test_memory_bounded_over_a_long_run():
     sizes = np.array(sizes)
     assert sizes[100:].max() <= sizes[100:200].max() + 5  # reused slots: no growth (± the sensor mix)
     assert len(est.window_) == 21  # t_k − 20 s … t_k at 1 s steps
-    assert len(est.smoother_.timestamps()) == 2 * 21
+    assert est.smoother_.getLinearizationPoint().size() == 2 * 21  # and iSAM2 holds only those variables
     assert all(k - ko == 21 for k, ko in old)  # the state leaving at step k is the one 21 s old
 
 
@@ -478,3 +481,126 @@ def test_bad_input_raises_or_is_rejected(nominal_tel):
     meas.omega_o_rad_s = float("nan")
     with pytest.raises(ValueError, match="omega_o_rad_s"):
         est.step(5, meas, ctrl)
+
+
+# ----------------------------------------------------------------------------------- restructuring for speed
+REFERENCE = Path(__file__).resolve().parent / "data" / "fg_reference.npz"
+# Tolerances of the comparison with the stored outputs of the former implementation (two iSAM2 updates and a
+# joint marginal per step; tools/fg_reference.py). The restructuring changes no model, only the order of
+# floating-point operations, so the outputs must agree far below any physical scale; the bounds are the
+# issue's 1e-6 rad on the attitude, and on the rest the same relative size: 1e-9 rad/s on ω (1e-6 rad of
+# attitude per 1000 s of propagation), 1e-6 of sqrt(P_ii P_jj) on every covariance entry, 1e-6 (relative, or
+# absolute below 1) on NIS and robust weights. Measured: 2e-15 rad, 5e-17 rad/s, 4e-13, 4e-13.
+REF_ATT_RAD = 1e-6
+REF_OMEGA_RAD_S = 1e-9
+REF_REL = 1e-6
+
+
+def _reference_tool():
+    spec = importlib.util.spec_from_file_location("fg_reference", Path(__file__).resolve().parents[1] / "tools"
+                                                  / "fg_reference.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_outputs_match_the_stored_reference():
+    """The outputs of fg-l2 and fg-huber (300 s of the thesis preset, seed 0) and of the gyro + star-tracker
+    graph (150 s) equal the stored outputs of the former implementation: attitude, rate, covariance, NIS and
+    weights (tolerances above). Regenerate the file with ``python tools/fg_reference.py`` when the model
+    changes on purpose (tools/README.md)."""
+    ref = np.load(REFERENCE)
+    meta = json.loads(str(ref["meta"]))
+    out = _reference_tool().make(meta["steps"], meta["gyro_steps"])
+    assert sorted(out) == sorted(k for k in ref.files if k != "meta")
+    for name in ("fg-l2", "fg-huber", "gyro-star-huber"):
+        att = np.deg2rad(attitude_error_deg(ref[f"{name}_q_bo"], out[f"{name}_q_bo"]))
+        assert att.max() < REF_ATT_RAD, (name, att.max())
+        assert np.abs(out[f"{name}_omega"] - ref[f"{name}_omega"]).max() < REF_OMEGA_RAD_S, name
+        P0, P1 = ref[f"{name}_P"], out[f"{name}_P"]
+        scale = np.sqrt(np.einsum("nii,njj->nij", P0, P0))
+        assert (np.abs(P1 - P0) / scale).max() < REF_REL, name
+        for key in (k for k in ref.files if k.startswith(f"{name}_nis_") or k.startswith(f"{name}_weight_")):
+            a, b = ref[key], out[key]
+            assert np.array_equal(np.isnan(a), np.isnan(b)), key
+            used = ~np.isnan(a)  # (L2 has no weights: all NaN, checked above)
+            assert np.all(np.abs(b[used] - a[used]) < REF_REL * np.maximum(1.0, np.abs(a[used]))), key
+
+
+def test_recursive_marginal_equals_isam2s_and_grouped_marginalisation(spikes_tel):
+    """The newest state's covariance carried by the recursion equals iSAM2's joint marginal at every step
+    (Huber factors on 30° spikes: robust weights, relinearisations), to 1e-9 of sqrt(P_ii P_jj) — round-off of
+    two 6×6 eliminations of the same linear system (measured ~1e-12); marginalising in groups of 5 steps gives
+    the same filtered estimates (marginalisation is exact on the linear system) within the reference's 1e-6 rad,
+    and the window holds at most lag + 4 states."""
+    runs = {}
+    for label, kw in (("isam2", {"covariance": "isam2"}), ("recursive", {}), ("grouped", {"marginalize_every": 5})):
+        runs[label] = run(spikes_tel, FactorGraphEstimator(loss="huber", **kw), np.random.default_rng(4))
+    P0 = runs["isam2"].P
+    scale = np.sqrt(np.einsum("nii,njj->nij", P0, P0))
+    for label in ("recursive", "grouped"):
+        assert (np.abs(runs[label].P - P0) / scale).max() < 1e-9, label
+        for nm, v in runs["isam2"].nis.items():
+            used = np.isfinite(v)
+            assert np.allclose(runs[label].nis[nm][used], v[used], rtol=1e-9, atol=1e-12), (label, nm)
+    for label in ("recursive", "grouped"):
+        att = np.deg2rad(attitude_error_deg(runs["isam2"].q_bo, runs[label].q_bo))
+        assert att.max() < REF_ATT_RAD, (label, att.max())
+    est = FactorGraphEstimator(marginalize_every=5, inertia_kg_m2=spikes_tel.scenario().spacecraft.inertia_kg_m2)
+    q0, w0, P0_ = initial_estimate(spikes_tel, np.random.default_rng(4), 5.0, 0.01)
+    est.reset(0.0, q0, w0, P0_)
+    ctrl = Controls(np.zeros(3), np.zeros(3), np.zeros(3))
+    sizes = []
+    for k in range(120):
+        est.step(k, spikes_tel.measurements(k), ctrl)
+        ctrl = spikes_tel.controls(k)
+        sizes.append(len(est.window_))
+    assert max(sizes[40:]) == 21 + 4 and min(sizes[40:]) == 21
+
+
+def test_process_whitening_is_gtsams():
+    """The kernel's whitening of Q_d equals GTSAM's ``Gaussian.Covariance`` model: the same information WᵀW
+    (to 1e-12 relative) for a covariance GTSAM keeps full and for one it makes diagonal (every off-diagonal
+    entry ≤ 1e-9, as Q_d's at 1 s steps); ``ok`` False when a variance is zero (GTSAM: a constrained model)."""
+    rng = np.random.default_rng(12)
+    L = rng.standard_normal((6, 6))
+    for scale in (1.0, 1e-11):
+        Q = (L @ L.T + np.eye(6)) * scale
+        W, Qu, ok = fk.process_whitening(Q)
+        nm = gtsam.noiseModel.Gaussian.Covariance(Q)
+        info = np.linalg.inv(nm.covariance())
+        assert ok
+        assert np.allclose(W.T @ W, info, rtol=1e-12, atol=0.0), scale
+        assert np.allclose(Qu, nm.covariance(), rtol=1e-12, atol=0.0), scale
+        e = rng.standard_normal(6) * math.sqrt(scale)
+        assert math.isclose(float(np.sum((W @ e) ** 2)), float(np.sum(nm.whiten(e) ** 2)), rel_tol=1e-12)
+    off = 1.0 - np.eye(6)
+    Qu_small = fk.process_whitening(np.eye(6) * 1e-8 + 1e-10 * off)[1]  # off-diagonal ≤ 1e-9: diagonal
+    Qu_big = fk.process_whitening(np.eye(6) * 1e-8 + 2e-9 * off)[1]  # one above: kept
+    assert np.count_nonzero(Qu_small * off) == 0 and np.count_nonzero(Qu_big * off) == 30
+    Q0 = np.eye(6)
+    Q0[2, 2] = 0.0
+    assert not fk.process_whitening(Q0)[2]
+
+
+def test_newest_marginal_kernel_against_dense_elimination():
+    """:func:`_kernels.newest_marginal` equals the marginal of the dense joint Gaussian of two states (prior on
+    the first, a linear factor between them, measurement information on the second), to 1e-10 relative."""
+    rng = np.random.default_rng(13)
+    M = rng.standard_normal((6, 6))
+    P1 = M @ M.T * 1e-6 + np.eye(6) * 1e-8
+    A = rng.standard_normal((6, 6))
+    B = np.eye(6) + 0.1 * rng.standard_normal((6, 6))
+    N = rng.standard_normal((6, 6))
+    Q = N @ N.T * 1e-8 + np.eye(6) * 1e-9
+    G = rng.standard_normal((4, 6))
+    Lam = G.T @ G * 1e4
+    P = fk.newest_marginal(P1, A[:, :3].copy(), A[:, 3:].copy(), B[:, :3].copy(), B[:, 3:].copy(), Q, Lam)
+    Qi = np.linalg.inv(Q)
+    info = np.zeros((12, 12))
+    info[:6, :6] = np.linalg.inv(P1) + A.T @ Qi @ A
+    info[:6, 6:] = A.T @ Qi @ B
+    info[6:, :6] = B.T @ Qi @ A
+    info[6:, 6:] = B.T @ Qi @ B + Lam
+    dense = np.linalg.inv(info)[6:, 6:]
+    assert np.allclose(P, dense, rtol=1e-10, atol=1e-10 * np.abs(dense).max())

@@ -20,8 +20,8 @@ the commit that regenerates the file).
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import dataclasses
+import importlib.metadata
 import json
 import platform
 import subprocess
