@@ -88,6 +88,7 @@ def test_fast_rot3_conversion_is_rot3_module():
         R = quat_to_rot3(q)
         assert np.allclose(fge._R_of_q(q).matrix(), R.matrix(), atol=1e-15)
         assert np.allclose(fge._q_of_M(R.matrix()), rot3_to_quat(R), atol=1e-15)
+        assert np.allclose(fge._q_of_R(R), rot3_to_quat(R), atol=1e-15)
 
 
 def test_rot3_right_perturbation_is_body_frame_dtheta():

@@ -97,6 +97,14 @@ def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
     return _tk.quat_from_dcm(R_ob.T.copy())
 
 
+def _q_of_R(R: gtsam.Rot3) -> np.ndarray:
+    """``q_bo`` (scalar last, ``q4 >= 0``) of a ``gtsam.Rot3`` ``R_ob``: its Hamilton quaternion's
+    ``(x, y, z, w)`` are ``q_bo``'s components (the inverse of :func:`_R_of_q`; tested against
+    :func:`estimators.rot3.rot3_to_quat` to 1e-15). One GTSAM call instead of ``matrix()`` and Shepperd."""
+    q = R.toQuaternion().coeffs()
+    return -q if q[3] < 0.0 else q
+
+
 class _State:
     """One state of the window: its step index, time, keys and (gyro form) gyro reading."""
 
@@ -421,10 +429,10 @@ class FactorGraphEstimator(EstimatorBase):
 
     def _update_isam2(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                       meas_graph: gtsam.NonlinearFactorGraph, st: _State, new_state: bool, first_row: int,
-                      cutoff: float, smoothed: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      cutoff: float, smoothed: list) -> tuple[gtsam.Rot3, np.ndarray, np.ndarray]:
         """One iSAM2 update with the step's factors, the estimate of the newest state, its marginal, and the
         marginalisation of the states older than ``cutoff`` (see the module docstring): returns
-        ``(R_ob, x, P)`` of the newest state; the states leaving go to ``smoothed``."""
+        ``(R_ob (gtsam.Rot3), x, P)`` of the newest state; the states leaving go to ``smoothed``."""
         sm = self.smoother_
         rows = self.rows_
         exact = self.covariance == "isam2" or self.exact_next_
@@ -593,10 +601,10 @@ class FactorGraphEstimator(EstimatorBase):
             sink.Qd_ = nm.covariance()
         return gtsam.CustomFactor(nm, [kx, kv], error)
 
-    def _estimate_of(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
-        """Current ``(R_ob matrix, x)`` of a window state."""
+    def _estimate_of(self, st: _State) -> tuple[gtsam.Rot3, np.ndarray]:
+        """Current ``(R_ob, x)`` of a window state."""
         sm = self.smoother_
-        return sm.calculateEstimateRot3(st.kx).matrix(), sm.calculateEstimateVector(st.kv)
+        return sm.calculateEstimateRot3(st.kx), sm.calculateEstimateVector(st.kv)
 
     def _marginal(self, st: _State) -> np.ndarray:
         """Joint marginal covariance (6, 6) of ``(R, x)`` of a window state, right perturbation on R."""
@@ -744,7 +752,7 @@ class FactorGraphEstimator(EstimatorBase):
             R_k, x_k = self._estimate_of(st)
             P_k = self._marginal(st)
         # ---------------------------------------------------------------- publish
-        self.q_ = _q_of_M(R_k)
+        self.q_ = _q_of_R(R_k)
         self.x_ = np.ascontiguousarray(x_k)
         self.P_ = P_k
         self.t_ = t
@@ -754,7 +762,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.g_prev_ = g_now
         weights: dict[str, float] = {}
         if self.robust_:
-            weights = self._weights(first_row, R_k)
+            weights = self._weights(first_row, R_k.matrix())
         extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics"}
         if smoothed:
             extra["smoothed"] = smoothed[-1]
@@ -859,7 +867,7 @@ class FactorGraphEstimator(EstimatorBase):
         """``(k, q_bo, ω_bi_b, P or None)`` of a state about to be marginalised (its last estimate)."""
         R, x = self._estimate_of(old)
         P = self._common_P(self._marginal(old)) if self.smoothed_covariance else None
-        return old.k, _q_of_M(R), self._omega_of(old, x), P
+        return old.k, _q_of_R(R), self._omega_of(old, x), P
 
     # ------------------------------------------------------------------------------------------ offline
     def window_estimates(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -868,7 +876,7 @@ class FactorGraphEstimator(EstimatorBase):
         out = []
         for st in self.window_:
             R, x = self._estimate_of(st)
-            out.append((st.k, _q_of_M(R), self._omega_of(st, x)))
+            out.append((st.k, _q_of_R(R), self._omega_of(st, x)))
         return out
 
     def n_factors(self) -> int:
