@@ -474,26 +474,53 @@ def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_o
 
 
 # --------------------------------------------------------------------------------- one call per step
+# Layout of the output buffer of :func:`dyn_step_predict` / :func:`gyro_step_predict` (shape (STEP_OUT,)):
+#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1)]
+# (one preallocated buffer instead of returned arrays: numba boxes each returned array at ~1 µs)
+STEP_Q, STEP_X, STEP_P, STEP_QD, STEP_C, STEP_W, STEP_OK = 0, 4, 7, 43, 79, 103, 139
+STEP_OUT = 140
+
+
+@_jit
+def _write_step(out, q_pred, x_pred, P_pred, Qd, c):
+    for j in range(4):
+        out[STEP_Q + j] = q_pred[j]
+    for j in range(3):
+        out[STEP_X + j] = x_pred[j]
+    for i in range(6):
+        for j in range(6):
+            out[STEP_P + 6 * i + j] = P_pred[i, j]
+            out[STEP_QD + 6 * i + j] = Qd[i, j]
+    for j in range(c.shape[0]):
+        out[STEP_C + j] = c[j]
+    W, _, ok = process_whitening(Qd)
+    for i in range(6):
+        for j in range(6):
+            out[STEP_W + 6 * i + j] = W[i, j]
+    out[STEP_OK] = 1.0 if ok else 0.0
+
+
 @_jit
 def dyn_step_predict(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
-                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H):
-    """:func:`dyn_time_update` then :func:`predicted_innovations` of the step's ``n`` direction measurements
-    against that prediction, in one compiled call (the estimator's per-step path). Returns ``(q⁻, ω⁻, P⁻, Q_d,
-    c)``; the innovations are written into ``innov, S3, nis, Y, H`` as by :func:`predicted_innovations`."""
+                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H, out):
+    """:func:`dyn_time_update`, the whitening of its ``Q_d`` (:func:`process_whitening`) and
+    :func:`predicted_innovations` of the step's ``n`` direction measurements against that prediction, in one
+    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok)`` into ``out`` (layout
+    ``STEP_*``) and the innovations into ``innov, S3, nis, Y, H`` as :func:`predicted_innovations` does."""
     q_pred, w_pred, P_pred, Qd, c = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                                                     torque_psd, attitude_psd, tach_sigma, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    return q_pred, w_pred, P_pred, Qd, c
+    _write_step(out, q_pred, w_pred, P_pred, Qd, c)
 
 
 @_jit
 def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3,
-                      nis, Y, H):
-    """:func:`gyro_time_update` then :func:`predicted_innovations`, in one compiled call (as
+                      nis, Y, H, out):
+    """:func:`gyro_time_update`, the whitening and :func:`predicted_innovations` in one compiled call (as
     :func:`dyn_step_predict`)."""
     q_pred, b_pred, P_pred, Qd, c = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    return q_pred, b_pred, P_pred, Qd, c
+    _write_step(out, q_pred, b_pred, P_pred, Qd, c)
 
 
 @_jit
@@ -621,22 +648,43 @@ def process_whitening(Q):
 
 
 @_jit
-def _whiten(W, e, H1, H2, H3, H4):
-    return _mv(W, e), _mm(W, H1), _mm(W, H2), _mm(W, H3), _mm(W, H4)
+def _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out):
+    """``e_out`` (6,) = ``W e`` and ``H_out`` (4, 6, 3) = ``W H1 … W H4``."""
+    for i in range(6):
+        s = 0.0
+        for k in range(6):
+            s += W[i, k] * e[k]
+        e_out[i] = s
+        for j in range(3):
+            a1 = 0.0
+            a2 = 0.0
+            a3 = 0.0
+            a4 = 0.0
+            for k in range(6):
+                a1 += W[i, k] * H1[k, j]
+                a2 += W[i, k] * H2[k, j]
+                a3 += W[i, k] * H3[k, j]
+                a4 += W[i, k] * H4[k, j]
+            H_out[0, i, j] = a1
+            H_out[1, i, j] = a2
+            H_out[2, i, j] = a3
+            H_out[3, i, j] = a4
 
 
 @_jit
-def dyn_factor_whitened(R1, w1, R2, w2, c, J, Jinv, W):
-    """:func:`dyn_factor` whitened by ``W`` (:func:`process_whitening`): ``(W e, W H1, …, W H4)``."""
+def dyn_factor_whitened(R1, w1, R2, w2, c, J, Jinv, W, e_out, H_out):
+    """:func:`dyn_factor` whitened by ``W`` (:func:`process_whitening`), written into ``e_out`` (6,) and
+    ``H_out`` (4, 6, 3) (``W e`` and ``W H1 … W H4``; buffers instead of returned arrays)."""
     e, H1, H2, H3, H4 = dyn_factor(R1, w1, R2, w2, c, J, Jinv)
-    return _whiten(W, e, H1, H2, H3, H4)
+    _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out)
 
 
 @_jit
-def gyro_factor_whitened(R1, b1, R2, b2, c, W):
-    """:func:`gyro_factor` whitened by ``W`` (:func:`process_whitening`)."""
+def gyro_factor_whitened(R1, b1, R2, b2, c, W, e_out, H_out):
+    """:func:`gyro_factor` whitened by ``W``, written into ``e_out`` and ``H_out`` (as
+    :func:`dyn_factor_whitened`)."""
     e, H1, H2, H3, H4 = gyro_factor(R1, b1, R2, b2, c)
-    return _whiten(W, e, H1, H2, H3, H4)
+    _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out)
 
 
 # --------------------------------------------------------------------------------- joint prior

@@ -372,6 +372,12 @@ class FactorGraphEstimator(EstimatorBase):
         self.rows_ = _Rows()
         self.Rwin_ = np.zeros((64, 3, 3))
         self.kwin_ = np.zeros(64, dtype=np.int64)
+        self.step_out_ = np.zeros(_fk.STEP_OUT)
+        o = self.step_out_
+        self.step_views_ = (o[_fk.STEP_Q:_fk.STEP_Q + 4], o[_fk.STEP_X:_fk.STEP_X + 3],
+                            o[_fk.STEP_P:_fk.STEP_P + 36].reshape((6, 6)),
+                            o[_fk.STEP_QD:_fk.STEP_QD + 36].reshape((6, 6)),
+                            o[_fk.STEP_W:_fk.STEP_W + 36].reshape((6, 6)))
         self.lin_: tuple[np.ndarray, ...] | None = None  # Jacobians the newest process/prior factor was linearised with
         self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
         self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
@@ -406,21 +412,28 @@ class FactorGraphEstimator(EstimatorBase):
         return nm
 
     def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray, n: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's) and the factor constants over
-        ``dt`` (:func:`estimators.factor_graph._kernels.dyn_time_update` / ``gyro_time_update``), and the
-        predicted innovations of the ``n`` direction rows in ``Vb_, Vo_, sig_`` (one compiled call)."""
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's), the factor constants and the
+        whitening of ``Q_d`` over ``dt`` (:func:`estimators.factor_graph._kernels.dyn_step_predict` /
+        ``gyro_step_predict``), and the predicted innovations of the ``n`` direction rows in ``Vb_, Vo_, sig_``
+        (one compiled call). ``q⁻, x⁻, P⁻, Q_d`` are views of a buffer the next step overwrites; the
+        constants and the whitening are copies (the factor keeps them)."""
+        out = self.step_out_
         if self.mode_ == 0:
-            return _fk.dyn_step_predict(
+            _fk.dyn_step_predict(
                 self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
                 self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
                 self.n_gg_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
                 float(self.tachometer_sigma_Nms), self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_,
-                self.S3_, self.nis_, self.Y_, self.H_)
-        return _fk.gyro_step_predict(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now,
-                                     float(self.gyro_sigma_rad_s), float(self.gyro_bias_walk_rad_s_sqrt_s),
-                                     self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_, self.S3_,
-                                     self.nis_, self.Y_, self.H_)
+                self.S3_, self.nis_, self.Y_, self.H_, out)
+            c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_DYN_CONST].copy()
+        else:
+            _fk.gyro_step_predict(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
+                                  float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi, self.Vb_, self.Vo_,
+                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_, out)
+            c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_GYRO_CONST].copy()
+        v = self.step_views_
+        return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
 
     def _innovations(self, q: np.ndarray, P: np.ndarray, n: int) -> None:
         """Predicted innovations of the ``n`` direction rows against ``(q, P)`` (no time update: dt = 0)."""
@@ -514,46 +527,50 @@ class FactorGraphEstimator(EstimatorBase):
             groups.insert2(st.kv, g)
         return groups
 
-    def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray) -> gtsam.CustomFactor:
+    def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray, W: np.ndarray,
+                        ok: bool) -> gtsam.CustomFactor:
         """The process factor between ``prev`` and ``new`` (``CustomFactor``, the numba residual and Jacobians).
 
-        The residual is whitened in the kernel (:func:`_kernels.process_whitening`: as GTSAM's
+        The residual is whitened in the kernel by ``W`` (:func:`_kernels.process_whitening`: as GTSAM's
         ``Gaussian.Covariance(Q_d)`` whitens, so the factor carries a shared unit noise model instead of a new
-        GTSAM model per step); GTSAM's own model only if a variance is not > 0 (a constrained model). Each
-        linearisation leaves its (whitened) Jacobians in ``self.lin_`` for the covariance recursion."""
+        GTSAM model per step); GTSAM's own model only if ``not ok`` (a variance not > 0: a constrained model).
+        Each linearisation leaves its whitened Jacobians (views of the factor's own buffer) in ``self.lin_``
+        for the covariance recursion."""
         kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
         J, Jinv = self.J_, self.Jinv_
-        W, _, ok = _fk.process_whitening(Qd)
         if not ok:
             self.Qd_ = None  # no recursion through a constrained model: the marginal comes from iSAM2
             return self._process_factor_gtsam_noise(prev, new, Qd, c)
         self.Qd_ = _EYE6
+        e_out = np.empty(6)
+        H_out = np.empty((4, 6, 3))
+        hv = (H_out[0], H_out[1], H_out[2], H_out[3])
         if self.mode_ == 0:
             fac = _fk.dyn_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
-                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c, J, Jinv, W)
+                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, J, Jinv,
+                    W, e_out, H_out)
                 if H is not None:
-                    H[0] = H1
-                    H[1] = H2
-                    H[2] = H3
-                    H[3] = H4
-                    self.lin_ = (H1, H2, H3, H4)
-                return e
+                    H[0] = hv[0]
+                    H[1] = hv[1]
+                    H[2] = hv[2]
+                    H[3] = hv[3]
+                    self.lin_ = hv
+                return e_out
         else:
             fac = _fk.gyro_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
-                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c, W)
+                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, W,
+                    e_out, H_out)
                 if H is not None:
-                    H[0] = H1
-                    H[1] = H2
-                    H[2] = H3
-                    H[3] = H4
-                    self.lin_ = (H1, H2, H3, H4)
-                return e
+                    H[0] = hv[0]
+                    H[1] = hv[1]
+                    H[2] = hv[2]
+                    H[3] = hv[3]
+                    self.lin_ = hv
+                return e_out
 
         return gtsam.CustomFactor(_UNIT6, [kx0, kv0, kx1, kv1], error)
 
@@ -646,7 +663,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dt < 0.0:
             raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
         A_oi = np.ascontiguousarray(meas.A_oi, dtype=float)
-        if not np.all(np.isfinite(A_oi)):
+        if not math.isfinite(float(A_oi.sum())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
             raise ValueError("meas.A_oi: must be finite")
         used, rejected = usable_directions(meas)
         g_now = self.g_prev_
@@ -681,7 +698,7 @@ class FactorGraphEstimator(EstimatorBase):
         new_state = first or dt > 0.0
         if new_state:
             if dt > 0.0:
-                q_pred, x_pred, P_pred, Qd, c = self._predict(dt, ctrl, A_oi, g_now, n)
+                q_pred, x_pred, P_pred, Qd, c, W, ok = self._predict(dt, ctrl, A_oi, g_now, n)
             else:
                 q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
                 self._innovations(q_pred, P_pred, n)
@@ -690,7 +707,7 @@ class FactorGraphEstimator(EstimatorBase):
             if first:
                 graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
             else:
-                graph.add(self._process_factor(self.newest_, st, Qd, c))
+                graph.add(self._process_factor(self.newest_, st, Qd, c, W, ok))
             values.insert(st.kx, rot3=_R_of_q(q_pred))  # by keyword: pybind11 skips the other overloads
             values.insert(st.kv, vector=np.ascontiguousarray(x_pred))
             stamps[st.kx] = t
