@@ -120,7 +120,15 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
         "newest state's 6×6 marginal is carried from step to step through the linearised factors (equal to "
         "iSAM2's to round-off; iSAM2's own `jointMarginalCovariance` only after a possible relinearisation) — "
         "see docs/factor_graph.md. The row \"iSAM2 marginal every step\" is the same graph asking iSAM2 for the "
-        "marginal every step. `python -m benchmarks.factor_graph --profile` prints where the time goes.",
+        "marginal every step. Where the time goes (iSAM2, L2, lag 20 s; process time around each call, one "
+        "instrumented run at a load average of ~9, measured once): iSAM2 itself ≈ 1/3 (the update ≈ 100 µs "
+        "without the process factor's callback, the back-substitution triggered by the first estimate read "
+        "≈ 15 µs, `marginalizeLeaves` ≈ 16 µs); the numba kernels ≈ 1/5 (prediction with innovations and "
+        "whitening ≈ 43 µs, the process factor's linearisation ≈ 25 µs, the marginal recursion ≈ 11 µs); the "
+        "measurement factors and their input checks ≈ 30 µs; the rest is Python bookkeeping (the "
+        "measurement information for the recursion, `linearize().hessian()`, ≈ 13 µs). Marginalising in groups "
+        "of 5 steps saves the `marginalizeLeaves` calls but the longer window costs about as much in the "
+        "update. `python -m benchmarks.factor_graph --profile` prints a cProfile.",
     ]
     return "\n".join(lines)
 

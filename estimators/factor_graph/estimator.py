@@ -15,15 +15,18 @@ Graph (one step = one time ``t_k``; keys ``x k``, ``w k``/``b k`` built from the
   ``meas.sigma``), and the star tracker as a ``PriorFactorRot3`` (``q_bo = q_bi ⊗ q_oi⁻¹``, 3 rows, σ_st);
   robust noise models by name (:mod:`.robust`), or weights from the GNC loop.
 
-Sliding window: ``gtsam.IncrementalFixedLagSmoother`` (iSAM2; relinearisation threshold
-``relinearize_threshold``, ``relinearizeSkip = 1``, ``findUnusedFactorSlots = True``, QR) or
-``gtsam.BatchFixedLagSmoother`` (Levenberg–Marquardt over the whole window at every step: robust weights
-re-evaluated at every iteration); states older than ``t_k − lag_s`` are marginalised. With iSAM2 a step is two
-updates: the new factors with the marginalisation deferred (iSAM2 then orders the newest state into the root
-clique, which makes the update and the newest state's marginal cheap), then the marginalisation.
+Sliding window: ``gtsam.ISAM2`` (relinearisation threshold ``relinearize_threshold``, ``relinearizeSkip = 1``,
+``findUnusedFactorSlots = True``, QR) with the window kept here, or ``gtsam.BatchFixedLagSmoother``
+(Levenberg–Marquardt over the whole window at every step: robust weights re-evaluated at every iteration);
+states older than ``t_k − lag_s`` are marginalised. With iSAM2 a step is one update with the new factors (iSAM2
+orders the newest state into the root clique, so only the top of the Bayes tree is re-eliminated), one read of
+the newest estimate, then ``marginalizeLeaves`` of the states leaving (every ``marginalize_every`` steps).
 
 Published each step: the newest state (the filtered estimate) with its joint 6×6 marginal covariance in the
-common convention (Rot3's right perturbation is the project's body-frame δθ); per sensor the innovation, its
+common convention (Rot3's right perturbation is the project's body-frame δθ), carried from step to step by the
+6×6 recursion of :func:`~estimators.factor_graph._kernels.newest_marginal` through the factors as iSAM2
+linearised them (equal to iSAM2's marginal to round-off; iSAM2's ``jointMarginalCovariance`` on the steps
+where its linear system may have changed otherwise: a relinearisation, a removed factor); per sensor the innovation, its
 covariance ``S`` and NIS against the **prediction**, computed before the measurement is added (the
 quantities of the MEKF's first update, 2 dof per direction sensor); the robust weight of each measurement
 factor at the new estimate (robust losses only); in ``extra["smoothed"]`` the state that left the window at
