@@ -473,6 +473,220 @@ def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_o
     return _q_from_dcm(R_pred.T.copy()), b_pred, propagate_cov(P, Phi, Qd), Qd, c
 
 
+# --------------------------------------------------------------------------------- one call per step
+# Layout of the output buffer of :func:`dyn_step_predict` / :func:`gyro_step_predict` (shape (STEP_OUT,)):
+#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1)]
+# (one preallocated buffer instead of returned arrays: numba boxes each returned array at ~1 µs)
+STEP_Q, STEP_X, STEP_P, STEP_QD, STEP_C, STEP_W, STEP_OK = 0, 4, 7, 43, 79, 103, 139
+STEP_OUT = 140
+
+
+@_jit
+def _write_step(out, q_pred, x_pred, P_pred, Qd, c):
+    for j in range(4):
+        out[STEP_Q + j] = q_pred[j]
+    for j in range(3):
+        out[STEP_X + j] = x_pred[j]
+    for i in range(6):
+        for j in range(6):
+            out[STEP_P + 6 * i + j] = P_pred[i, j]
+            out[STEP_QD + 6 * i + j] = Qd[i, j]
+    for j in range(c.shape[0]):
+        out[STEP_C + j] = c[j]
+    W, _, ok = process_whitening(Qd)
+    for i in range(6):
+        for j in range(6):
+            out[STEP_W + 6 * i + j] = W[i, j]
+    out[STEP_OK] = 1.0 if ok else 0.0
+
+
+@_jit
+def dyn_step_predict(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
+                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H, out):
+    """:func:`dyn_time_update`, the whitening of its ``Q_d`` (:func:`process_whitening`) and
+    :func:`predicted_innovations` of the step's ``n`` direction measurements against that prediction, in one
+    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok)`` into ``out`` (layout
+    ``STEP_*``) and the innovations into ``innov, S3, nis, Y, H`` as :func:`predicted_innovations` does."""
+    q_pred, w_pred, P_pred, Qd, c = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
+                                                    torque_psd, attitude_psd, tach_sigma, A_oi0, A_oi1)
+    predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
+    _write_step(out, q_pred, w_pred, P_pred, Qd, c)
+
+
+@_jit
+def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3,
+                      nis, Y, H, out):
+    """:func:`gyro_time_update`, the whitening and :func:`predicted_innovations` in one compiled call (as
+    :func:`dyn_step_predict`)."""
+    q_pred, b_pred, P_pred, Qd, c = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
+    predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
+    _write_step(out, q_pred, b_pred, P_pred, Qd, c)
+
+
+@_jit
+def _solve_into(B, X):
+    """``B⁻¹ X`` for a general square ``B`` (n, n), ``X`` (n, m), by Gaussian elimination with partial
+    pivoting (small dense systems without LAPACK's call overhead)."""
+    n = B.shape[0]
+    m = X.shape[1]
+    A = B.copy()
+    Y = X.copy()
+    for c in range(n):
+        p = c
+        big = abs(A[c, c])
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > big:
+                big = abs(A[r, c])
+                p = r
+        if p != c:
+            for j in range(n):
+                t = A[c, j]
+                A[c, j] = A[p, j]
+                A[p, j] = t
+            for j in range(m):
+                t = Y[c, j]
+                Y[c, j] = Y[p, j]
+                Y[p, j] = t
+        piv = A[c, c]
+        for r in range(c + 1, n):
+            f = A[r, c] / piv
+            if f != 0.0:
+                for j in range(c, n):
+                    A[r, j] -= f * A[c, j]
+                for j in range(m):
+                    Y[r, j] -= f * Y[c, j]
+    for c in range(n - 1, -1, -1):
+        for j in range(m):
+            s = Y[c, j]
+            for k in range(c + 1, n):
+                s -= A[c, k] * Y[k, j]
+            Y[c, j] = s / A[c, c]
+    return Y
+
+
+@_jit
+def newest_marginal(P_prev, H1, H2, H3, H4, Qd, Lam):
+    """Joint marginal (6, 6) of the newest state of a chain from that of the previous one, in the linear system
+    iSAM2 solves (factors linearised at their linearisation points).
+
+    The factor between the two states, linearised, ``e ≈ e₀ + A δ₁ + B δ₂`` with ``A = [H1 H2]`` and
+    ``B = [H3 H4]`` (6, 6 each, the Jacobians iSAM2 linearised it with) and Gaussian noise ``Q_d``; the previous
+    state's marginal ``P_prev``; the information ``Lam`` (6, 6) of the new state's measurement factors at its
+    linearisation point (robust weights included). Eliminating ``δ₁``: ``P⁻ = B⁻¹ (A P_prev Aᵀ + Q_d) B⁻ᵀ``,
+    then ``P = (P⁻⁻¹ + Λ)⁻¹``, computed on the correlation matrix of ``P⁻`` (``P⁻ = D C D``,
+    ``P = D (C⁻¹ + D Λ D)⁻¹ D``) so that attitude (rad²) and rate ((rad/s)²) blocks of very different size do
+    not cost accuracy. Also a prior (``H1 = H2 = 0``, ``Q_d`` its covariance, ``B`` its Jacobian) and a second
+    measurement epoch on the same state (``A = B = I``, ``Q_d = 0``).
+    """
+    A = np.empty((6, 6))
+    B = np.empty((6, 6))
+    for i in range(6):
+        for j in range(3):
+            A[i, j] = H1[i, j]
+            A[i, 3 + j] = H2[i, j]
+            B[i, j] = H3[i, j]
+            B[i, 3 + j] = H4[i, j]
+    M = propagate_cov(P_prev, A, Qd)
+    Y = _solve_into(B, M)
+    Pm = _solve_into(B, Y.T.copy()).T.copy()
+    d = np.empty(6)
+    for i in range(6):
+        d[i] = math.sqrt(Pm[i, i])
+    C = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            C[i, j] = 0.5 * (Pm[i, j] + Pm[j, i]) / (d[i] * d[j])
+    info = chol_solve(C, np.eye(6))
+    for i in range(6):
+        for j in range(6):
+            info[i, j] += d[i] * Lam[i, j] * d[j]
+    Pc = chol_solve(info, np.eye(6))
+    P = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            P[i, j] = 0.5 * (Pc[i, j] + Pc[j, i]) * d[i] * d[j]
+    return P
+
+
+# GTSAM's ``noiseModel.Gaussian.Covariance(Q)`` (smart=True) returns a diagonal model when every off-diagonal
+# entry of Q is at most this in absolute value (gtsam/linear/NoiseModel.cpp).
+GTSAM_SMART_DIAGONAL_TOL = 1e-9
+
+
+@_jit
+def process_whitening(Q):
+    """Whitening ``W`` (6, 6) (``e_w = W e``, ``WᵀW = Q_used⁻¹``) of a process factor of covariance ``Q`` as
+    GTSAM would whiten it, and ``Q_used``: the diagonal of ``Q`` when every off-diagonal entry is within
+    :data:`GTSAM_SMART_DIAGONAL_TOL` (GTSAM's ``Gaussian.Covariance`` with smart=True, what the graph used
+    before the whitening moved here), else ``Q`` itself (``W = L⁻¹``, ``Q = L Lᵀ``). ``ok`` is False when a
+    variance is not > 0 (GTSAM would make a constrained model: the caller keeps GTSAM's model then).
+
+    Returns ``(W, Q_used, ok)``.
+    """
+    n = Q.shape[0]
+    diagonal = True
+    for i in range(n):
+        for j in range(n):
+            if i != j and abs(Q[i, j]) > GTSAM_SMART_DIAGONAL_TOL:
+                diagonal = False
+    W = np.zeros((n, n))
+    Qu = np.zeros((n, n))
+    for i in range(n):
+        if not Q[i, i] > 0.0:
+            return W, Qu, False
+    if diagonal:
+        for i in range(n):
+            Qu[i, i] = Q[i, i]
+            W[i, i] = 1.0 / math.sqrt(Q[i, i])
+        return W, Qu, True
+    for i in range(n):
+        for j in range(n):
+            Qu[i, j] = 0.5 * (Q[i, j] + Q[j, i])
+    L = np.linalg.cholesky(Qu)
+    W = _solve_into(L, np.eye(n))
+    return W, Qu, True
+
+
+@_jit
+def _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out):
+    """``e_out`` (6,) = ``W e`` and ``H_out`` (4, 6, 3) = ``W H1 … W H4``."""
+    for i in range(6):
+        s = 0.0
+        for k in range(6):
+            s += W[i, k] * e[k]
+        e_out[i] = s
+        for j in range(3):
+            a1 = 0.0
+            a2 = 0.0
+            a3 = 0.0
+            a4 = 0.0
+            for k in range(6):
+                a1 += W[i, k] * H1[k, j]
+                a2 += W[i, k] * H2[k, j]
+                a3 += W[i, k] * H3[k, j]
+                a4 += W[i, k] * H4[k, j]
+            H_out[0, i, j] = a1
+            H_out[1, i, j] = a2
+            H_out[2, i, j] = a3
+            H_out[3, i, j] = a4
+
+
+@_jit
+def dyn_factor_whitened(R1, w1, R2, w2, c, J, Jinv, W, e_out, H_out):
+    """:func:`dyn_factor` whitened by ``W`` (:func:`process_whitening`), written into ``e_out`` (6,) and
+    ``H_out`` (4, 6, 3) (``W e`` and ``W H1 … W H4``; buffers instead of returned arrays)."""
+    e, H1, H2, H3, H4 = dyn_factor(R1, w1, R2, w2, c, J, Jinv)
+    _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out)
+
+
+@_jit
+def gyro_factor_whitened(R1, b1, R2, b2, c, W, e_out, H_out):
+    """:func:`gyro_factor` whitened by ``W``, written into ``e_out`` and ``H_out`` (as
+    :func:`dyn_factor_whitened`)."""
+    e, H1, H2, H3, H4 = gyro_factor(R1, b1, R2, b2, c)
+    _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out)
+
+
 # --------------------------------------------------------------------------------- joint prior
 @_jit
 def prior_factor(R, x, R0, x0):

@@ -15,15 +15,18 @@ Graph (one step = one time ``t_k``; keys ``x k``, ``w k``/``b k`` built from the
   ``meas.sigma``), and the star tracker as a ``PriorFactorRot3`` (``q_bo = q_bi ⊗ q_oi⁻¹``, 3 rows, σ_st);
   robust noise models by name (:mod:`.robust`), or weights from the GNC loop.
 
-Sliding window: ``gtsam.IncrementalFixedLagSmoother`` (iSAM2; relinearisation threshold
-``relinearize_threshold``, ``relinearizeSkip = 1``, ``findUnusedFactorSlots = True``, QR) or
-``gtsam.BatchFixedLagSmoother`` (Levenberg–Marquardt over the whole window at every step: robust weights
-re-evaluated at every iteration); states older than ``t_k − lag_s`` are marginalised. With iSAM2 a step is two
-updates: the new factors with the marginalisation deferred (iSAM2 then orders the newest state into the root
-clique, which makes the update and the newest state's marginal cheap), then the marginalisation.
+Sliding window: ``gtsam.ISAM2`` (relinearisation threshold ``relinearize_threshold``, ``relinearizeSkip = 1``,
+``findUnusedFactorSlots = True``, QR) with the window kept here, or ``gtsam.BatchFixedLagSmoother``
+(Levenberg–Marquardt over the whole window at every step: robust weights re-evaluated at every iteration);
+states older than ``t_k − lag_s`` are marginalised. With iSAM2 a step is one update with the new factors (iSAM2
+orders the newest state into the root clique, so only the top of the Bayes tree is re-eliminated), one read of
+the newest estimate, then ``marginalizeLeaves`` of the states leaving (every ``marginalize_every`` steps).
 
 Published each step: the newest state (the filtered estimate) with its joint 6×6 marginal covariance in the
-common convention (Rot3's right perturbation is the project's body-frame δθ); per sensor the innovation, its
+common convention (Rot3's right perturbation is the project's body-frame δθ), carried from step to step by the
+6×6 recursion of :func:`~estimators.factor_graph._kernels.newest_marginal` through the factors as iSAM2
+linearised them (equal to iSAM2's marginal to round-off; iSAM2's ``jointMarginalCovariance`` on the steps
+where its linear system may have changed otherwise: a relinearisation, a removed factor); per sensor the innovation, its
 covariance ``S`` and NIS against the **prediction**, computed before the measurement is added (the
 quantities of the MEKF's first update, 2 dof per direction sensor); the robust weight of each measurement
 factor at the new estimate (robust losses only); in ``extra["smoothed"]`` the state that left the window at
@@ -65,13 +68,18 @@ from testbed.interfaces import Controls, Estimate, Measurements
 __all__ = ["SOLVERS", "W_MIN", "FactorGraphEstimator"]
 
 SOLVERS = ("isam2", "batch")
+COVARIANCES = ("recursive", "isam2")
 MODES = ("auto", "dynamics", "gyro")
 GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 # A GNC weight below this leaves the factor out of the graph (σ/√w would overflow the whitening).
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
-# Smoother lag (s) while a step is added to the iSAM2 smoother (phase 1): long enough to marginalise nothing.
-_NO_MARGINALISATION_S = 1e12
+_EYE6 = np.eye(6)
+_UNIT6 = gtsam.noiseModel.Unit.Create(6)
+_ZERO6 = np.zeros((6, 6))
+_ZERO63 = np.zeros((6, 3))
+_EYE63 = np.vstack([np.eye(3), np.zeros((3, 3))])
+_EYE63B = np.vstack([np.zeros((3, 3)), np.eye(3)])
 
 
 def _symbol(c: str, k: int) -> int:
@@ -79,15 +87,25 @@ def _symbol(c: str, k: int) -> int:
 
 
 def _R_of_q(q: np.ndarray) -> gtsam.Rot3:
-    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` — :func:`estimators.rot3.quat_to_rot3` on the compiled twin of the
-    attitude matrix (35 µs → 3 µs; ``tests/test_factor_graph.py`` checks the two agree)."""
-    return gtsam.Rot3(_tk.dcm_from_quat(q).T.copy())
+    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` of a unit ``q_bo`` — :func:`estimators.rot3.quat_to_rot3` through
+    GTSAM's Hamilton ``Rot3.Quaternion(w = q4, x = q1, y = q2, z = q3)`` (the scalar-last Markley ``q_bo`` and
+    the Hamilton quaternion of ``R_ob`` have the same components; ``tests/test_factor_graph.py`` checks the two
+    agree to 1e-15). 35 µs → 2 µs."""
+    return gtsam.Rot3.Quaternion(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
 
 
 def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
     """``q_bo`` (scalar last, ``q4 >= 0``) of a matrix ``R_ob`` — :func:`estimators.rot3.rot3_to_quat` on the
     compiled twin of Shepperd's method (140 µs → 3 µs; checked against it in the tests)."""
     return _tk.quat_from_dcm(R_ob.T.copy())
+
+
+def _q_of_R(R: gtsam.Rot3) -> np.ndarray:
+    """``q_bo`` (scalar last, ``q4 >= 0``) of a ``gtsam.Rot3`` ``R_ob``: its Hamilton quaternion's
+    ``(x, y, z, w)`` are ``q_bo``'s components (the inverse of :func:`_R_of_q`; tested against
+    :func:`estimators.rot3.rot3_to_quat` to 1e-15). One GTSAM call instead of ``matrix()`` and Shepperd."""
+    q = R.toQuaternion().coeffs()
+    return -q if q[3] < 0.0 else q
 
 
 class _State:
@@ -217,6 +235,15 @@ class FactorGraphEstimator(EstimatorBase):
         Levenberg–Marquardt iterations per step at most (batch solver).
     smoothed_covariance : bool
         Also compute the marginal covariance of the state leaving the window (costs a marginal per step).
+    covariance : {"recursive", "isam2"}
+        How the newest state's 6×6 marginal is obtained (iSAM2 solver): ``"recursive"`` (default) carries it
+        from step to step through the linearised process and measurement factors
+        (:func:`~estimators.factor_graph._kernels.newest_marginal`; equal to iSAM2's to round-off), and asks
+        iSAM2 (``jointMarginalCovariance``) only on steps where its linear system may have changed otherwise
+        (a relinearisation, a factor removed); ``"isam2"``: ask iSAM2 every step (the check of the former).
+    marginalize_every : int
+        Marginalise the states older than ``t_k − lag_s`` every this many steps (iSAM2 solver; 1: every step,
+        the window holds ``lag_s`` exactly; M > 1: up to M − 1 more states, and they leave in groups).
     """
 
     def __init__(self, inertia_kg_m2: Any = None, lag_s: float = 20.0, solver: str = "isam2",
@@ -227,7 +254,8 @@ class FactorGraphEstimator(EstimatorBase):
                  attitude_psd_rad2_s: float = 0.0, tachometer_sigma_Nms: float = 1e-6, substeps: int = 1,
                  model: str = "auto", gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
                  gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), batch_max_iterations: int = 10,
-                 smoothed_covariance: bool = False) -> None:
+                 smoothed_covariance: bool = False, covariance: str = "recursive",
+                 marginalize_every: int = 1) -> None:
         self.inertia_kg_m2 = inertia_kg_m2
         self.lag_s = lag_s
         self.solver = solver
@@ -249,6 +277,8 @@ class FactorGraphEstimator(EstimatorBase):
         self.gyro_bias_sigma0_rad_s = gyro_bias_sigma0_rad_s
         self.batch_max_iterations = batch_max_iterations
         self.smoothed_covariance = smoothed_covariance
+        self.covariance = covariance
+        self.marginalize_every = marginalize_every
 
     # ------------------------------------------------------------------------------------------ config
     def _validate(self) -> None:
@@ -272,7 +302,9 @@ class FactorGraphEstimator(EstimatorBase):
         positive("gnc_weight_tol")
         if positive("gnc_mu_step") <= 1.0:
             raise ValueError(f"gnc_mu_step: must be > 1, got {self.gnc_mu_step!r}")
-        for name in ("substeps", "gnc_max_iter", "batch_max_iterations"):
+        if self.covariance not in COVARIANCES:
+            raise ValueError(f"covariance: must be one of {COVARIANCES}, got {self.covariance!r}")
+        for name in ("substeps", "gnc_max_iter", "batch_max_iterations", "marginalize_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
@@ -308,7 +340,7 @@ class FactorGraphEstimator(EstimatorBase):
             p.setFactorization("QR")
             p.enablePartialRelinearizationCheck = True
             p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(float(self.wildfire_threshold)))
-            return gtsam.IncrementalFixedLagSmoother(float(self.lag_s), p)
+            return gtsam.ISAM2(p)
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(self.batch_max_iterations)
         return gtsam.BatchFixedLagSmoother(float(self.lag_s), lm)
@@ -343,6 +375,16 @@ class FactorGraphEstimator(EstimatorBase):
         self.rows_ = _Rows()
         self.Rwin_ = np.zeros((64, 3, 3))
         self.kwin_ = np.zeros(64, dtype=np.int64)
+        self.step_out_ = np.zeros(_fk.STEP_OUT)
+        o = self.step_out_
+        self.step_views_ = (o[_fk.STEP_Q:_fk.STEP_Q + 4], o[_fk.STEP_X:_fk.STEP_X + 3],
+                            o[_fk.STEP_P:_fk.STEP_P + 36].reshape((6, 6)),
+                            o[_fk.STEP_QD:_fk.STEP_QD + 36].reshape((6, 6)),
+                            o[_fk.STEP_W:_fk.STEP_W + 36].reshape((6, 6)))
+        self.lin_: tuple[np.ndarray, ...] | None = None  # Jacobians the newest process/prior factor was linearised with
+        self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
+        self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
+        self.n_marg_ = 0  # steps since the last marginalisation
 
     def _start(self, meas: Measurements) -> None:
         has_gyro = meas.gyro_rad_s is not None
@@ -372,51 +414,194 @@ class FactorGraphEstimator(EstimatorBase):
             self.noise_[key] = nm
         return nm
 
-    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's) and the factor constants over
-        ``dt`` (:func:`estimators.factor_graph._kernels.dyn_time_update` / ``gyro_time_update``)."""
+    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray, n: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's), the factor constants and the
+        whitening of ``Q_d`` over ``dt`` (:func:`estimators.factor_graph._kernels.dyn_step_predict` /
+        ``gyro_step_predict``), and the predicted innovations of the ``n`` direction rows in ``Vb_, Vo_, sig_``
+        (one compiled call). ``q⁻, x⁻, P⁻, Q_d`` are views of a buffer the next step overwrites; the
+        constants and the whitening are copies (the factor keeps them)."""
+        out = self.step_out_
         if self.mode_ == 0:
-            return _fk.dyn_time_update(
+            _fk.dyn_step_predict(
                 self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
                 self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
                 self.n_gg_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
-                float(self.tachometer_sigma_Nms), self.A_oi_, A_oi)
-        return _fk.gyro_time_update(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
-                                    float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi)
+                float(self.tachometer_sigma_Nms), self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_,
+                self.S3_, self.nis_, self.Y_, self.H_, out)
+            c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_DYN_CONST].copy()
+        else:
+            _fk.gyro_step_predict(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
+                                  float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi, self.Vb_, self.Vo_,
+                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_, out)
+            c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_GYRO_CONST].copy()
+        v = self.step_views_
+        return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
 
-    def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray) -> gtsam.CustomFactor:
+    def _innovations(self, q: np.ndarray, P: np.ndarray, n: int) -> None:
+        """Predicted innovations of the ``n`` direction rows against ``(q, P)`` (no time update: dt = 0)."""
+        _fk.predicted_innovations(_tk.dcm_from_quat(q), np.ascontiguousarray(P[:3, :3]), self.Vb_, self.Vo_,
+                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
+
+    def _update_isam2(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                      meas_graph: gtsam.NonlinearFactorGraph, st: _State, new_state: bool, first_row: int,
+                      cutoff: float, smoothed: list) -> tuple[gtsam.Rot3, np.ndarray, np.ndarray]:
+        """One iSAM2 update with the step's factors, the estimate of the newest state, its marginal, and the
+        marginalisation of the states older than ``cutoff`` (see the module docstring): returns
+        ``(R_ob (gtsam.Rot3), x, P)`` of the newest state; the states leaving go to ``smoothed``."""
+        sm = self.smoother_
+        rows = self.rows_
+        exact = self.covariance == "isam2" or self.exact_next_
+        self.n_marg_ += 1
+        leaving: list[_State] = []
+        if self.n_marg_ >= self.marginalize_every:
+            self.n_marg_ = 0
+            while self.window_ and self.window_[0].t < cutoff:
+                leaving.append(self.window_.popleft())
+        lin_before = self.lin_
+        if leaving and self.exact_next_:
+            # a relinearisation may re-eliminate the oldest states: order the window chronologically so that
+            # the states leaving stay leaves of the Bayes tree (what marginalizeLeaves needs)
+            result = sm.update(graph, values, [], self._chronological_groups(leaving))
+        else:
+            # the new factors' variables are ordered last: the newest state lands in the root clique
+            result = sm.update(graph, values)
+        slots = result.getNewFactorsIndices()
+        j = 1 if new_state else 0  # slot 0: the process (or prior) factor
+        for i in range(first_row, rows.tail):
+            if rows.w[i] >= W_MIN:
+                rows.slot[i] = slots[j]
+                j += 1
+        R_k, x_k = self._estimate_of(st)
+        # ------------------------------------------------ the newest state's marginal
+        if exact or (new_state and (self.lin_ is lin_before or self.Qd_ is None)):
+            P_k = self._marginal(st)
+        else:
+            Lam = np.zeros((6, 6))
+            if meas_graph.size() > 0:
+                Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
+            if new_state:
+                H1, H2, H3, H4 = self.lin_
+                Qd = self.Qd_
+            else:  # a second epoch on the same state
+                H1, H2, H3, H4 = _EYE63, _EYE63B, _EYE63, _EYE63B
+                Qd = _ZERO6
+            P_k = _fk.newest_marginal(self.P_, H1, H2, H3, H4, Qd, Lam)
+        if new_state:
+            self.theta_ = values
+        # ------------------------------------------------ marginalisation
+        for old in leaving:
+            smoothed.append(self._smoothed(old))
+        if leaving:
+            keys = gtsam.KeyList()
+            for old in leaving:
+                keys.push_back(old.kx)
+                keys.push_back(old.kv)
+            sm.marginalizeLeaves(keys)
+            rows.drop_before(self.window_[0].k)
+        if self.gnc_:
+            regraph, remove, changed = self._gnc_window()
+            if remove or changed:
+                result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
+                for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
+                    rows.slot[i] = slot
+                R_k, x_k = self._estimate_of(st)
+                P_k = self._marginal(st)
+        # iSAM2 relinearises a variable at the next update when its delta reaches the threshold (∞-norm);
+        # the 2-norm of the whole delta bounds every one: below it, the linear system stays as it is
+        self.exact_next_ = sm.getDelta().norm() >= float(self.relinearize_threshold)
+        return R_k, x_k, P_k
+
+    def _chronological_groups(self, first: list[_State]) -> gtsam.KeyGroupMap:
+        """iSAM2 ordering constraints (ccolamd groups): the states ``first`` (those leaving, or the oldest)
+        eliminated first, the newest state last (the root clique), the rest between (as
+        ``IncrementalFixedLagSmoother`` does, plus the newest last)."""
+        groups = gtsam.KeyGroupMap()
+        skip = {old.kx for old in first}
+        for old in first:
+            groups.insert2(old.kx, 0)
+            groups.insert2(old.kv, 0)
+        newest = self.window_[-1]
+        for st in self.window_:
+            if st.kx in skip:
+                continue
+            g = 2 if st is newest else 1
+            groups.insert2(st.kx, g)
+            groups.insert2(st.kv, g)
+        return groups
+
+    def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray, W: np.ndarray,
+                        ok: bool) -> gtsam.CustomFactor:
+        """The process factor between ``prev`` and ``new`` (``CustomFactor``, the numba residual and Jacobians).
+
+        The residual is whitened in the kernel by ``W`` (:func:`_kernels.process_whitening`: as GTSAM's
+        ``Gaussian.Covariance(Q_d)`` whitens, so the factor carries a shared unit noise model instead of a new
+        GTSAM model per step); GTSAM's own model only if ``not ok`` (a variance not > 0: a constrained model).
+        Each linearisation leaves its whitened Jacobians (views of the factor's own buffer) in ``self.lin_``
+        for the covariance recursion."""
         kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
         J, Jinv = self.J_, self.Jinv_
+        if not ok:
+            self.Qd_ = None  # no recursion through a constrained model: the marginal comes from iSAM2
+            return self._process_factor_gtsam_noise(prev, new, Qd, c)
+        self.Qd_ = _EYE6
+        e_out = np.empty(6)
+        H_out = np.empty((4, 6, 3))
+        hv = (H_out[0], H_out[1], H_out[2], H_out[3])
         if self.mode_ == 0:
-            fac = _fk.dyn_factor
+            fac = _fk.dyn_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
-                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c, J, Jinv)
+                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, J, Jinv,
+                    W, e_out, H_out)
                 if H is not None:
-                    H[0] = H1
-                    H[1] = H2
-                    H[2] = H3
-                    H[3] = H4
-                return e
+                    H[0] = hv[0]
+                    H[1] = hv[1]
+                    H[2] = hv[2]
+                    H[3] = hv[3]
+                    self.lin_ = hv
+                return e_out
         else:
-            fac = _fk.gyro_factor
+            fac = _fk.gyro_factor_whitened
 
             def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
-                e, H1, H2, H3, H4 = fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(),
-                                        v.atVector(kv1), c)
+                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, W,
+                    e_out, H_out)
                 if H is not None:
-                    H[0] = H1
-                    H[1] = H2
-                    H[2] = H3
-                    H[3] = H4
-                return e
+                    H[0] = hv[0]
+                    H[1] = hv[1]
+                    H[2] = hv[2]
+                    H[3] = hv[3]
+                    self.lin_ = hv
+                return e_out
+
+        return gtsam.CustomFactor(_UNIT6, [kx0, kv0, kx1, kv1], error)
+
+    def _process_factor_gtsam_noise(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray
+                                    ) -> gtsam.CustomFactor:
+        """The process factor with GTSAM's noise model of ``Q_d`` (unwhitened kernels)."""
+        kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
+        J, Jinv = self.J_, self.Jinv_
+        dyn = self.mode_ == 0
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            R1, x1, R2, x2 = v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1)
+            e, H1, H2, H3, H4 = _fk.dyn_factor(R1, x1, R2, x2, c, J, Jinv) if dyn else \
+                _fk.gyro_factor(R1, x1, R2, x2, c)
+            if H is not None:
+                H[0] = H1
+                H[1] = H2
+                H[2] = H3
+                H[3] = H4
+            return e
 
         return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(Qd), [kx0, kv0, kx1, kv1], error)
 
     @staticmethod
-    def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray) -> gtsam.CustomFactor:
+    def _prior_factor(st: _State, q: np.ndarray, x: np.ndarray, P: np.ndarray,
+                      sink: FactorGraphEstimator | None = None) -> gtsam.CustomFactor:
+        """Joint prior on ``(R, x)`` (``CustomFactor``); with ``sink``, each linearisation leaves its Jacobians
+        in ``sink.lin_`` as ``(0, 0, H_R, H_x)`` (the form of :func:`_kernels.newest_marginal`)."""
         R0 = _tk.dcm_from_quat(q).T.copy()
         x0 = np.array(x, dtype=float)
         kx, kv = st.kx, st.kv
@@ -427,20 +612,25 @@ class FactorGraphEstimator(EstimatorBase):
             if H is not None:
                 H[0] = H1
                 H[1] = H2
+                if sink is not None:
+                    sink.lin_ = (_ZERO63, _ZERO63, H1, H2)
             return e
 
-        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(P), [kx, kv], error)
+        nm = gtsam.noiseModel.Gaussian.Covariance(P)
+        if sink is not None:
+            sink.Qd_ = nm.covariance()
+        return gtsam.CustomFactor(nm, [kx, kv], error)
 
-    def _estimate_of(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
-        """Current ``(R_ob matrix, x)`` of a window state."""
+    def _estimate_of(self, st: _State) -> tuple[gtsam.Rot3, np.ndarray]:
+        """Current ``(R_ob, x)`` of a window state."""
         sm = self.smoother_
-        return sm.calculateEstimateRot3(st.kx).matrix(), sm.calculateEstimateVector(st.kv)
+        return sm.calculateEstimateRot3(st.kx), sm.calculateEstimateVector(st.kv)
 
     def _marginal(self, st: _State) -> np.ndarray:
         """Joint marginal covariance (6, 6) of ``(R, x)`` of a window state, right perturbation on R."""
         keys = [st.kx, st.kv]
         if self.solver == "isam2":
-            P = self.smoother_.getISAM2().jointMarginalCovariance(keys).fullMatrix()
+            P = self.smoother_.jointMarginalCovariance(keys).fullMatrix()
         else:
             sm = self.smoother_
             P = gtsam.Marginals(sm.getFactors(), sm.calculateEstimate()).jointMarginalCovariance(keys).fullMatrix()
@@ -476,7 +666,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dt < 0.0:
             raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
         A_oi = np.ascontiguousarray(meas.A_oi, dtype=float)
-        if not np.all(np.isfinite(A_oi)):
+        if not math.isfinite(float(A_oi.sum())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
             raise ValueError("meas.A_oi: must be finite")
         used, rejected = usable_directions(meas)
         g_now = self.g_prev_
@@ -497,24 +687,32 @@ class FactorGraphEstimator(EstimatorBase):
             else:
                 rejected.append("star")
 
+        isam = self.solver == "isam2"
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         stamps: dict[int, float] = {}
-        # ---------------------------------------------------------------- prediction and the new state
+        # ---------------------------------------------------------------- prediction, innovations (before adding)
+        n = len(used)
+        for i in range(n):
+            _, v_b, v_o, s = used[i]
+            self.Vb_[i] = v_b
+            self.Vo_[i] = v_o
+            self.sig_[i] = s
         new_state = first or dt > 0.0
         if new_state:
             if dt > 0.0:
-                q_pred, x_pred, P_pred, Qd, c = self._predict(dt, ctrl, A_oi, g_now)
+                q_pred, x_pred, P_pred, Qd, c, W, ok = self._predict(dt, ctrl, A_oi, g_now, n)
             else:
                 q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
+                self._innovations(q_pred, P_pred, n)
             st = _State(int(k), t, _symbol("x", k), _symbol("w" if self.mode_ == 0 else "b", k),
                         g_now if self.mode_ == 1 else None)
             if first:
-                graph.add(self._prior_factor(st, q_pred, x_pred, P_pred))
+                graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
             else:
-                graph.add(self._process_factor(self.newest_, st, Qd, c))
-            values.insert(st.kx, _R_of_q(q_pred))
-            values.insert(st.kv, np.ascontiguousarray(x_pred))
+                graph.add(self._process_factor(self.newest_, st, Qd, c, W, ok))
+            values.insert(st.kx, rot3=_R_of_q(q_pred))  # by keyword: pybind11 skips the other overloads
+            values.insert(st.kv, vector=np.ascontiguousarray(x_pred))
             stamps[st.kx] = t
             stamps[st.kv] = t
             self.window_.append(st)
@@ -522,15 +720,8 @@ class FactorGraphEstimator(EstimatorBase):
         else:  # a second measurement epoch at the same time: the same state
             st = self.newest_
             q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
-        # ---------------------------------------------------------------- innovations, before adding
-        n = len(used)
+            self._innovations(q_pred, P_pred, n)
         names = [u[0] for u in used]
-        for i, (_, v_b, v_o, s) in enumerate(used):
-            self.Vb_[i] = v_b
-            self.Vo_[i] = v_o
-            self.sig_[i] = s
-        _fk.predicted_innovations(_tk.dcm_from_quat(q_pred), np.ascontiguousarray(P_pred[:3, :3]), self.Vb_,
-                                  self.Vo_, self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
         innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
         S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
         nis = {nm: float(self.nis_[i]) for i, nm in enumerate(names)}
@@ -545,48 +736,34 @@ class FactorGraphEstimator(EstimatorBase):
             names.append("star")
         # ---------------------------------------------------------------- measurement factors
         w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
-            else np.ones(len(names))
+            else None
         rows = self.rows_
         first_row = rows.tail
-        for i, (nm, v_b, v_o, s) in enumerate(used):
-            j = rows.append(st.k, nm, 2, s, float(w_new[i]), vb=v_b, vo=v_o)
-            if w_new[i] >= W_MIN:
-                graph.add(self._row_factor(j, st.kx))
+        meas_graph = gtsam.NonlinearFactorGraph() if isam else None  # the step's measurement factors alone
+        for i in range(n):
+            nm, v_b, v_o, s = used[i]
+            w = 1.0 if w_new is None else float(w_new[i])
+            j = rows.append(st.k, nm, 2, s, w, vb=v_b, vo=v_o)
+            if w >= W_MIN:
+                f = self._row_factor(j, st.kx)
+                graph.add(f)
+                if isam:
+                    meas_graph.add(f)
         if star_q is not None:
-            j = rows.append(st.k, "star", 3, star_sigma, float(w_new[n]), Rm=_tk.dcm_from_quat(star_q).T.copy())
-            if w_new[n] >= W_MIN:
-                graph.add(self._row_factor(j, st.kx))
+            w = 1.0 if w_new is None else float(w_new[n])
+            j = rows.append(st.k, "star", 3, star_sigma, w, Rm=_tk.dcm_from_quat(star_q).T.copy())
+            if w >= W_MIN:
+                f = self._row_factor(j, st.kx)
+                graph.add(f)
+                if isam:
+                    meas_graph.add(f)
         # ---------------------------------------------------------------- update
         cutoff = t - float(self.lag_s)
         smoothed: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
         sm = self.smoother_
-        if self.solver == "isam2":
-            # phase 1: add the step with the marginalisation deferred, so that iSAM2 orders the variables of
-            # the new factors last (the newest state lands in the root clique: its marginal is cheap)
-            sm.setSmootherLag(_NO_MARGINALISATION_S)
-            sm.update(graph, values, stamps)
-            slots = sm.getISAM2Result().getNewFactorsIndices()
-            j = 1 if new_state else 0  # slot 0: the process (or prior) factor
-            for i in range(first_row, rows.tail):
-                if rows.w[i] >= W_MIN:
-                    rows.slot[i] = slots[j]
-                    j += 1
-            R_k, x_k = self._estimate_of(st)
-            P_k = self._marginal(st)
-            # the states leaving the window, with their last (smoothed) estimate
-            while self.window_ and self.window_[0].t < cutoff:
-                smoothed.append(self._smoothed(self.window_.popleft()))
-            rows.drop_before(self.window_[0].k)
-            # phase 2: marginalise them (GNC: with the re-weighted window factors)
-            regraph, remove, changed = self._gnc_window() if self.gnc_ else (gtsam.NonlinearFactorGraph(), [], [])
-            sm.setSmootherLag(float(self.lag_s))
-            sm.update(regraph, gtsam.Values(), {}, remove)
-            if remove or changed:
-                slots = sm.getISAM2Result().getNewFactorsIndices()
-                for i, slot in zip(changed, slots, strict=True):
-                    rows.slot[i] = slot
-                R_k, x_k = self._estimate_of(st)
-                P_k = self._marginal(st)
+        if isam:
+            R_k, x_k, P_k = self._update_isam2(graph, values, meas_graph, st, new_state, first_row, cutoff,
+                                               smoothed)
         else:
             while self.window_ and self.window_[0].t < cutoff:
                 smoothed.append(self._smoothed(self.window_.popleft()))
@@ -595,7 +772,7 @@ class FactorGraphEstimator(EstimatorBase):
             R_k, x_k = self._estimate_of(st)
             P_k = self._marginal(st)
         # ---------------------------------------------------------------- publish
-        self.q_ = _q_of_M(R_k)
+        self.q_ = _q_of_R(R_k)
         self.x_ = np.ascontiguousarray(x_k)
         self.P_ = P_k
         self.t_ = t
@@ -605,7 +782,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.g_prev_ = g_now
         weights: dict[str, float] = {}
         if self.robust_:
-            weights = self._weights(first_row, R_k)
+            weights = self._weights(first_row, R_k.matrix())
         extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics"}
         if smoothed:
             extra["smoothed"] = smoothed[-1]
@@ -710,7 +887,7 @@ class FactorGraphEstimator(EstimatorBase):
         """``(k, q_bo, ω_bi_b, P or None)`` of a state about to be marginalised (its last estimate)."""
         R, x = self._estimate_of(old)
         P = self._common_P(self._marginal(old)) if self.smoothed_covariance else None
-        return old.k, _q_of_M(R), self._omega_of(old, x), P
+        return old.k, _q_of_R(R), self._omega_of(old, x), P
 
     # ------------------------------------------------------------------------------------------ offline
     def window_estimates(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -719,9 +896,10 @@ class FactorGraphEstimator(EstimatorBase):
         out = []
         for st in self.window_:
             R, x = self._estimate_of(st)
-            out.append((st.k, _q_of_M(R), self._omega_of(st, x)))
+            out.append((st.k, _q_of_R(R), self._omega_of(st, x)))
         return out
 
     def n_factors(self) -> int:
         """Number of factor slots held by the smoother (bounded when ``findUnusedFactorSlots`` reuses them)."""
-        return int(self.smoother_.getFactors().size())
+        sm = self.smoother_
+        return int(sm.getFactorsUnsafe().size() if self.solver == "isam2" else sm.getFactors().size())
