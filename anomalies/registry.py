@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import types
 import typing
 from typing import Any
 
@@ -21,9 +22,9 @@ from anomalies.generic import (
 )
 from anomalies.physical import MoonOnHorizon, PanelDipole, Reflection
 from anomalies.wheels import WheelFailure, WheelOscillation, WheelRamp
-from testbed.scenario import AnomalySpec, Scenario
+from testbed.scenario import AnomalySpec, Scenario, ScenarioError, register_anomaly_validator
 
-__all__ = ["ANOMALIES", "from_scenario", "from_spec", "make"]
+__all__ = ["ANOMALIES", "check_params", "from_scenario", "from_spec", "make", "validate_spec"]
 
 ANOMALIES: dict[str, type[Anomaly]] = {
     cls.name: cls
@@ -45,21 +46,86 @@ def _coerce(cls: type[Anomaly], key: str, value: Any) -> Any:
     return value
 
 
-def make(name: str, **params: Any) -> Anomaly:
-    """An anomaly of registry ``name`` with ``params``; unknown names or parameters raise :class:`AnomalyError`."""
+def _type_error(hint: Any, value: Any) -> str | None:
+    """Why ``value`` does not fit the field type ``hint`` (``None`` if it does). TOML gives int, float, bool,
+    str and lists; ints are accepted for floats, bools never for numbers."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is Any:
+        return None
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        reasons = [_type_error(a, value) for a in args if a is not type(None)]
+        return None if any(r is None for r in reasons) else " or ".join(r for r in reasons if r)
+    if origin is typing.Literal:
+        return None if value in args else f"must be one of {list(args)}, got {value!r}"
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            return f"must be an array, got {value!r}"
+        if len(args) == 2 and args[1] is Ellipsis:
+            elems = [args[0]] * len(value)
+        else:
+            if len(value) != len(args):
+                return f"must have {len(args)} elements, got {len(value)}"
+            elems = list(args)
+        for i, (a, v) in enumerate(zip(elems, value, strict=True)):
+            r = _type_error(a, v)
+            if r:
+                return f"element {i} {r}"
+        return None
+    if hint is float:
+        return None if isinstance(value, int | float) and not isinstance(value, bool) else \
+            f"must be a number, got {value!r}"
+    if hint is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else \
+            f"must be an integer, got {value!r}"
+    if hint is bool:
+        return None if isinstance(value, bool) else f"must be true or false, got {value!r}"
+    if hint is str:
+        return None if isinstance(value, str) else f"must be a string, got {value!r}"
+    return None
+
+
+def check_params(name: str, params: dict[str, Any]) -> None:
+    """:class:`AnomalyError` naming the field (``bias.magnitude``) if ``name`` is not registered, a parameter
+    is unknown, or a value has the wrong type (ranges are checked by the anomaly's own ``__post_init__``)."""
     if name not in ANOMALIES:
         raise AnomalyError(f"anomalies.name: unknown anomaly {name!r} (known: {', '.join(sorted(ANOMALIES))})")
     cls = ANOMALIES[name]
     known = cls.parameter_names()
-    for key in params:
+    hints = typing.get_type_hints(cls)
+    for key, value in params.items():
         if key not in known:
             raise AnomalyError(f"{name}.{key}: unknown parameter (known: {', '.join(known)})")
+        why = _type_error(hints[key], value)
+        if why:
+            raise AnomalyError(f"{name}.{key}: {why}")
+
+
+def make(name: str, **params: Any) -> Anomaly:
+    """An anomaly of registry ``name`` with ``params``; unknown names or parameters raise :class:`AnomalyError`."""
+    check_params(name, params)
+    cls = ANOMALIES[name]
     return cls(**{k: _coerce(cls, k, v) for k, v in params.items()})
 
 
 def from_spec(spec: AnomalySpec) -> Anomaly:
     """The anomaly a scenario's ``[[anomalies]]`` table describes."""
     return make(spec.name, **spec.as_dict())
+
+
+def validate_spec(spec: AnomalySpec, where: str = "anomalies") -> None:
+    """The scenario-load check of one ``[[anomalies]]`` entry: builds the anomaly (name, parameter names,
+    types and ranges checked); the :class:`~testbed.scenario.ScenarioError` names ``where`` and the field.
+    Installed into :mod:`testbed.scenario` on import of this package."""
+    try:
+        from_spec(spec)
+    except (AnomalyError, ValueError, TypeError) as exc:
+        raise ScenarioError(f"{where}: {exc}") from exc
+
+
+register_anomaly_validator("anomalies.registry", validate_spec)
 
 
 def from_scenario(scenario: Scenario) -> list[Anomaly]:

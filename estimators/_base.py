@@ -5,11 +5,16 @@
   ``reset``, running state ends in ``_``).
 * :func:`check_reset` validates the arguments of ``reset`` (naming the field on error).
 * :func:`usable_directions` decides which direction measurements a step uses. **Bad measurement policy**
-  (DESIGN.md "Bad input"): a measurement flagged valid but non-finite (NaN/Inf) or of zero length is *marked
+  (DESIGN.md "Bad input"): a measurement flagged valid but non-finite (NaN/Inf), or whose length is outside
+  :data:`DIRECTION_LENGTH_RANGE` (zero, subnormal, 1e200: not a direction but a corrupted word), is *marked
   invalid and counted*: it is left out of the update and its sensor name is listed in
-  ``Estimate.extra["rejected"]`` (``EstimateHistory.rejected`` counts them). A finite measurement of non-unit
-  length is normalised. Onboard *model* inputs (reference vectors, σ, orbit rate, field, controls) are not
-  sensor data: a non-finite one raises ``ValueError`` naming the field.
+  ``Estimate.extra["rejected"]`` (``EstimateHistory.rejected`` flags the steps, ``n_rejected`` counts them).
+  A measurement of any other length is normalised; its length is computed without overflow or underflow
+  (:func:`direction_length`: scaled by the largest component first), so no rejected vector is ever used as a
+  zero vector. Onboard *model* inputs (reference vectors, σ, orbit rate, field, controls) are not sensor data:
+  a non-finite one raises ``ValueError`` naming the field.
+* :func:`inertia_of` checks an onboard inertia parameter with the scenario's physical-inertia check
+  (:func:`testbed.scenario.check_inertia`: symmetric, positive definite, triangle inequality).
 """
 
 from __future__ import annotations
@@ -24,15 +29,17 @@ import numpy as np
 from testbed.attitude import quat_normalize
 from testbed.disturbances import gravity_gradient_rate
 from testbed.interfaces import Controls, Measurements
-from testbed.scenario import SpacecraftConfig
+from testbed.scenario import SpacecraftConfig, check_inertia
 
 __all__ = [
+    "DIRECTION_LENGTH_RANGE",
     "UPDATE_ORDER",
     "EstimatorBase",
     "check_controls",
     "check_covariance",
     "check_reset",
     "clone",
+    "direction_length",
     "inertia_of",
     "usable_directions",
 ]
@@ -42,6 +49,12 @@ UPDATE_ORDER: tuple[str, ...] = ("mag", "nadir", "sun_fine", "sun_coarse")
 
 # P0 symmetry tolerance: relative to its largest entry (round-off of a covariance built by products)
 SYMMETRY_RTOL = 1e-9
+
+# Lengths of a valid-flagged direction measurement that are normalised and used. Measurements are unit vectors
+# by the interface (testbed.interfaces.Measurements); the range is wide enough for any raw field-sensor unit
+# (a magnetometer in tesla, ~3e-5, to nT, ~5e4) and excludes zero, subnormal and overflowing (1e200) vectors.
+# The same range, as squared lengths, is the MEKF kernel's (estimators._kernels.direction_row_status).
+DIRECTION_LENGTH_RANGE = (1e-6, 1e6)
 
 
 class EstimatorBase:
@@ -79,15 +92,11 @@ def clone(estimator: Any) -> Any:
 
 
 def inertia_of(value: Any) -> np.ndarray:
-    """The onboard inertia (3, 3) kg·m² of a parameter value (``None``: the thesis spacecraft's)."""
-    J = SpacecraftConfig().inertia if value is None else np.asarray(value, dtype=float)
-    if J.shape != (3, 3) or not np.all(np.isfinite(J)):
-        raise ValueError(f"inertia_kg_m2: must be a finite 3x3 matrix, got {value!r}")
-    if not np.allclose(J, J.T, rtol=0.0, atol=SYMMETRY_RTOL * np.abs(J).max()):
-        raise ValueError("inertia_kg_m2: must be symmetric")
-    if np.linalg.eigvalsh(J).min() <= 0.0:
-        raise ValueError("inertia_kg_m2: must be positive definite")
-    return J
+    """The onboard inertia (3, 3) kg·m² of a parameter value (``None``: the thesis spacecraft's); ``ValueError``
+    naming ``inertia_kg_m2`` unless it is physical (:func:`testbed.scenario.check_inertia`)."""
+    if value is None:
+        return SpacecraftConfig().inertia
+    return check_inertia(value, "inertia_kg_m2")  # ScenarioError is a ValueError naming the parameter
 
 
 def check_covariance(P: Any, name: str, n: int) -> np.ndarray:
@@ -125,6 +134,27 @@ def _finite3(v: Any) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
+def direction_length(v: Any) -> float:
+    """Euclidean length of a 3-vector computed without overflow or underflow: the largest absolute component
+    ``m`` first, then ``m·sqrt(Σ(v_i/m)²)`` (exact to rounding for 1e200 or 1e-310 components, where the plain
+    ``sqrt(Σ v_i²)`` gives inf or 0). NaN if a component is NaN, inf if one is infinite, 0 for the zero vector."""
+    a, b, c = abs(float(v[0])), abs(float(v[1])), abs(float(v[2]))
+    m = max(a, b, c)
+    if not (m > 0.0 and m < math.inf):
+        return math.nan if (a != a or b != b or c != c) else m
+    a, b, c = a / m, b / m, c / m
+    return m * math.sqrt(a * a + b * b + c * c)
+
+
+def _length(v: Any) -> float:
+    # the plain sqrt(v·v) where v·v is a normal number (bit-identical to the historical normalisation), else
+    # the scaled direction_length (v·v overflowed to inf or underflowed to 0 / subnormal, or is NaN)
+    s = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    if 1e-300 < s < 1e300:
+        return math.sqrt(s)
+    return direction_length(v)
+
+
 def gravity_gradient_rate_of(meas: Measurements) -> float:
     """The gravity-gradient rate ``sqrt(μ/r³)`` (rad/s) of the onboard orbit radius ``meas.orbit_radius_m``
     (:func:`testbed.disturbances.gravity_gradient_rate`); ``ValueError`` naming the field unless it is a finite
@@ -160,7 +190,8 @@ def usable_directions(meas: Measurements, order: tuple[str, ...] = UPDATE_ORDER
     used : list of (name, v_b, v_o, sigma)
         Unit measured vector in body (3,), unit reference in ORC (3,), noise σ.
     rejected : list of str
-        Sensors flagged valid whose vector is non-finite or zero (left out; see the module docstring).
+        Sensors flagged valid whose vector is non-finite or of a length outside :data:`DIRECTION_LENGTH_RANGE`
+        (zero, subnormal, overflowing; left out and counted, see the module docstring).
 
     Raises
     ------
@@ -169,20 +200,18 @@ def usable_directions(meas: Measurements, order: tuple[str, ...] = UPDATE_ORDER
     """
     used = []
     rejected = []
+    lo, hi = DIRECTION_LENGTH_RANGE
     for name in order:
         if not meas.valid.get(name, False):
             continue
         v = meas.vectors_b[name]
-        if not _finite3(v):
-            rejected.append(name)
-            continue
-        n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-        if n == 0.0:
+        n = _length(v)
+        if not lo <= n <= hi:  # NaN (non-finite components) fails too
             rejected.append(name)
             continue
         r = meas.refs_o[name]
-        nr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) if _finite3(r) else float("nan")
-        if not nr > 0.0:
+        nr = _length(r)
+        if not 0.0 < nr < math.inf:
             raise ValueError(f"meas.refs_o[{name!r}]: reference vector must be finite and non-zero")
         s = float(meas.sigma[name])
         if not (math.isfinite(s) and s > 0.0):

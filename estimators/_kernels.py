@@ -1002,7 +1002,11 @@ def star_to_q_bo(q_bi, A_oi):
 # status of a measurement row after :func:`mekf_step`
 ROW_UNUSED = 0  # not valid (or not present)
 ROW_USED = 1
-ROW_REJECTED = 2  # flagged valid but non-finite or zero: left out and counted (estimators._base policy)
+ROW_REJECTED = 2  # flagged valid but non-finite or of a length outside estimators._base.DIRECTION_LENGTH_RANGE
+# (zero, subnormal, overflowing): left out and counted (estimators._base policy); the range as squared lengths
+# (no overflow inside it: a sum of squares that overflows or underflows lies outside it and is rejected)
+DIR_LEN_SQ_MIN = 1e-12
+DIR_LEN_SQ_MAX = 1e12
 ROW_BAD_REFERENCE = 3  # the onboard reference vector is non-finite or zero (an onboard model error)
 ROW_BAD_SIGMA = 4  # σ not finite and positive
 
@@ -1054,7 +1058,8 @@ def direction_row_status(valid, v_b, v_o, sigma):
     """Row status of one direction measurement (the policy of ``estimators._base.usable_directions``)."""
     if not valid:
         return ROW_UNUSED
-    if not _ok_sq(_finite_sq(v_b, 3)):
+    s = _finite_sq(v_b, 3)
+    if not (s >= DIR_LEN_SQ_MIN and s <= DIR_LEN_SQ_MAX):  # NaN fails both
         return ROW_REJECTED
     if not _ok_sq(_finite_sq(v_o, 3)):
         return ROW_BAD_REFERENCE

@@ -9,6 +9,7 @@ that initial draw: the metrics (:mod:`testbed.metrics`) compare histories with t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,9 +19,10 @@ import pandas as pd
 from estimators._base import clone
 from testbed.interfaces import Estimate
 from testbed.replay import initial_estimate, replay
+from testbed.scenario import Scenario, loads
 from testbed.telemetry import Telemetry
 
-__all__ = ["EstimateHistory", "run"]
+__all__ = ["EstimateHistory", "HistoryRecorder", "run", "scenario_of"]
 
 
 @dataclass
@@ -45,7 +47,8 @@ class EstimateHistory:
     innovations : dict[str, ndarray (N, 3)]; S : dict[str, ndarray (N, 3, 3)]
         Per sensor innovation and its covariance (NaN where not used).
     rejected : dict[str, ndarray (N,) of bool]
-        Measurements flagged valid but rejected as non-finite (bad-input policy of :mod:`estimators._base`).
+        Measurements flagged valid but rejected as bad input (non-finite, zero, subnormal or overflowing;
+        policy of :mod:`estimators._base`); :attr:`n_rejected` counts them per sensor.
     cpu_s : ndarray (N,)
         Process CPU time of each ``step`` call (s).
     params : dict
@@ -70,44 +73,19 @@ class EstimateHistory:
     def n_steps(self) -> int:
         return int(self.k.shape[0])
 
+    @property
+    def n_rejected(self) -> dict[str, int]:
+        """Per sensor, the number of steps whose valid-flagged measurement was rejected as bad input."""
+        return {s: int(np.count_nonzero(v)) for s, v in self.rejected.items()}
+
     @classmethod
     def from_estimates(cls, ks: np.ndarray, t_s: np.ndarray, estimates: list[Estimate], cpu_s: np.ndarray,
                        params: dict[str, Any] | None = None, name: str = "") -> EstimateHistory:
         """Stack a list of :class:`~testbed.interfaces.Estimate` (one per step)."""
-        N = len(estimates)
-        q = np.empty((N, 4))
-        w = np.empty((N, 3))
-        P = np.empty((N, 6, 6))
-        sensors: list[str] = []
-        seen: set[str] = set()
-        rej_names: set[str] = set()
-        for e in estimates:
-            for nm in e.nis:
-                if nm not in seen:
-                    seen.add(nm)
-                    sensors.append(nm)
-            rej_names.update(e.extra.get("rejected", ()))
-        nis = {s: np.full(N, np.nan) for s in sensors}
-        wts = {s: np.full(N, np.nan) for s in sensors}
-        inn = {s: np.full((N, 3), np.nan) for s in sensors}
-        S = {s: np.full((N, 3, 3), np.nan) for s in sensors}
-        rej = {s: np.zeros(N, dtype=bool) for s in sorted(rej_names)}
+        rec = HistoryRecorder(len(estimates))
         for i, e in enumerate(estimates):
-            q[i] = e.q_bo
-            w[i] = e.omega_bi_b
-            P[i] = e.P
-            for nm, v in e.nis.items():
-                nis[nm][i] = v
-            for nm, v in e.weights.items():
-                wts[nm][i] = v
-            for nm, v in e.innovations.items():
-                inn[nm][i] = v
-            for nm, v in e.S.items():
-                S[nm][i] = v
-            for nm in e.extra.get("rejected", ()):
-                rej[nm][i] = True
-        return cls(np.asarray(ks), np.asarray(t_s, dtype=float), q, w, P, nis, wts, inn, S, rej,
-                   np.asarray(cpu_s, dtype=float), dict(params or {}), name)
+            rec(i, e)
+        return rec.history(ks, t_s, cpu_s, params, name)
 
     def to_dataframe(self) -> pd.DataFrame:
         """One row per step: ``k, t_s, q_bo_0..3, omega_bi_b_0..2, P_i_j``, per sensor ``nis_<s>``,
@@ -133,19 +111,98 @@ class EstimateHistory:
         return df
 
 
-def _fill_spacecraft(estimator: Any, telemetry: Telemetry) -> Any:
-    """A clone of ``estimator`` whose ``inertia_kg_m2`` (if it has one and it is ``None``) is the telemetry's
+class HistoryRecorder:
+    """Writes each step's :class:`~testbed.interfaces.Estimate` into arrays preallocated for ``n`` steps (the
+    ``collect`` of :func:`testbed.replay.replay`), so a replay keeps no per-step objects alive.
+
+    Per-sensor arrays are allocated (NaN-filled; ``rejected`` False) when a sensor first appears, in the order
+    of first appearance in ``Estimate.nis``, as :meth:`EstimateHistory.from_estimates` always stacked them.
+    """
+
+    __slots__ = ("P", "S", "inn", "n", "nis", "q", "rej", "w", "wts")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.q = np.empty((n, 4))
+        self.w = np.empty((n, 3))
+        self.P = np.empty((n, 6, 6))
+        self.nis: dict[str, np.ndarray] = {}
+        self.wts: dict[str, np.ndarray] = {}
+        self.inn: dict[str, np.ndarray] = {}
+        self.S: dict[str, np.ndarray] = {}
+        self.rej: dict[str, np.ndarray] = {}
+
+    def _sensor(self, nm: str) -> None:
+        n = self.n
+        self.nis[nm] = np.full(n, np.nan)
+        self.wts[nm] = np.full(n, np.nan)
+        self.inn[nm] = np.full((n, 3), np.nan)
+        self.S[nm] = np.full((n, 3, 3), np.nan)
+
+    def __call__(self, i: int, e: Estimate) -> None:
+        self.q[i] = e.q_bo
+        self.w[i] = e.omega_bi_b
+        self.P[i] = e.P
+        nis = self.nis
+        for nm, v in e.nis.items():
+            if nm not in nis:
+                self._sensor(nm)
+            nis[nm][i] = v
+        if e.weights:
+            wts = self.wts
+            for nm, v in e.weights.items():
+                if nm not in wts:
+                    self._sensor(nm)
+                wts[nm][i] = v
+        inn = self.inn
+        for nm, v in e.innovations.items():
+            if nm not in inn:
+                self._sensor(nm)
+            inn[nm][i] = v
+        S = self.S
+        for nm, v in e.S.items():
+            if nm not in S:
+                self._sensor(nm)
+            S[nm][i] = v
+        rejected = e.extra.get("rejected")
+        if rejected:
+            rej = self.rej
+            for nm in rejected:
+                if nm not in rej:
+                    rej[nm] = np.zeros(self.n, dtype=bool)
+                rej[nm][i] = True
+
+    def history(self, ks: np.ndarray, t_s: np.ndarray, cpu_s: np.ndarray, params: dict[str, Any] | None = None,
+                name: str = "") -> EstimateHistory:
+        """The :class:`EstimateHistory` of the recorded steps (arrays shared, not copied)."""
+        rej = {s: self.rej[s] for s in sorted(self.rej)}
+        return EstimateHistory(np.asarray(ks), np.asarray(t_s, dtype=float), self.q, self.w, self.P, self.nis,
+                               self.wts, self.inn, self.S, rej, np.asarray(cpu_s, dtype=float),
+                               dict(params or {}), name)
+
+
+@functools.lru_cache(maxsize=16)
+def _parse_scenario(toml_text: str) -> Scenario:
+    # a Scenario is frozen, so one parse serves every replay of the same telemetry (and validates it once)
+    return loads(toml_text)
+
+
+def scenario_of(telemetry: Telemetry) -> Scenario | None:
+    """The scenario a telemetry was simulated from, parsed once per distinct scenario text (``None`` if the
+    metadata has none, e.g. outside telemetry)."""
+    text = telemetry.meta.get("scenario_toml")
+    return None if text is None else _parse_scenario(text)
+
+
+def _fill_spacecraft(estimator: Any, scenario: Scenario | None) -> Any:
+    """A clone of ``estimator`` whose ``inertia_kg_m2`` (if it has one and it is ``None``) is the scenario's
     spacecraft inertia (the onboard software knows its own design inertia)."""
     if not hasattr(estimator, "get_params"):
         return estimator
     est = clone(estimator)
     params = est.get_params()
-    if "inertia_kg_m2" in params and params["inertia_kg_m2"] is None:
-        try:
-            J = telemetry.scenario().spacecraft.inertia_kg_m2
-        except (KeyError, ValueError):
-            return est
-        est.set_params(inertia_kg_m2=J)
+    if "inertia_kg_m2" in params and params["inertia_kg_m2"] is None and scenario is not None:
+        est.set_params(inertia_kg_m2=scenario.spacecraft.inertia_kg_m2)
     return est
 
 
@@ -177,19 +234,26 @@ def run(telemetry: Telemetry, estimator: Any, rng: np.random.Generator | None = 
     """
     if rng is None:
         rng = np.random.default_rng(int(telemetry.meta.get("seed", 0)))
+    scenario = None
+    try:
+        scenario = scenario_of(telemetry)
+    except ValueError:  # telemetry from elsewhere whose scenario text this testbed does not read
+        if attitude_error_deg is None or rate_error_deg_s is None:
+            raise
     if attitude_error_deg is None or rate_error_deg_s is None:
-        init = telemetry.scenario().initial
+        if scenario is None:
+            raise ValueError("attitude_error_deg/rate_error_deg_s: give both (the telemetry has no scenario)")
+        init = scenario.initial
         attitude_error_deg = init.estimate_attitude_error_deg if attitude_error_deg is None else attitude_error_deg
         rate_error_deg_s = init.estimate_rate_error_deg_s if rate_error_deg_s is None else rate_error_deg_s
     q_i, w_i, P_i = initial_estimate(telemetry, rng, attitude_error_deg, rate_error_deg_s, k=start)
     q0 = q_i if q0 is None else np.asarray(q0, dtype=float)
     omega0 = w_i if omega0 is None else np.asarray(omega0, dtype=float)
     P0 = P_i if P0 is None else np.asarray(P0, dtype=float)
-    est = _fill_spacecraft(estimator, telemetry)
+    est = _fill_spacecraft(estimator, scenario)
     est.reset(float(telemetry["t_s"][start]), q0, omega0, P0)
-    outputs, cpu = replay(telemetry, est.step, start=start, stop=stop)
     stop = telemetry.n_steps if stop is None else stop
-    ks = np.arange(start, stop)
+    rec = HistoryRecorder(max(stop - start, 0))
+    _, cpu = replay(telemetry, est.step, start=start, stop=stop, collect=rec)
     params = est.get_params() if hasattr(est, "get_params") else {}
-    return EstimateHistory.from_estimates(ks, telemetry["t_s"][start:stop], outputs, cpu, params,
-                                          type(est).__name__)
+    return rec.history(np.arange(start, stop), telemetry["t_s"][start:stop], cpu, params, type(est).__name__)

@@ -4,7 +4,8 @@
 
 Runs the reference closed loop (controller on the true state; all default disturbances) and writes
 ``orbit.png`` (attitude error to command, body rates, wheel momenta, magnetic torque, with eclipse shaded)
-and ``summary.md``.
+and ``summary.md``. A ``--scenario`` file's ``[[anomalies]]`` are validated at load (the ``anomalies``
+package's validator, the field named on error) and injected; the summary gives each one's active fraction.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+import anomalies
 from testbed.attitude import angle_between_attitudes_deg, dcm_to_euler, quat_to_dcm
 from testbed.environment import precompute
 from testbed.scenario import Scenario, load
@@ -64,6 +66,8 @@ def summary(tel: Telemetry, wall_s: float) -> str:
          f"{np.linalg.norm(tel['magnetic_torque_b'], axis=1).max():.2e}"),
         ("sensor availability sun fine / coarse / nadir / mag",
          " / ".join(f"{tel[f'valid_{s}'].mean():.2f}" for s in ("sun_fine", "sun_coarse", "nadir", "mag"))),
+        *[(f"anomaly `{lab}` ({tel.meta['labels'][lab]['name']} on {tel.meta['labels'][lab]['target'] or '–'}): "
+            "active fraction", f"{tel[f'label_{lab}'].mean():.3f}") for lab in tel.label_names],
         ("wall time (s), simulated s per wall s", f"{wall_s:.2f}, {n * tel.dt_s / wall_s:.0f}"),
     ]
     lines = ["| quantity | value |", "|---|---|", *[f"| {a} | {b} |" for a, b in rows]]
@@ -110,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     s = s.replace(time=dataclasses.replace(s.time, n_orbits=args.orbits, duration_s=None))
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    tel = simulate(s, env=precompute(s))
+    tel = simulate(s, anomalies=anomalies.from_scenario(s), env=precompute(s))
     wall = time.perf_counter() - t0
     text = summary(tel, wall)
     figure(tel, args.out / "orbit.png")

@@ -12,7 +12,9 @@ with (``v_b ≈ A(q_bo) v_o``). A direction measurement has 2 degrees of freedom
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -25,6 +27,7 @@ __all__ = [
     "Estimator",
     "Measurements",
     "Onboard",
+    "read_only",
 ]
 
 DIRECTION_SENSORS: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag")
@@ -34,20 +37,28 @@ DIRECTION_SENSORS: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag")
 class Measurements:
     """One step's sensor outputs and onboard references (what the onboard software knows).
 
+    **Read-only for estimators.** In a replay (:mod:`testbed.replay`) every array is a read-only view
+    (``flags.writeable`` False) and every mapping a ``types.MappingProxyType``, so no pipeline can change
+    what the next one sees; the object itself is built per step and pipeline (rebinding an attribute, as a
+    recovery policy's ``dataclasses.replace`` does, changes that object only). An estimator that needs to
+    edit a vector works on a copy. :func:`read_only` makes such a view of a ``Measurements`` built with
+    plain dicts (the simulator's anomaly hooks edit those before the onboard software sees them).
+
     Attributes
     ----------
     k : int
         Step index; ``t_s = k * dt_s``.
     t_s : float
         Time since the scenario epoch (s).
-    vectors_b : dict[str, ndarray (3,)]
+    vectors_b : Mapping[str, ndarray (3,)]
         Measured unit vectors in body, per direction sensor (meaningless where not valid).
-    valid : dict[str, bool]
+    valid : Mapping[str, bool]
         Validity flag per direction sensor (invalid is a flag, never a zero vector).
-    refs_o : dict[str, ndarray (3,)]
+    refs_o : Mapping[str, ndarray (3,)]
         Onboard reference unit vector in ORC per direction sensor (modelled sun, IGRF field, nadir).
-    sigma : dict[str, float]
-        Noise standard deviation per direction sensor (unit-vector components).
+    sigma : Mapping[str, float]
+        Noise standard deviation per direction sensor (unit-vector components), > 0 (also for a sensor the
+        scenario simulates ``noise_free``).
     mag_ref_o_T : ndarray (3,)
         Onboard model field (tesla, ORC), for the magnitude the momentum dumping needs.
     omega_o_rad_s : float
@@ -69,10 +80,10 @@ class Measurements:
 
     k: int
     t_s: float
-    vectors_b: dict[str, np.ndarray]
-    valid: dict[str, bool]
-    refs_o: dict[str, np.ndarray]
-    sigma: dict[str, float]
+    vectors_b: Mapping[str, np.ndarray]
+    valid: Mapping[str, bool]
+    refs_o: Mapping[str, np.ndarray]
+    sigma: Mapping[str, float]
     mag_ref_o_T: np.ndarray
     omega_o_rad_s: float
     orbit_radius_m: float
@@ -89,6 +100,26 @@ class Measurements:
         return [n for n in DIRECTION_SENSORS if self.valid.get(n, False)]
 
 
+def _ro(a: Any) -> Any:
+    if a is None:
+        return None
+    out = np.array(a, dtype=float, copy=True)
+    out.flags.writeable = False
+    return out
+
+
+def read_only(meas: Measurements) -> Measurements:
+    """A copy of ``meas`` whose arrays are read-only copies and whose mappings are ``MappingProxyType``:
+    what a pipeline may be given when ``meas`` holds plain dicts or views of arrays that must not change."""
+    return Measurements(
+        meas.k, meas.t_s, MappingProxyType({s: _ro(v) for s, v in meas.vectors_b.items()}),
+        MappingProxyType({s: bool(v) for s, v in meas.valid.items()}),
+        MappingProxyType({s: _ro(v) for s, v in meas.refs_o.items()}),
+        MappingProxyType({s: float(v) for s, v in meas.sigma.items()}), _ro(meas.mag_ref_o_T),
+        meas.omega_o_rad_s, meas.orbit_radius_m, meas.eclipse, _ro(meas.wheel_h_Nms), _ro(meas.A_oi),
+        _ro(meas.star_q_bi), meas.star_valid, meas.star_sigma, _ro(meas.gyro_rad_s))
+
+
 @dataclass(slots=True)
 class Controls:
     """Commanded actuation of the step, as the onboard dynamics model uses it (body frame, N·m / A·m²).
@@ -96,7 +127,7 @@ class Controls:
     ``wheel_torque_b`` is the commanded wheel motor torque ``N_w`` as a body vector (the body receives
     ``−N_w``); ``dipole_b`` the commanded magnetorquer dipole after coil saturation (an estimator forms the
     torque ``m × B`` with its own attitude and the onboard field model ``Measurements.mag_ref_o_T``);
-    ``wheel_h_b`` the measured wheel momentum as a body vector.
+    ``wheel_h_b`` the measured wheel momentum as a body vector. Read-only arrays in a replay.
     """
 
     wheel_torque_b: np.ndarray

@@ -1,28 +1,136 @@
 """The one replay loop: feed recorded telemetry to an onboard pipeline step by step.
 
-Every pipeline compared in a study sees the same measurements: they come from
-:meth:`testbed.telemetry.Telemetry.measurements`, and the controls from the *previous* step's commands
-(:meth:`~testbed.telemetry.Telemetry.controls`), exactly as in the closed loop. Helpers such as
+Every pipeline compared in a study sees the same measurements: they come from :class:`ReplayInputs` (also
+behind :meth:`testbed.telemetry.Telemetry.measurements`), and the controls from the *previous* step's
+commands (:meth:`~testbed.telemetry.Telemetry.controls`), exactly as in the closed loop. Helpers such as
 ``estimators.run`` are thin wrappers over :func:`replay`.
+
+**Read-only inputs.** A pipeline cannot change what the next pipeline sees: :class:`ReplayInputs` copies the
+arrays it serves once per replay and marks the copies read-only (``flags.writeable = False``; a row view of a
+read-only array cannot be made writeable again), and every mapping of a :class:`~testbed.interfaces.Measurements`
+is a ``types.MappingProxyType``. A ``Measurements`` object is built fresh for each step and pipeline, so
+rebinding one of its attributes changes that object only.
+
+**Cost.** Built once per replay: the read-only copies, the body-frame controls of every step (one batched
+``@``, bit-identical to the closed loop's per-step ``per_wheel @ axes_b``), Python lists of the per-step
+scalars, and the 16 read-only ``valid`` mappings (one per combination of flags), so a step costs a handful of
+row views, two small dicts and the ``Measurements`` constructor.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from testbed.attitude import quat_mul, rotvec_to_quat
-from testbed.interfaces import Controls
-from testbed.telemetry import Telemetry
+from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements
+from testbed.telemetry import REF_OF, Telemetry
 
-__all__ = ["initial_estimate", "replay"]
+__all__ = ["ReplayInputs", "initial_estimate", "read_only_copy", "replay"]
+
+
+def read_only_copy(a: np.ndarray, dtype: Any = float) -> np.ndarray:
+    """A C-contiguous copy of ``a`` that cannot be written (nor its row views made writeable again)."""
+    out = np.array(a, dtype=dtype, order="C", copy=True)
+    out.flags.writeable = False
+    return out
+
+
+class ReplayInputs:
+    """The read-only inputs of steps ``start … stop − 1`` of a telemetry, prepared once for a replay.
+
+    Parameters
+    ----------
+    telemetry : Telemetry
+    start, stop : int
+        Step range (``stop`` exclusive; default the whole run). The controls of step ``start − 1`` are
+        included (the first step's inputs).
+
+    Notes
+    -----
+    :meth:`measurements` and :meth:`controls` take the telemetry's step index ``k``.
+    """
+
+    def __init__(self, telemetry: Telemetry, start: int = 0, stop: int | None = None) -> None:
+        n = telemetry.n_steps
+        stop = n if stop is None else stop
+        if not 0 <= start <= stop <= n:
+            raise ValueError(f"start/stop: need 0 <= start <= stop <= {n}, got start={start}, stop={stop}")
+        lo = max(start - 1, 0)
+        self.start, self.stop, self.offset = start, stop, lo
+        a = telemetry.arrays
+        meta = telemetry.meta
+        sl = slice(lo, stop)
+        ro = read_only_copy
+        self._vec = tuple(ro(a[f"meas_{s}"][sl]) for s in DIRECTION_SENSORS)
+        refs: dict[str, np.ndarray] = {}
+        for s in DIRECTION_SENSORS:  # sensors that share a reference (both sun sensors) share one copy
+            if REF_OF[s] not in refs:
+                refs[REF_OF[s]] = ro(a[REF_OF[s]][sl])
+        self._ref = tuple(refs[REF_OF[s]] for s in DIRECTION_SENSORS)
+        valid = np.stack([np.asarray(a[f"valid_{s}"][sl], dtype=bool) for s in DIRECTION_SENSORS], axis=1)
+        self._valid_code = (valid.astype(np.int64) @ (1 << np.arange(len(DIRECTION_SENSORS)))).tolist()
+        self._valid_maps = tuple(
+            MappingProxyType({s: bool(code >> j & 1) for j, s in enumerate(DIRECTION_SENSORS)})
+            for code in range(1 << len(DIRECTION_SENSORS)))
+        self.sigma = MappingProxyType({s: float(v) for s, v in meta["sigma"].items()})
+        self._t = np.asarray(a["t_s"][sl], dtype=float).tolist()
+        self._omega_o = np.asarray(a["omega_o_ref"][sl], dtype=float).tolist()
+        self._radius = np.asarray(a["r_ref_m"][sl], dtype=float).tolist()
+        self._eclipse = np.asarray(a["eclipse_ref"][sl], dtype=bool).tolist()
+        self._star_valid = np.asarray(a["star_valid"][sl], dtype=bool).tolist()
+        self._mag_ref = ro(a["mag_ref_o_T"][sl])
+        self._wheel_h = ro(a["wheel_h_meas"][sl])
+        self._A_oi = ro(a["A_oi_ref"][sl])
+        self._star = ro(a["star_q_bi"][sl]) if meta.get("star_enabled") else None
+        self._gyro = ro(a["gyro"][sl]) if meta.get("gyro_enabled") else None
+        self.star_sigma = float(meta.get("star_sigma", 0.0))
+        # body-frame controls: the batched (N, 1, W) @ (W, 3) does each row exactly as ``per_wheel @ axes``
+        axes = np.asarray(meta["wheel_axes_b"], dtype=float)
+        self._tau_b = ro((np.asarray(a["wheel_torque_cmd"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
+        self._h_b = ro((np.asarray(a["wheel_h_meas"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
+        self._dip = ro(a["dipole_cmd_b"][sl])
+        self._zero3 = ro(np.zeros(3))
+
+    def measurements(self, k: int) -> Measurements:
+        """What the onboard software saw at step ``k`` (read-only arrays and mappings)."""
+        i = k - self.offset
+        vf, vc, vn, vm = self._vec
+        rf, rc, rn, rm = self._ref
+        names = DIRECTION_SENSORS
+        star = self._star
+        gyro = self._gyro
+        return Measurements(
+            k, self._t[i],
+            MappingProxyType({names[0]: vf[i], names[1]: vc[i], names[2]: vn[i], names[3]: vm[i]}),
+            self._valid_maps[self._valid_code[i]],
+            MappingProxyType({names[0]: rf[i], names[1]: rc[i], names[2]: rn[i], names[3]: rm[i]}),
+            self.sigma, self._mag_ref[i], self._omega_o[i], self._radius[i], self._eclipse[i], self._wheel_h[i],
+            self._A_oi[i], None if star is None else star[i], self._star_valid[i], self.star_sigma,
+            None if gyro is None else gyro[i],
+        )
+
+    def controls(self, k: int) -> Controls:
+        """The commanded actuation of step ``k`` in body (read-only arrays)."""
+        i = k - self.offset
+        return Controls(self._tau_b[i], self._dip[i], self._h_b[i])
+
+    def initial_controls(self) -> Controls:
+        """The controls the first step ``start`` receives: zeros at step 0 (nothing commanded before), else
+        those of step ``start − 1``."""
+        if self.start == 0:
+            z = self._zero3
+            return Controls(z, z, z)
+        return self.controls(self.start - 1)
 
 
 def replay(telemetry: Telemetry, step: Callable[[int, Any, Controls], Any], start: int = 0,
-           stop: int | None = None) -> tuple[list[Any], np.ndarray]:
+           stop: int | None = None, collect: Callable[[int, Any], None] | None = None
+           ) -> tuple[list[Any], np.ndarray]:
     """Call ``step(k, meas_k, ctrl_{k−1})`` for every step and collect its outputs.
 
     Parameters
@@ -30,28 +138,40 @@ def replay(telemetry: Telemetry, step: Callable[[int, Any, Controls], Any], star
     telemetry : Telemetry
     step : callable
         ``step(k, Measurements, Controls) -> output`` (e.g. an estimator's or FDIR pipeline's ``step``).
-        At the first step the controls are zeros (nothing was commanded before).
+        At the first step the controls are zeros (nothing was commanded before). The inputs are read-only
+        (module docstring).
     start, stop : int
         Step range (``stop`` exclusive; default the whole run).
+    collect : callable or None
+        ``collect(i, output)`` called with each output (``i = k − start``) instead of keeping it: a history
+        written into preallocated arrays keeps no per-step objects alive.
 
     Returns
     -------
     outputs : list
-        One output per step.
+        One output per step (empty when ``collect`` is given).
     cpu_s : ndarray of shape (n,)
         Process CPU time spent in each ``step`` call (s).
     """
-    stop = telemetry.n_steps if stop is None else stop
-    ctrl = Controls(np.zeros(3), np.zeros(3), np.zeros(3)) if start == 0 else telemetry.controls(start - 1)
+    inputs = ReplayInputs(telemetry, start, stop)
+    stop = inputs.stop
+    meas_at = inputs.measurements
+    ctrl_at = inputs.controls
+    ctrl = inputs.initial_controls()
     outputs: list[Any] = []
+    keep = outputs.append if collect is None else None
     cpu = np.empty(stop - start)
     clock = time.process_time
     for i, k in enumerate(range(start, stop)):
-        meas = telemetry.measurements(k)
+        meas = meas_at(k)
         t0 = clock()
-        outputs.append(step(k, meas, ctrl))
+        out = step(k, meas, ctrl)
         cpu[i] = clock() - t0
-        ctrl = telemetry.controls(k)
+        if keep is None:
+            collect(i, out)
+        else:
+            keep(out)
+        ctrl = ctrl_at(k)
     return outputs, cpu
 
 

@@ -21,6 +21,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -48,11 +49,14 @@ __all__ = [
     "StarTrackerConfig",
     "TimeConfig",
     "WheelsConfig",
+    "anomaly_validators",
+    "check_inertia",
     "dump",
     "dumps",
     "from_dict",
     "load",
     "loads",
+    "register_anomaly_validator",
     "thesis",
 ]
 
@@ -74,6 +78,11 @@ def _positive(name: str, value: float, strict: bool = True) -> None:
         raise ScenarioError(f"{name}: must be {'> 0' if strict else '>= 0'}, got {value!r}")
 
 
+def _bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ScenarioError(f"{name}: must be true or false, got {value!r}")
+
+
 def _unit_direction(name: str, value: Vec3) -> None:
     _finite(name, value)
     if len(value) != 3:
@@ -86,6 +95,47 @@ def _vec3(name: str, value: Vec3) -> None:
     _finite(name, value)
     if len(value) != 3:
         raise ScenarioError(f"{name}: must have 3 components, got {len(value)}")
+
+
+# Tolerances of the physical-inertia check, relative to the largest entry / principal moment: round-off of an
+# inertia written with ~10 significant digits or built by products (a symmetric matrix typed from a CAD report
+# agrees to far better than 1e-9), and the exact equality of a flat plate (J_z = J_x + J_y) passes.
+INERTIA_SYMMETRY_RTOL = 1e-9
+INERTIA_TRIANGLE_RTOL = 1e-9
+
+
+def check_inertia(value: Any, name: str = "spacecraft.inertia_kg_m2") -> np.ndarray:
+    """A physical inertia matrix (kg·m², shape (3, 3)), or :class:`ScenarioError` naming ``name``.
+
+    Physical means: finite, symmetric (to :data:`INERTIA_SYMMETRY_RTOL` of the largest entry), positive
+    definite, and with principal moments that satisfy the triangle inequality ``J_i ≤ J_j + J_k`` (to
+    :data:`INERTIA_TRIANGLE_RTOL` of the largest moment): ``J_x = ∫(y² + z²) dm`` and its two siblings
+    imply it for any mass distribution, with equality for a flat plate. The one check of the project
+    (the scenario and every estimator's onboard inertia use it).
+
+    Returns
+    -------
+    ndarray (3, 3)
+        The matrix as floats (as given, not symmetrised).
+    """
+    try:
+        J = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{name}: must be a 3x3 matrix of numbers, got {value!r}") from None
+    if J.shape != (3, 3):
+        raise ScenarioError(f"{name}: must be 3x3, got shape {J.shape}")
+    if not np.all(np.isfinite(J)):
+        raise ScenarioError(f"{name}: must be finite, got {value!r}")
+    scale = float(np.abs(J).max())
+    if not np.all(np.abs(J - J.T) <= INERTIA_SYMMETRY_RTOL * scale):
+        raise ScenarioError(f"{name}: must be symmetric (to {INERTIA_SYMMETRY_RTOL:g} of its largest entry)")
+    moments = np.linalg.eigvalsh(0.5 * (J + J.T))
+    if not moments[0] > 0.0:
+        raise ScenarioError(f"{name}: must be positive definite (principal moments {moments.tolist()})")
+    if moments[2] > (moments[0] + moments[1]) + INERTIA_TRIANGLE_RTOL * moments[2]:
+        raise ScenarioError(f"{name}: principal moments {moments.tolist()} violate the triangle inequality "
+                            "(each must be <= the sum of the other two): not a physical mass distribution")
+    return J
 
 
 # --------------------------------------------------------------------------------------------- sections
@@ -208,14 +258,7 @@ class SpacecraftConfig:
 
     def __post_init__(self) -> None:
         _positive("spacecraft.mass_kg", self.mass_kg)
-        J = np.asarray(self.inertia_kg_m2, dtype=float)
-        if J.shape != (3, 3):
-            raise ScenarioError(f"spacecraft.inertia_kg_m2: must be 3x3, got shape {J.shape}")
-        _finite("spacecraft.inertia_kg_m2", J)
-        if not np.allclose(J, J.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(J).max())):
-            raise ScenarioError("spacecraft.inertia_kg_m2: must be symmetric")
-        if np.linalg.eigvalsh(J).min() <= 0.0:
-            raise ScenarioError("spacecraft.inertia_kg_m2: must be positive definite")
+        check_inertia(self.inertia_kg_m2, "spacecraft.inertia_kg_m2")
         _vec3("spacecraft.body_size_m", self.body_size_m)
         for s in self.body_size_m:
             _positive("spacecraft.body_size_m", s)
@@ -236,6 +279,10 @@ class DirectionSensorConfig:
     ``boresight_b`` and ``fov_half_deg`` define its field of view (``fov_half_deg = 180`` means
     unlimited); ``active_size_m`` is the size of its active area (sun sensors: for the reflection model),
     perpendicular to the boresight.
+
+    ``sigma`` (> 0) is also the σ the estimators are told. ``noise_free = true`` makes the simulator draw no
+    noise for this sensor (measured = the true unit vector, as the thesis author's fine sun sensor) while the
+    estimators still receive the positive ``sigma``.
     """
 
     enabled: bool = True
@@ -244,9 +291,11 @@ class DirectionSensorConfig:
     boresight_b: Vec3 = (0.0, 0.0, 1.0)
     fov_half_deg: float = 180.0
     active_size_m: tuple[float, float] = (0.0, 0.0)
+    noise_free: bool = False
 
     def _check(self, prefix: str) -> None:
-        _positive(f"{prefix}.sigma", self.sigma, strict=False)
+        _positive(f"{prefix}.sigma", self.sigma)
+        _bool(f"{prefix}.noise_free", self.noise_free)
         _vec3(f"{prefix}.position_m", self.position_m)
         _unit_direction(f"{prefix}.boresight_b", self.boresight_b)
         _finite(f"{prefix}.fov_half_deg", self.fov_half_deg)
@@ -258,7 +307,10 @@ class DirectionSensorConfig:
 
 @dataclass(frozen=True)
 class StarTrackerConfig:
-    """Star tracker: a full-attitude sensor with a small rotation-vector noise σ (rad, per axis)."""
+    """Star tracker: a full-attitude sensor with a small rotation-vector noise σ (rad, per axis).
+
+    ``sigma`` > 0 is what the estimators are told; ``noise_free = true`` draws no noise (measured = true q_bi).
+    """
 
     enabled: bool = False
     sigma: float = 1e-4
@@ -266,9 +318,11 @@ class StarTrackerConfig:
     fov_half_deg: float = 10.0
     sun_exclusion_deg: float = 40.0
     earth_exclusion_deg: float = 20.0
+    noise_free: bool = False
 
     def _check(self, prefix: str) -> None:
-        _positive(f"{prefix}.sigma", self.sigma, strict=False)
+        _positive(f"{prefix}.sigma", self.sigma)
+        _bool(f"{prefix}.noise_free", self.noise_free)
         _unit_direction(f"{prefix}.boresight_b", self.boresight_b)
         for name in ("fov_half_deg", "sun_exclusion_deg", "earth_exclusion_deg"):
             v = getattr(self, name)
@@ -279,16 +333,22 @@ class StarTrackerConfig:
 
 @dataclass(frozen=True)
 class GyroConfig:
-    """Rate gyro: white noise (rad/s per sample), bias random walk (rad/s/√s), initial bias bound (rad/s)."""
+    """Rate gyro: white noise (rad/s per sample), bias random walk (rad/s/√s), initial bias bound (rad/s).
+
+    ``sigma_rad_s`` > 0; ``noise_free = true`` draws neither white noise nor bias (measured = true ω_bi).
+    """
 
     enabled: bool = False
     sigma_rad_s: float = 1e-4
     bias_walk_rad_s_sqrt_s: float = 1e-6
     initial_bias_max_rad_s: float = 1e-3
+    noise_free: bool = False
 
     def _check(self, prefix: str) -> None:
-        for name in ("sigma_rad_s", "bias_walk_rad_s_sqrt_s", "initial_bias_max_rad_s"):
+        _positive(f"{prefix}.sigma_rad_s", self.sigma_rad_s)
+        for name in ("bias_walk_rad_s_sqrt_s", "initial_bias_max_rad_s"):
             _positive(f"{prefix}.{name}", getattr(self, name), strict=False)
+        _bool(f"{prefix}.noise_free", self.noise_free)
 
 
 def _fine_sun() -> DirectionSensorConfig:
@@ -465,6 +525,27 @@ class AnomalySpec:
         return {k: _thaw(v) for k, v in self.params}
 
 
+# Validators of ``[[anomalies]]`` entries: ``fn(spec, where)`` raises ``ValueError`` naming the field. testbed
+# carries the entries uninterpreted (it may not import ``anomalies``, DESIGN.md "Layout"); the ``anomalies``
+# package installs its registry's validator on import, so every scenario built after that (``load``,
+# ``loads``, ``from_dict``, ``Scenario(...)``, ``replace``) is checked at construction.
+AnomalyValidator = Callable[[AnomalySpec, str], None]
+_ANOMALY_VALIDATORS: dict[str, AnomalyValidator] = {}
+
+
+def register_anomaly_validator(key: str, fn: AnomalyValidator) -> None:
+    """Install ``fn(spec, where)`` (under ``key``; registering a key again replaces it) to check every
+    ``[[anomalies]]`` entry of every :class:`Scenario` built from now on."""
+    if not callable(fn):
+        raise TypeError(f"register_anomaly_validator: {fn!r} is not callable")
+    _ANOMALY_VALIDATORS[key] = fn
+
+
+def anomaly_validators() -> tuple[AnomalyValidator, ...]:
+    """The installed ``[[anomalies]]`` validators (empty until the ``anomalies`` package is imported)."""
+    return tuple(_ANOMALY_VALIDATORS.values())
+
+
 def _freeze(v: Any) -> Any:
     if isinstance(v, list | tuple):
         return tuple(_freeze(x) for x in v)
@@ -503,8 +584,19 @@ class Scenario:
     anomalies: tuple[AnomalySpec, ...] = ()
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seed, int) or self.seed < 0:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ScenarioError(f"seed: must be a non-negative integer, got {self.seed!r}")
+        for i, spec in enumerate(self.anomalies):
+            where = f"anomalies[{i}]"
+            if not isinstance(spec, AnomalySpec):
+                raise ScenarioError(f"{where}: must be an AnomalySpec (a table with a 'name'), got {spec!r}")
+            for check in _ANOMALY_VALIDATORS.values():
+                try:
+                    check(spec, where)
+                except ScenarioError:
+                    raise
+                except (ValueError, TypeError) as exc:
+                    raise ScenarioError(f"{where} ({spec.name}): {exc}") from exc
         n_w = len(self.actuators.wheels.axes_b)
         if len(self.initial.wheel_momentum_Nms) != n_w:
             raise ScenarioError(

@@ -34,6 +34,8 @@ __all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "mount_face_norma
 # fixed child indices of the scenario seed sequence (stable across sensor selections)
 SENSOR_STREAMS = {"sun_fine": 0, "sun_coarse": 1, "nadir": 2, "mag": 3, "star": 4, "gyro": 5, "tacho": 6,
                   "gyro_bias": 7}
+# direction sensor name -> its field of SensorsConfig
+DIRECTION_CONFIG = {"sun_fine": "fine_sun", "sun_coarse": "coarse_sun", "nadir": "nadir", "mag": "magnetometer"}
 
 
 def mount_face_normal(position_m: tuple[float, float, float], body_size_m: tuple[float, float, float]
@@ -85,6 +87,9 @@ class DirectionSensor:
 class SensorNoise:
     """Pre-drawn noise for every sensor of a run (N steps), from the scenario's seed.
 
+    A sensor whose config says ``noise_free`` gets zero noise (gyro: no white noise and no bias); its σ is
+    still what the estimators are told.
+
     Parameters
     ----------
     config : SensorsConfig
@@ -102,15 +107,23 @@ class SensorNoise:
         def gen(name: str) -> np.random.Generator:
             return np.random.default_rng(children[SENSOR_STREAMS[name]])
 
-        self.direction = {n: gen(n).standard_normal((n_steps, 3)) for n in ("sun_fine", "sun_coarse", "nadir", "mag")}
-        self.star = gen("star").standard_normal((n_steps, 3)) * config.star_tracker.sigma
+        def draw(name: str, noise_free: bool) -> np.ndarray:
+            # a noise-free sensor (config ``noise_free``) gets zeros; its stream is simply not used, so the
+            # other sensors' noise does not change
+            return np.zeros((n_steps, 3)) if noise_free else gen(name).standard_normal((n_steps, 3))
+
+        self.direction = {n: draw(n, getattr(config, cfg).noise_free) for n, cfg in DIRECTION_CONFIG.items()}
+        self.star = draw("star", config.star_tracker.noise_free) * config.star_tracker.sigma
         g = config.gyro
-        self.gyro_white = gen("gyro").standard_normal((n_steps, 3)) * g.sigma_rad_s
-        rb = gen("gyro_bias")
-        b0 = rb.uniform(-g.initial_bias_max_rad_s, g.initial_bias_max_rad_s, 3)
-        walk = rb.standard_normal((n_steps, 3)) * g.bias_walk_rad_s_sqrt_s * math.sqrt(dt_s)
-        walk[0] = 0.0
-        self.gyro_bias = b0 + np.cumsum(walk, axis=0)
+        self.gyro_white = draw("gyro", g.noise_free) * g.sigma_rad_s
+        if g.noise_free:
+            self.gyro_bias = np.zeros((n_steps, 3))
+        else:
+            rb = gen("gyro_bias")
+            b0 = rb.uniform(-g.initial_bias_max_rad_s, g.initial_bias_max_rad_s, 3)
+            walk = rb.standard_normal((n_steps, 3)) * g.bias_walk_rad_s_sqrt_s * math.sqrt(dt_s)
+            walk[0] = 0.0
+            self.gyro_bias = b0 + np.cumsum(walk, axis=0)
         self.tacho = gen("tacho").standard_normal((n_steps, n_wheels)) * config.tachometer_sigma_Nms
 
 

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements
+from testbed.interfaces import Controls, Measurements
 
 __all__ = ["FORMAT", "Telemetry"]
 
@@ -108,39 +108,17 @@ class Telemetry:
 
     # ------------------------------------------------------------------------------------------ replay
     def measurements(self, k: int) -> Measurements:
-        """What the onboard software saw at step ``k`` (views into the arrays; do not modify)."""
-        a = self.arrays
-        sig = self.meta["sigma"]
-        star = a["star_q_bi"][k] if self.meta.get("star_enabled") else None
-        gyro = a["gyro"][k] if self.meta.get("gyro_enabled") else None
-        return Measurements(
-            k=k,
-            t_s=float(a["t_s"][k]),
-            vectors_b={s: a[f"meas_{s}"][k] for s in DIRECTION_SENSORS},
-            valid={s: bool(a[f"valid_{s}"][k]) for s in DIRECTION_SENSORS},
-            refs_o={s: a[REF_OF[s]][k] for s in DIRECTION_SENSORS},
-            sigma=sig,
-            mag_ref_o_T=a["mag_ref_o_T"][k],
-            omega_o_rad_s=float(a["omega_o_ref"][k]),
-            orbit_radius_m=float(a["r_ref_m"][k]),
-            eclipse=bool(a["eclipse_ref"][k]),
-            wheel_h_Nms=a["wheel_h_meas"][k],
-            A_oi=a["A_oi_ref"][k],
-            star_q_bi=star,
-            star_valid=bool(a["star_valid"][k]),
-            star_sigma=float(self.meta.get("star_sigma", 0.0)),
-            gyro_rad_s=gyro,
-        )
+        """What the onboard software saw at step ``k``: read-only arrays and mappings
+        (:class:`testbed.replay.ReplayInputs`, the one builder of replay inputs; a replay builds it once)."""
+        from testbed.replay import ReplayInputs
+
+        return ReplayInputs(self, k, k + 1).measurements(k)
 
     def controls(self, k: int) -> Controls:
-        """The commanded actuation of step ``k`` (what the onboard dynamics model may use)."""
-        a = self.arrays
-        axes = np.asarray(self.meta["wheel_axes_b"], dtype=float)
-        return Controls(
-            wheel_torque_b=a["wheel_torque_cmd"][k] @ axes,
-            dipole_b=a["dipole_cmd_b"][k],
-            wheel_h_b=a["wheel_h_meas"][k] @ axes,
-        )
+        """The commanded actuation of step ``k`` (what the onboard dynamics model may use; read-only)."""
+        from testbed.replay import ReplayInputs
+
+        return ReplayInputs(self, k, k + 1).controls(k)
 
     # ------------------------------------------------------------------------------------------ I/O
     def to_dataframe(self) -> pd.DataFrame:
