@@ -149,7 +149,8 @@ def direction_length(v: Any) -> float:
 def _length(v: Any) -> float:
     # the plain sqrt(v·v) where v·v is a normal number (bit-identical to the historical normalisation), else
     # the scaled direction_length (v·v overflowed to inf or underflowed to 0 / subnormal, or is NaN)
-    s = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    x, y, z = float(v[0]), float(v[1]), float(v[2])  # Python floats overflow to inf without a warning
+    s = x * x + y * y + z * z
     if 1e-300 < s < 1e300:
         return math.sqrt(s)
     return direction_length(v)
@@ -205,6 +206,8 @@ def usable_directions(meas: Measurements, order: tuple[str, ...] = UPDATE_ORDER
         if not meas.valid.get(name, False):
             continue
         v = meas.vectors_b[name]
+        if np.shape(v) != (3,):
+            raise ValueError(f"meas.vectors_b[{name!r}]: must have shape (3,), got {np.shape(v)}")
         n = _length(v)
         if not lo <= n <= hi:  # NaN (non-finite components) fails too
             rejected.append(name)

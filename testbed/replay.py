@@ -40,6 +40,22 @@ def read_only_copy(a: np.ndarray, dtype: Any = float) -> np.ndarray:
     return out
 
 
+def _check_shapes(a: dict[str, np.ndarray], n: int, n_wheels: int) -> None:
+    # once per replay: a telemetry file with a wrong-shaped array is refused by name, never indexed past its end
+    want = {"t_s": (n,), "omega_o_ref": (n,), "r_ref_m": (n,), "eclipse_ref": (n,), "star_valid": (n,),
+            "mag_ref_o_T": (n, 3), "A_oi_ref": (n, 3, 3), "star_q_bi": (n, 4), "gyro": (n, 3),
+            "wheel_h_meas": (n, n_wheels), "wheel_torque_cmd": (n, n_wheels), "dipole_cmd_b": (n, 3)}
+    for s in DIRECTION_SENSORS:
+        want[f"meas_{s}"] = (n, 3)
+        want[f"valid_{s}"] = (n,)
+        want[REF_OF[s]] = (n, 3)
+    for name, shape in want.items():
+        if name not in a:
+            raise ValueError(f"telemetry[{name!r}]: missing (a replay needs it)")
+        if np.shape(a[name]) != shape:
+            raise ValueError(f"telemetry[{name!r}]: must have shape {shape}, got {np.shape(a[name])}")
+
+
 class ReplayInputs:
     """The read-only inputs of steps ``start … stop − 1`` of a telemetry, prepared once for a replay.
 
@@ -64,6 +80,7 @@ class ReplayInputs:
         self.start, self.stop, self.offset = start, stop, lo
         a = telemetry.arrays
         meta = telemetry.meta
+        _check_shapes(a, n, len(meta["wheel_axes_b"]))
         sl = slice(lo, stop)
         ro = read_only_copy
         self._vec = tuple(ro(a[f"meas_{s}"][sl]) for s in DIRECTION_SENSORS)

@@ -151,6 +151,18 @@ class OrbitConfig:
     def __post_init__(self) -> None:
         if (self.onboard_tle_line1 is None) != (self.onboard_tle_line2 is None):
             raise ScenarioError("orbit.onboard_tle_line1/onboard_tle_line2: give both or neither")
+        # the TLE checks at load (format, checksum, field ranges; the message names the line and the field);
+        # an orbit that decays is only found when propagated (testbed.environment.orbit.OrbitError)
+        from testbed.environment.orbit import TLEError, parse_tle
+
+        pairs = [("orbit.tle", self.tle_line1, self.tle_line2)]
+        if self.onboard_tle_line1 is not None:
+            pairs.append(("orbit.onboard_tle", self.onboard_tle_line1, self.onboard_tle_line2))
+        for name, l1, l2 in pairs:
+            try:
+                parse_tle(l1, l2, name=name)
+            except TLEError as exc:
+                raise ScenarioError(str(exc)) from exc
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import anomalies as an
 from anomalies.generic import _decode, _encode
 from testbed.environment import precompute
 from testbed.interfaces import DIRECTION_SENSORS
-from testbed.scenario import Scenario, loads
+from testbed.scenario import Scenario, ScenarioError, loads
 from testbed.simulator import simulate
 
 DUR = 900.0
@@ -88,9 +88,10 @@ target = "mag"
     made = an.from_scenario(s)
     assert [a.label for a in made] == ["bias", "bias_2"]
     assert made[0].direction_b == (1.0, 0.0, 0.0) and made[0].onset_s == 100.0
-    bad = loads("[[anomalies]]\nname = 'bias'\nsize = 1.0")
+    with pytest.raises(ScenarioError, match=r"anomalies\[0\]: bias\.size"):  # validated at load (issue 17)
+        loads("[[anomalies]]\nname = 'bias'\nsize = 1.0")
     with pytest.raises(an.AnomalyError, match=r"bias\.size"):
-        an.from_scenario(bad)
+        an.make("bias", size=1.0)
 
 
 # ----------------------------------------------------------------------------------------------- schedules

@@ -1,9 +1,13 @@
 """Scenario config: TOML round trip, stable hash, errors that name the field."""
 
+import dataclasses
+import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import anomalies  # noqa: F401 - installs the [[anomalies]] validator (testbed may not import it)
 from testbed import scenario as sc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -14,8 +18,8 @@ def test_shipped_thesis_toml_is_the_preset():
 
 
 def test_round_trip_and_hash_stable(tmp_path):
-    s = sc.Scenario(seed=3, anomalies=(sc.AnomalySpec.from_mapping({"name": "bias", "target": "magnetometer",
-                                                                    "bias": [0.01, 0, 0]}),))
+    spec = {"name": "bias", "target": "mag", "magnitude": 0.01, "direction_b": [1.0, 0, 0]}
+    s = sc.Scenario(seed=3, anomalies=(sc.AnomalySpec.from_mapping(spec),))
     path = tmp_path / "s.toml"
     sc.dump(s, path)
     s2 = sc.load(path)
@@ -23,7 +27,7 @@ def test_round_trip_and_hash_stable(tmp_path):
     assert s2.content_hash() == s.content_hash()
     assert hash(s2) == hash(s)  # frozen and hashable
     assert s.replace(seed=4).content_hash() != s.content_hash()
-    assert s2.anomalies[0].as_dict() == {"target": "magnetometer", "bias": [0.01, 0, 0]}
+    assert s2.anomalies[0].as_dict() == {"target": "mag", "magnitude": 0.01, "direction_b": [1.0, 0, 0]}
 
 
 def test_hash_is_stable_across_sessions():
@@ -85,3 +89,109 @@ def test_partial_toml_takes_preset_defaults():
 def test_malformed_toml():
     with pytest.raises(sc.ScenarioError, match="TOML"):
         sc.loads("[time\n")
+
+
+# ------------------------------------------------------------------------------ physical inertia (issue 17)
+def _rotated(moments, seed=0):
+    """R diag(moments) Rᵀ for a seeded random rotation R (a physical body in a tilted frame)."""
+    q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
+    return q @ np.diag(moments) @ q.T
+
+
+def test_inertia_of_a_real_mass_distribution_passes_and_violations_are_named():
+    # point masses: J = Σ m (|r|² I − r rᵀ) is physical by construction (the oracle of the triangle inequality)
+    rng = np.random.default_rng(5)
+    r = rng.standard_normal((50, 3)) * [0.1, 0.2, 0.3]
+    m = rng.uniform(0.1, 1.0, 50)
+    J = sum(mi * (ri @ ri * np.eye(3) - np.outer(ri, ri)) for mi, ri in zip(m, r, strict=True))
+    np.testing.assert_array_equal(sc.check_inertia(J), J)
+    # a flat plate (all mass in z = 0): J_z = J_x + J_y exactly, the boundary of the inequality, passes
+    r2 = r * [1.0, 1.0, 0.0]
+    Jp = sum(mi * (ri @ ri * np.eye(3) - np.outer(ri, ri)) for mi, ri in zip(m, r2, strict=True))
+    sc.check_inertia(Jp)
+    # positive definite and symmetric but J_z > J_x + J_y (no mass distribution has it), also when rotated
+    for J_bad in (np.diag([0.1, 0.1, 0.3]), _rotated([0.1, 0.15, 0.3])):
+        with pytest.raises(sc.ScenarioError, match=r"spacecraft\.inertia_kg_m2.*triangle"):
+            sc.SpacecraftConfig(inertia_kg_m2=tuple(map(tuple, J_bad)))
+    with pytest.raises(sc.ScenarioError, match=r"spacecraft\.inertia_kg_m2.*triangle"):
+        sc.loads("[spacecraft]\ninertia_kg_m2 = [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.25]]")
+
+
+def test_inertia_symmetry_tolerance_is_relative():
+    J = np.diag([0.4, 0.45, 0.3])
+    ok = J.copy()
+    ok[0, 1] = 0.45 * 0.5e-9  # below INERTIA_SYMMETRY_RTOL (1e-9) of the largest entry: round-off, accepted
+    sc.check_inertia(ok)
+    bad = J.copy()
+    bad[0, 1] = 0.45 * 2e-9
+    with pytest.raises(sc.ScenarioError, match="symmetric"):
+        sc.check_inertia(bad)
+
+
+def test_estimator_inertia_parameter_uses_the_same_check():
+    from estimators._base import inertia_of
+
+    with pytest.raises(ValueError, match=r"inertia_kg_m2.*triangle"):
+        inertia_of(np.diag([0.1, 0.1, 0.3]))
+    with pytest.raises(ValueError, match=r"inertia_kg_m2.*positive definite"):
+        inertia_of(np.diag([0.4, -0.1, 0.3]))
+    np.testing.assert_array_equal(inertia_of(None), sc.SpacecraftConfig().inertia)
+
+
+# ------------------------------------------------------------------------------ noise σ and noise_free
+@pytest.mark.parametrize("section", ["fine_sun", "coarse_sun", "nadir", "magnetometer", "star_tracker"])
+@pytest.mark.parametrize("value", ["0.0", "-1e-3"])
+def test_sigma_must_be_positive(section, value):
+    # σ is also what the estimators are told (they refuse σ <= 0): a noise-free sensor says noise_free = true
+    with pytest.raises(sc.ScenarioError, match=rf"sensors\.{section}\.sigma"):
+        sc.loads(f"[sensors.{section}]\nsigma = {value}")
+
+
+def test_gyro_sigma_must_be_positive():
+    with pytest.raises(sc.ScenarioError, match=r"sensors\.gyro\.sigma_rad_s"):
+        sc.loads("[sensors.gyro]\nsigma_rad_s = 0.0")
+
+
+def test_noise_free_round_trips_and_enters_the_hash():
+    s = sc.loads("[sensors.fine_sun]\nnoise_free = true")
+    assert s.sensors.fine_sun.noise_free and not s.sensors.coarse_sun.noise_free
+    assert s.sensors.fine_sun.sigma == sc.Scenario().sensors.fine_sun.sigma  # the estimators' σ is kept
+    assert sc.loads(sc.dumps(s)) == s
+    assert s.content_hash() != sc.Scenario().content_hash()
+    with pytest.raises(sc.ScenarioError, match=r"sensors\.fine_sun\.noise_free"):
+        sc.loads("[sensors.fine_sun]\nnoise_free = 1")
+    with pytest.raises(sc.ScenarioError, match=r"sensors\.nadir\.noise_free"):
+        dataclasses.replace(sc.Scenario().sensors, nadir=sc.DirectionSensorConfig(noise_free="yes"))
+
+
+# ------------------------------------------------------------------------------ [[anomalies]] at load
+@pytest.mark.parametrize(
+    ("entry", "field"),
+    [
+        ("name = 'no_such_fault'", "anomalies[0]: anomalies.name: unknown anomaly 'no_such_fault'"),
+        ("name = 'bias'\nbogus = 1.0", "anomalies[0]: bias.bogus: unknown parameter"),
+        ("name = 'bias'\nmagnitude = 'big'", "anomalies[0]: bias.magnitude: must be a number"),
+        ("name = 'bias'\nonset_s = true", "anomalies[0]: bias.onset_s: must be a number"),
+        ("name = 'bias'\ntarget = 'magnetometer'", "anomalies[0]: bias.target: must be one of"),
+        ("name = 'bias'\nonset_s = -5.0", "anomalies[0]: bias.onset_s: must be >= 0"),
+        ("name = 'bias'\ndirection_b = [1.0, 0.0]", "anomalies[0]: bias.direction_b: must have 3 elements"),
+        ("name = 'dropout'\nduration_s = 0.0", "anomalies[0]: dropout.duration_s: must be > 0"),
+        ("name = 'spikes'\nevent_probability = 2.0", "anomalies[0]: spikes.event_probability"),
+    ],
+)
+def test_anomaly_entries_are_validated_at_load(entry, field):
+    with pytest.raises(sc.ScenarioError, match=re.escape(field)):
+        sc.loads(f"[[anomalies]]\n{entry}")
+
+
+def test_second_anomaly_entry_is_named_by_index():
+    text = "[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\n[[anomalies]]\nname = 'bias'\nmagnitude = -1.0"
+    with pytest.raises(sc.ScenarioError, match=r"anomalies\[1\]: bias\.magnitude"):
+        sc.loads(text)
+
+
+def test_valid_anomaly_entries_load():
+    s = sc.loads("[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\nonset_s = 100.0\n"
+                 "[[anomalies]]\nname = 'reflection'")
+    assert [a.name for a in s.anomalies] == ["dropout", "reflection"]
+    assert sc.anomaly_validators(), "the anomalies package installed its validator"
