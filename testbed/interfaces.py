@@ -101,11 +101,12 @@ class Measurements:
 
 
 def _ro(a: Any) -> Any:
+    # a view of a read-only copy: numpy refuses to make it writeable again while its base is read-only
     if a is None:
         return None
-    out = np.array(a, dtype=float, copy=True)
-    out.flags.writeable = False
-    return out
+    base = np.array(a, dtype=float, copy=True)[np.newaxis]
+    base.flags.writeable = False
+    return base[0]
 
 
 def read_only(meas: Measurements) -> Measurements:

@@ -34,7 +34,8 @@ __all__ = ["ReplayInputs", "initial_estimate", "read_only_copy", "replay"]
 
 
 def read_only_copy(a: np.ndarray, dtype: Any = float) -> np.ndarray:
-    """A C-contiguous copy of ``a`` that cannot be written (nor its row views made writeable again)."""
+    """A C-contiguous copy of ``a`` that cannot be written; its row views (what a step receives) cannot be
+    made writeable again either (numpy refuses while their base is read-only)."""
     out = np.array(a, dtype=dtype, order="C", copy=True)
     out.flags.writeable = False
     return out
@@ -111,7 +112,7 @@ class ReplayInputs:
         self._tau_b = ro((np.asarray(a["wheel_torque_cmd"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._h_b = ro((np.asarray(a["wheel_h_meas"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._dip = ro(a["dipole_cmd_b"][sl])
-        self._zero3 = ro(np.zeros(3))
+        self._zero3 = ro(np.zeros((1, 3)))[0]  # a view of a read-only array: cannot be made writeable
 
     def measurements(self, k: int) -> Measurements:
         """What the onboard software saw at step ``k`` (read-only arrays and mappings)."""

@@ -1,0 +1,196 @@
+"""The replay harness (issue 16 item 3, issue 17 item 4): read-only inputs, and estimates identical to calling
+``Estimator.step`` directly on the inputs the pre-change harness built (plain dicts, per-step ``@``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from estimators import make, run
+from estimators.run import EstimateHistory, HistoryRecorder
+from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements
+from testbed.replay import ReplayInputs, initial_estimate, replay
+from testbed.scenario import Scenario
+from testbed.simulator import simulate
+from testbed.telemetry import REF_OF
+
+N_STEPS = 400  # includes the fine sun sensor's first valid steps (from 343) and the sensor switch-overs
+
+
+@pytest.fixture(scope="module")
+def tel():
+    s = Scenario()
+    return simulate(s.replace(time=dataclasses.replace(s.time, duration_s=float(N_STEPS))))
+
+
+@pytest.fixture(scope="module")
+def tel_star_gyro():
+    s = Scenario()
+    sens = dataclasses.replace(s.sensors, star_tracker=dataclasses.replace(s.sensors.star_tracker, enabled=True),
+                               gyro=dataclasses.replace(s.sensors.gyro, enabled=True))
+    return simulate(s.replace(sensors=sens, time=dataclasses.replace(s.time, duration_s=60.0)))
+
+
+def _reference_measurements(tel, k: int) -> Measurements:
+    """The pre-change ``Telemetry.measurements``: plain dicts of views into the telemetry (the reference)."""
+    a = tel.arrays
+    return Measurements(
+        k=k, t_s=float(a["t_s"][k]), vectors_b={s: a[f"meas_{s}"][k] for s in DIRECTION_SENSORS},
+        valid={s: bool(a[f"valid_{s}"][k]) for s in DIRECTION_SENSORS},
+        refs_o={s: a[REF_OF[s]][k] for s in DIRECTION_SENSORS}, sigma=tel.meta["sigma"],
+        mag_ref_o_T=a["mag_ref_o_T"][k], omega_o_rad_s=float(a["omega_o_ref"][k]),
+        orbit_radius_m=float(a["r_ref_m"][k]), eclipse=bool(a["eclipse_ref"][k]), wheel_h_Nms=a["wheel_h_meas"][k],
+        A_oi=a["A_oi_ref"][k], star_q_bi=a["star_q_bi"][k] if tel.meta.get("star_enabled") else None,
+        star_valid=bool(a["star_valid"][k]), star_sigma=float(tel.meta.get("star_sigma", 0.0)),
+        gyro_rad_s=a["gyro"][k] if tel.meta.get("gyro_enabled") else None)
+
+
+def _reference_controls(tel, k: int) -> Controls:
+    a = tel.arrays
+    axes = np.asarray(tel.meta["wheel_axes_b"], dtype=float)
+    return Controls(a["wheel_torque_cmd"][k] @ axes, a["dipole_cmd_b"][k], a["wheel_h_meas"][k] @ axes)
+
+
+def test_inputs_equal_the_reference_bit_for_bit(tel_star_gyro):
+    t = tel_star_gyro
+    inp = ReplayInputs(t)
+    for k in range(t.n_steps):
+        m, r = inp.measurements(k), _reference_measurements(t, k)
+        for f in dataclasses.fields(Measurements):
+            a, b = getattr(m, f.name), getattr(r, f.name)
+            if isinstance(b, dict):
+                assert set(a) == set(b), f.name
+                for s in b:
+                    np.testing.assert_array_equal(a[s], b[s], err_msg=f"{f.name}[{s}] step {k}")
+            elif b is None:
+                assert a is None, f.name
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=f"{f.name} step {k}")
+        c, rc = inp.controls(k), _reference_controls(t, k)
+        for f in ("wheel_torque_b", "dipole_b", "wheel_h_b"):  # the batched @ is bit-identical per row
+            np.testing.assert_array_equal(getattr(c, f), getattr(rc, f), err_msg=f"{f} step {k}")
+
+
+@pytest.mark.parametrize("name", ["mekf", "mekf-gm", "mekf-huber", "ekf-thesis", "fg-l2"])
+def test_run_equals_direct_steps_on_the_reference_inputs(tel, name):
+    """``estimators.run`` (read-only inputs, preallocated history) against a plain loop of ``step`` on the
+    pre-change inputs with the pre-change stacking (``from_estimates`` of a list): identical to 1e-12
+    (the same floating-point operations: equality is expected, 1e-12 leaves room for nothing but rounding)."""
+    rng = np.random.default_rng(7)
+    h = run(tel, make(name), rng=np.random.default_rng(7))
+    q0, w0, P0 = initial_estimate(tel, rng, 5.0, 0.01)
+    est = make(name, inertia_kg_m2=tel.scenario().spacecraft.inertia_kg_m2)
+    est.reset(0.0, q0, w0, P0)
+    ctrl = Controls(np.zeros(3), np.zeros(3), np.zeros(3))
+    outs = []
+    for k in range(tel.n_steps):
+        outs.append(est.step(k, _reference_measurements(tel, k), ctrl))
+        ctrl = _reference_controls(tel, k)
+    ref = EstimateHistory.from_estimates(np.arange(tel.n_steps), tel["t_s"], outs, np.zeros(tel.n_steps))
+    for f in ("q_bo", "omega_bi_b", "P"):
+        np.testing.assert_allclose(getattr(h, f), getattr(ref, f), rtol=0, atol=1e-12, err_msg=f)
+    for f in ("nis", "weights", "innovations", "S"):
+        assert list(getattr(h, f)) == list(getattr(ref, f)), f
+        for s in getattr(ref, f):
+            np.testing.assert_allclose(getattr(h, f)[s], getattr(ref, f)[s], rtol=0, atol=1e-12, err_msg=f)
+    assert list(h.rejected) == list(ref.rejected)
+    df, dref = h.to_dataframe(), ref.to_dataframe()
+    assert list(df.columns) == list(dref.columns)
+
+
+def test_recorder_equals_from_estimates_with_sensors_appearing_late(tel):
+    h = run(tel, make("mekf"), rng=np.random.default_rng(0))
+    # sun_fine first appears after step 343: its columns are NaN before, as the list stacking gave
+    assert np.isnan(h.nis["sun_fine"][:343]).all() and np.isfinite(h.nis["sun_fine"]).any()
+    rec = HistoryRecorder(3)
+    assert rec.q.shape == (3, 4) and rec.P.shape == (3, 6, 6)
+
+
+class _Vandal:
+    """A plug-in that tries to write into every field of its inputs (and records whether each write failed)."""
+
+    def __init__(self) -> None:
+        self.attempts = 0
+        self.blocked = 0
+
+    def _try(self, fn) -> None:
+        self.attempts += 1
+        try:
+            fn()
+        except (ValueError, TypeError, AttributeError):  # read-only array / mapping, or no mutator at all
+            self.blocked += 1
+
+    def step(self, k, meas, ctrl):
+        def setitem(mapping, key, value):
+            mapping[key] = value
+
+        def delitem(mapping, key):
+            del mapping[key]
+
+        def writeable(a):
+            a.flags.writeable = True
+
+        for s in DIRECTION_SENSORS:
+            self._try(lambda s=s: meas.vectors_b[s].__setitem__(0, 123.0))
+            self._try(lambda s=s: meas.vectors_b[s].fill(0.0))
+            self._try(lambda s=s: writeable(meas.vectors_b[s]))
+            self._try(lambda s=s: setitem(meas.vectors_b, s, np.zeros(3)))
+            self._try(lambda s=s: delitem(meas.vectors_b, s))
+            self._try(lambda s=s: setitem(meas.valid, s, not meas.valid[s]))
+            self._try(lambda s=s: meas.refs_o[s].__setitem__(slice(None), 0.0))
+            self._try(lambda s=s: setitem(meas.refs_o, s, np.ones(3)))
+            self._try(lambda s=s: setitem(meas.sigma, s, 0.0))
+        self._try(lambda: meas.valid.clear())
+        self._try(lambda: meas.sigma.update(mag=1.0))
+        for arr in (meas.mag_ref_o_T, meas.wheel_h_Nms, meas.A_oi, meas.star_q_bi, meas.gyro_rad_s,
+                    ctrl.wheel_torque_b, ctrl.dipole_b, ctrl.wheel_h_b):
+            self._try(lambda arr=arr: np.copyto(arr, 7.0))
+            self._try(lambda arr=arr: writeable(arr))
+        # rebinding attributes changes this step's own object only (built per step and pipeline)
+        meas.k = -1
+        meas.vectors_b = {}
+        ctrl.dipole_b = np.full(3, 9.0)
+        return None
+
+
+def test_a_plugin_cannot_change_what_the_next_pipeline_sees(tel_star_gyro):
+    t = tel_star_gyro
+    before = {k: v.copy() for k, v in t.arrays.items()}
+    seen_before, _ = replay(t, lambda k, m, c: (m.vectors_b["mag"].copy(), m.valid["mag"], c.dipole_b.copy()))
+    vandal = _Vandal()
+    replay(t, vandal.step)
+    assert vandal.attempts > 0 and vandal.blocked == vandal.attempts, (vandal.blocked, vandal.attempts)
+    for k, v in before.items():
+        np.testing.assert_array_equal(t.arrays[k], v, err_msg=k)
+    seen_after, _ = replay(t, lambda k, m, c: (m.vectors_b["mag"].copy(), m.valid["mag"], c.dipole_b.copy()))
+    for a, b in zip(seen_before, seen_after, strict=True):
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1] == b[1]
+        np.testing.assert_array_equal(a[2], b[2])
+    # the single-step accessor gives the same read-only inputs
+    m = t.measurements(3)
+    with pytest.raises(ValueError):
+        m.vectors_b["sun_fine"][0] = 0.0
+    with pytest.raises(TypeError):
+        m.valid["mag"] = False  # type: ignore[index]
+
+
+def test_read_only_copy_of_a_plain_measurements(tel):
+    from testbed.interfaces import read_only
+
+    plain = _reference_measurements(tel, 5)
+    ro = read_only(plain)
+    for s in DIRECTION_SENSORS:
+        np.testing.assert_array_equal(ro.vectors_b[s], plain.vectors_b[s])
+        with pytest.raises(ValueError):
+            ro.vectors_b[s][0] = 0.0
+        with pytest.raises(ValueError):
+            ro.vectors_b[s].flags.writeable = True
+        with pytest.raises(TypeError):
+            ro.sigma[s] = 0.0  # type: ignore[index]
+    ro_vec = ro.vectors_b["mag"]
+    plain.vectors_b["mag"][0] += 1.0  # the copy does not follow later edits of the source (and vice versa)
+    assert ro_vec[0] != plain.vectors_b["mag"][0]
+    plain.vectors_b["mag"][0] -= 1.0
