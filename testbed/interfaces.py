@@ -104,7 +104,7 @@ def _ro(a: Any) -> Any:
     # a view of a read-only copy: numpy refuses to make it writeable again while its base is read-only
     if a is None:
         return None
-    base = np.array(a, dtype=float, copy=True)[np.newaxis]
+    base = np.array(np.asarray(a, dtype=float)[np.newaxis], copy=True)  # owns its data
     base.flags.writeable = False
     return base[0]
 

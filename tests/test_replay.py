@@ -180,7 +180,8 @@ def test_a_plugin_cannot_change_what_the_next_pipeline_sees(tel_star_gyro):
 def test_read_only_copy_of_a_plain_measurements(tel):
     from testbed.interfaces import read_only
 
-    plain = _reference_measurements(tel, 5)
+    ref = _reference_measurements(tel, 5)  # views into the fixture's arrays: copied before editing
+    plain = dataclasses.replace(ref, vectors_b={s: v.copy() for s, v in ref.vectors_b.items()})
     ro = read_only(plain)
     for s in DIRECTION_SENSORS:
         np.testing.assert_array_equal(ro.vectors_b[s], plain.vectors_b[s])
@@ -193,4 +194,3 @@ def test_read_only_copy_of_a_plain_measurements(tel):
     ro_vec = ro.vectors_b["mag"]
     plain.vectors_b["mag"][0] += 1.0  # the copy does not follow later edits of the source (and vice versa)
     assert ro_vec[0] != plain.vectors_b["mag"][0]
-    plain.vectors_b["mag"][0] -= 1.0
