@@ -1,15 +1,19 @@
 """Benchmark the registered estimators on one orbit of the thesis scenario.
 
-``python -m benchmarks.estimators [--orbits 1] [--no-write]``
+``python -m benchmarks.estimators [--orbits 1] [--estimators mekf,ekf-thesis] [--memory-orbits 30] [--no-write]``
 
 Simulates the telemetry once, replays it through every estimator of ``estimators.ESTIMATORS`` (after a short
 warm-up run that loads or compiles the numba kernels) and prints, per estimator, the CPU time of ``step``
-(median and 99th percentile, µs), the simulated seconds per second of ``step`` time, and the same for the
-whole replay (process CPU time of ``estimators.run``, which adds the replay loop building each step's
-``Measurements`` and the stacking of the history; CPU rather than wall time, so that other load on a shared
-machine does not enter). The figures go
-into ``docs/benchmarks.md`` under the heading ``## Estimators`` (other sections are left alone).
-Targets (DESIGN.md "Budget"): MEKF family ≥ 20,000× real time, thesis EKF ≥ 5,000×.
+(median and 99th percentile, µs), the simulated seconds per second of ``step`` time, the same for the
+whole replay (process CPU time of ``estimators.run``: the replay loop building each step's read-only
+``Measurements``/``Controls``, the estimator's ``step`` and the writing of the history into preallocated
+arrays; CPU rather than wall time, so that other load on a shared machine does not enter), and the harness
+cost per step (whole replay − step). ``--memory-orbits N`` also measures the peak resident memory of a fresh
+process that simulates N orbits and replays them through the MEKF (a study worker's life: telemetry + one
+history; ``resource.getrusage`` ``ru_maxrss``). The figures go into ``docs/benchmarks.md`` under the heading
+``## Estimators`` (other sections are left alone).
+Targets (DESIGN.md "Budget", issue 16): MEKF family ≥ 20,000× real time on *step*, the MEKF's whole replay
+≥ 40,000×, thesis EKF ≥ 5,000×; a 30-orbit worker ≤ 600 MB.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -32,59 +37,130 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
 HEADING = "## Estimators"
 TARGETS = {"ekf": 5_000.0, "mekf": 20_000.0}  # simulated s per s of step time, by name prefix
+REPLAY_TARGETS = {"mekf": 40_000.0}  # simulated s per s of the whole estimators.run (issue 16 item 3)
+MEMORY_TARGET_MB = 600.0  # peak of a 30-orbit study worker (issue 16 item 3)
 
 
 def target_of(name: str) -> float:
     return TARGETS["ekf"] if name.startswith("ekf") else TARGETS["mekf"]
 
 
-def bench(n_orbits: float) -> tuple[list[dict], int]:
+def bench(n_orbits: float, names: list[str], repeats: int = 3) -> tuple[list[dict], int]:
+    """Per estimator: step and whole-replay CPU figures (the fastest of ``repeats`` replays, to keep other load
+    on the machine out of the figure)."""
     s = Scenario()
     tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
     rows = []
-    for name in ESTIMATORS:
+    sim_s = tel.n_steps * tel.dt_s
+    for name in names:
         run(tel, make(name), rng=np.random.default_rng(0), stop=20)  # warm-up: numba cache load / compile
-        t0 = time.process_time()
-        h = run(tel, make(name), rng=np.random.default_rng(0))
-        cpu_run = time.process_time() - t0
-        cpu = h.cpu_s
-        sim_s = tel.n_steps * tel.dt_s
+        best = None
+        for _ in range(repeats if not name.startswith("fg-batch") else 1):
+            t0 = time.process_time()
+            h = run(tel, make(name), rng=np.random.default_rng(0))
+            cpu_run = time.process_time() - t0
+            if best is None or cpu_run < best[0]:
+                best = (cpu_run, h.cpu_s)
+        cpu_run, cpu = best
+        step_s = float(np.sum(cpu))
         rows.append({"name": name, "us_median": 1e6 * float(np.median(cpu)),
-                     "us_p99": 1e6 * float(np.percentile(cpu, 99)), "x_step": sim_s / float(np.sum(cpu)),
-                     "x_replay": sim_s / cpu_run, "target": target_of(name)})
+                     "us_p99": 1e6 * float(np.percentile(cpu, 99)), "x_step": sim_s / step_s,
+                     "x_replay": sim_s / cpu_run, "us_harness": 1e6 * (cpu_run - step_s) / tel.n_steps,
+                     "target": target_of(name), "replay_target": REPLAY_TARGETS.get(name)})
     return rows, tel.n_steps
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| estimator | µs/step median | µs/step p99 | × real time (step) | × real time (replay) | target | met |",
-             "|---|---:|---:|---:|---:|---:|:---:|"]
+    lines = ["| estimator | µs/step median | µs/step p99 | × real time (step) | × real time (whole replay) | "
+             "harness µs/step | target (step) | met | target (replay) | met |",
+             "|---|---:|---:|---:|---:|---:|---:|:---:|---:|:---:|"]
     for r in rows:
         met = "yes" if r["x_step"] >= r["target"] else "no"
+        rt = r["replay_target"]
+        rt_s, rmet = ("–", "") if rt is None else (f"{rt:,.0f}", "yes" if r["x_replay"] >= rt else "no")
         lines.append(f"| `{r['name']}` | {r['us_median']:.1f} | {r['us_p99']:.1f} | {r['x_step']:,.0f} | "
-                     f"{r['x_replay']:,.0f} | {r['target']:,.0f} | {met} |")
+                     f"{r['x_replay']:,.0f} | {r['us_harness']:.1f} | {r['target']:,.0f} | {met} | {rt_s} | {rmet} |")
     return "\n".join(lines)
+
+
+def _memory_child(n_orbits: float) -> None:
+    """Run in a fresh process: simulate ``n_orbits`` and replay them through the MEKF; print the peak RSS."""
+    import resource
+
+    s = Scenario()
+    t0 = time.perf_counter()
+    tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
+    t_sim = time.perf_counter() - t0
+    rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    t0 = time.process_time()
+    h = run(tel, make("mekf"), rng=np.random.default_rng(0))
+    cpu = time.process_time() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"MEMORY {tel.n_steps} {t_sim:.2f} {rss_sim:.1f} {rss:.1f} {tel.n_steps * tel.dt_s / cpu:.1f} "
+          f"{h.n_steps}")
+
+
+def memory(n_orbits: float) -> dict:
+    """Peak resident memory (MB) of a fresh process simulating ``n_orbits`` and replaying them (MEKF)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)],
+                         capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    line = next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))
+    _, n, t_sim, rss_sim, rss, x, _ = line.split()
+    return {"orbits": n_orbits, "steps": int(n), "sim_wall_s": float(t_sim), "rss_after_sim_mb": float(rss_sim),
+            "rss_peak_mb": float(rss), "x_replay": float(x)}
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--orbits", type=float, default=1.0)
+    ap.add_argument("--estimators", default=",".join(ESTIMATORS),
+                    help="comma-separated registry names (default: all)")
+    ap.add_argument("--memory-orbits", type=float, default=0.0,
+                    help="also measure the peak memory of an N-orbit MEKF worker (0: skip)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
+    ap.add_argument("--_memory-child", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    rows, n_steps = bench(args.orbits)
+    if args._memory_child is not None:
+        _memory_child(args._memory_child)
+        return
+    names = [n for n in args.estimators.split(",") if n]
+    unknown = [n for n in names if n not in ESTIMATORS]
+    if unknown or not names:
+        ap.error(f"--estimators: unknown {unknown} (known: {', '.join(ESTIMATORS)})")
+    if not (args.orbits > 0 and np.isfinite(args.orbits)):
+        ap.error("--orbits: must be a finite number > 0")
+    rows, n_steps = bench(args.orbits, names)
     tab = table(rows)
     print(tab)
+    mem = None
+    if args.memory_orbits > 0:
+        mem = memory(args.memory_orbits)
+        met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
+        mem_text = (f"Peak memory of a {mem['orbits']:g}-orbit MEKF worker ({mem['steps']:,} steps; a fresh process "
+                    f"that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, and replays them): "
+                    f"{mem['rss_peak_mb']:.0f} MB (after the simulation {mem['rss_after_sim_mb']:.0f} MB); its "
+                    f"whole replay ran at {mem['x_replay']:,.0f}× real time. Target ≤ {MEMORY_TARGET_MB:.0f} MB: "
+                    f"{met}.")
+        print(mem_text)
     if not args.no_write:
         host = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                 f"Python {platform.python_version()}")
-        text = (f"`python -m benchmarks.estimators` — {args.orbits:g} orbit(s) of the thesis scenario "
-                f"({n_steps} steps of 1 s), simulated once and replayed through every registered estimator; "
-                f"{host}, measured {time.strftime('%Y-%m-%d')}.\n\n"
+        load = os.getloadavg()[0]
+        cmd = " ".join(["python -m benchmarks.estimators", *(sys.argv[1:] if argv is None else argv)])
+        text = (f"`{cmd}` — {args.orbits:g} orbit(s) of the thesis scenario "
+                f"({n_steps} steps of 1 s), simulated once and replayed through each estimator (fastest of 3 "
+                f"replays); {host}, measured {time.strftime('%Y-%m-%d %H:%M')} with a 1-min load average of "
+                f"{load:.1f} on 2 cores (other jobs share the machine: CPU times still stretch under load).\n\n"
                 "*step*: CPU time of `Estimator.step` alone (median, 99th percentile; the × figure from the "
-                "total); *replay*: CPU time of the whole `estimators.run` for the orbit, which adds the replay "
-                "loop's building of each step's `Measurements`/`Controls` (≈ 11 µs a step) and the stacking of "
-                "the history (≈ 4 µs). CPU times, so other load on a shared machine does not enter. Targets "
-                "(DESIGN.md \"Budget\"): MEKF family ≥ 20,000×, thesis EKF ≥ 5,000× real time, judged on "
-                "*step*.\n\n" + tab)
+                "total); *whole replay*: CPU time of the whole `estimators.run`, which adds the replay "
+                "harness (*harness µs/step*: building each step's read-only `Measurements`/`Controls` from arrays "
+                "prepared once per replay, the two CPU-clock reads and writing the history into preallocated "
+                "arrays). Targets: MEKF family ≥ 20,000×, thesis EKF ≥ 5,000× on *step* (DESIGN.md "
+                "\"Budget\"); the MEKF's whole replay ≥ 40,000× (issue 16).\n\n" + tab
+                + ("\n\n" + mem_text if mem else ""))
         write_section(HEADING, text, DOC)
         print(f"written to {DOC.relative_to(ROOT)}")
 

@@ -24,6 +24,9 @@ from testbed.telemetry import Telemetry
 
 __all__ = ["EstimateHistory", "HistoryRecorder", "run", "scenario_of"]
 
+_NAN3 = np.full(3, np.nan)
+_NAN33 = np.full((3, 3), np.nan)
+
 
 @dataclass
 class EstimateHistory:
@@ -113,13 +116,19 @@ class EstimateHistory:
 
 class HistoryRecorder:
     """Writes each step's :class:`~testbed.interfaces.Estimate` into arrays preallocated for ``n`` steps (the
-    ``collect`` of :func:`testbed.replay.replay`), so a replay keeps no per-step objects alive.
+    ``collect`` of :func:`testbed.replay.replay`), so a replay keeps no per-step objects alive beyond a chunk.
 
-    Per-sensor arrays are allocated (NaN-filled; ``rejected`` False) when a sensor first appears, in the order
-    of first appearance in ``Estimate.nis``, as :meth:`EstimateHistory.from_estimates` always stacked them.
+    Steps must come in order (``i = 0, 1, 2, …``). References to a chunk of :data:`CHUNK` estimates' arrays
+    are kept and stacked into the preallocated arrays in one vectorised copy per chunk (a per-step numpy
+    item assignment costs ~0.5 µs, a list append ~0.03 µs); memory stays bounded by the chunk. Per-sensor
+    arrays are allocated (NaN-filled; ``rejected`` False) when a sensor first appears, in the order of first
+    appearance in ``Estimate.nis``, as :meth:`EstimateHistory.from_estimates` always stacked them; like it,
+    the recorder assumes an estimator does not change the arrays of an estimate it has returned.
     """
 
-    __slots__ = ("P", "S", "inn", "n", "nis", "q", "rej", "w", "wts")
+    CHUNK = 1024
+
+    __slots__ = ("P", "S", "_P", "_i0", "_q", "_rej", "_sens", "_w", "inn", "n", "nis", "q", "rej", "w", "wts")
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -131,50 +140,88 @@ class HistoryRecorder:
         self.inn: dict[str, np.ndarray] = {}
         self.S: dict[str, np.ndarray] = {}
         self.rej: dict[str, np.ndarray] = {}
+        self._i0 = 0
+        self._q: list[Any] = []
+        self._w: list[Any] = []
+        self._P: list[Any] = []
+        # per sensor, this chunk's [steps, nis, innovations, S, steps with a weight, weights]
+        self._sens: dict[str, tuple[list[Any], ...]] = {}
+        self._rej: dict[str, list[int]] = {}
 
-    def _sensor(self, nm: str) -> None:
+    def _sensor(self, nm: str) -> tuple[list[Any], ...]:
         n = self.n
         self.nis[nm] = np.full(n, np.nan)
         self.wts[nm] = np.full(n, np.nan)
         self.inn[nm] = np.full((n, 3), np.nan)
         self.S[nm] = np.full((n, 3, 3), np.nan)
+        c: tuple[list[Any], ...] = ([], [], [], [], [], [])
+        self._sens[nm] = c
+        return c
 
     def __call__(self, i: int, e: Estimate) -> None:
-        self.q[i] = e.q_bo
-        self.w[i] = e.omega_bi_b
-        self.P[i] = e.P
-        nis = self.nis
+        self._q.append(e.q_bo)
+        self._w.append(e.omega_bi_b)
+        self._P.append(e.P)
+        sens = self._sens
+        inn, S, wts = e.innovations, e.S, e.weights
         for nm, v in e.nis.items():
-            if nm not in nis:
-                self._sensor(nm)
-            nis[nm][i] = v
-        if e.weights:
-            wts = self.wts
-            for nm, v in e.weights.items():
-                if nm not in wts:
-                    self._sensor(nm)
-                wts[nm][i] = v
-        inn = self.inn
-        for nm, v in e.innovations.items():
-            if nm not in inn:
-                self._sensor(nm)
-            inn[nm][i] = v
-        S = self.S
-        for nm, v in e.S.items():
-            if nm not in S:
-                self._sensor(nm)
-            S[nm][i] = v
+            c = sens.get(nm)
+            if c is None:
+                c = self._sensor(nm)
+            c[0].append(i)
+            c[1].append(v)
+            c[2].append(inn.get(nm, _NAN3))
+            c[3].append(S.get(nm, _NAN33))
+        if wts:
+            for nm, v in wts.items():
+                c = sens.get(nm)
+                if c is None:
+                    c = self._sensor(nm)
+                c[4].append(i)
+                c[5].append(v)
         rejected = e.extra.get("rejected")
         if rejected:
-            rej = self.rej
+            rej = self._rej
             for nm in rejected:
-                if nm not in rej:
-                    rej[nm] = np.zeros(self.n, dtype=bool)
-                rej[nm][i] = True
+                r = rej.get(nm)
+                if r is None:
+                    r = rej[nm] = []
+                    if nm not in self.rej:
+                        self.rej[nm] = np.zeros(self.n, dtype=bool)
+                r.append(i)
+        if len(self._q) >= self.CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        """Copy the kept chunk into the arrays (called every :data:`CHUNK` steps and by :meth:`history`)."""
+        m = len(self._q)
+        if m == 0:
+            return
+        i0 = self._i0
+        self.q[i0:i0 + m] = self._q
+        self.w[i0:i0 + m] = self._w
+        self.P[i0:i0 + m] = self._P
+        self._q, self._w, self._P = [], [], []
+        self._i0 = i0 + m
+        for nm, (ks, nis, inn, S, kw, wv) in self._sens.items():
+            if ks:
+                self.nis[nm][ks] = nis
+                self.inn[nm][ks] = inn
+                self.S[nm][ks] = S
+                for lst in (ks, nis, inn, S):
+                    lst.clear()
+            if kw:
+                self.wts[nm][kw] = wv
+                kw.clear()
+                wv.clear()
+        for nm, ks in self._rej.items():
+            self.rej[nm][ks] = True
+        self._rej = {}
 
     def history(self, ks: np.ndarray, t_s: np.ndarray, cpu_s: np.ndarray, params: dict[str, Any] | None = None,
                 name: str = "") -> EstimateHistory:
         """The :class:`EstimateHistory` of the recorded steps (arrays shared, not copied)."""
+        self.flush()
         rej = {s: self.rej[s] for s in sorted(self.rej)}
         return EstimateHistory(np.asarray(ks), np.asarray(t_s, dtype=float), self.q, self.w, self.P, self.nis,
                                self.wts, self.inn, self.S, rej, np.asarray(cpu_s, dtype=float),
