@@ -16,7 +16,7 @@ import re
 import numpy as np
 import pytest
 
-import anomalies  # noqa: F401 - installs the [[anomalies]] validator
+import anomalies  # also installs the [[anomalies]] validator
 import estimators
 from estimators import ESTIMATORS, make, run
 from estimators._base import DIRECTION_LENGTH_RANGE, direction_length, usable_directions
@@ -270,3 +270,30 @@ def test_every_estimator_runs_on_noise_free_telemetry(noise_free_tel, name):
     assert h.n_steps == noise_free_tel.n_steps
     assert np.all(np.isfinite(h.q_bo)) and np.all(np.isfinite(h.P))
     assert any(np.isfinite(v).any() for v in h.nis.values()), "measurement updates took place"
+
+
+# ------------------------------------------------------------------------------------------ studies
+def test_orbit_summary_validates_and_honours_the_scenarios_anomalies(tmp_path):
+    """``studies.orbit_summary --scenario`` validates ``[[anomalies]]`` at load (field named) and injects
+    them (it ignored them before issue 17): a nadir dropout from t = 30 s leaves the nadir sensor invalid."""
+    from studies import orbit_summary
+
+    good = tmp_path / "good.toml"
+    good.write_text("[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\nonset_s = 30.0\n")
+    out = tmp_path / "out"
+    orbit_summary.main(["--scenario", str(good), "--orbits", "0.01", "--out", str(out)])
+    text = (out / "summary.md").read_text()
+    # the dropout is active on every step from 30 s on where the nadir sensor would be valid: its row is there
+    assert "anomaly `dropout` (dropout on nadir): active fraction" in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\nonset_s = -30.0\n")
+    with pytest.raises(sc.ScenarioError, match=re.escape("anomalies[0]: dropout.onset_s: must be >= 0")):
+        orbit_summary.main(["--scenario", str(bad), "--orbits", "0.01", "--out", str(out)])
+
+
+def test_orbit_summary_telemetry_shows_the_dropout():
+    """The same scenario simulated as orbit_summary does: the nadir sensor is never valid after the onset."""
+    s = sc.loads("[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\nonset_s = 30.0\n")
+    t = simulate(_short(s, 60.0), anomalies=anomalies.from_scenario(s))
+    assert t["valid_nadir"][:30].any() and not t["valid_nadir"][30:].any()
+    assert t["label_dropout"][30:].any() and not t["label_dropout"][:30].any()
