@@ -139,6 +139,19 @@ def check_inertia(value: Any, name: str = "spacecraft.inertia_kg_m2") -> np.ndar
 
 
 # --------------------------------------------------------------------------------------------- sections
+_TLE_SCENARIO_ERROR: list[type] = []
+
+
+def _tle_scenario_error(tle_error: type) -> type:
+    # a TLE refused at scenario load is both a ScenarioError and the orbit module's TLEError (built on first use:
+    # testbed.environment imports this module, so the class cannot be defined here at import time)
+    if not _TLE_SCENARIO_ERROR:
+        _TLE_SCENARIO_ERROR.append(type("TLEScenarioError", (ScenarioError, tle_error),
+                                        {"__doc__": "A malformed TLE in a scenario (names the line and field).",
+                                         "__module__": __name__}))
+    return _TLE_SCENARIO_ERROR[0]
+
+
 @dataclass(frozen=True)
 class OrbitConfig:
     """Orbit as a two-line element set (SGP4, WGS-72). The onboard TLE defaults to the truth TLE."""
@@ -162,7 +175,7 @@ class OrbitConfig:
             try:
                 parse_tle(l1, l2, name=name)
             except TLEError as exc:
-                raise ScenarioError(str(exc)) from exc
+                raise _tle_scenario_error(TLEError)(str(exc)) from exc
 
 
 @dataclass(frozen=True)

@@ -186,10 +186,10 @@ def test_malformed_truth_and_onboard_tle():
     bad = THESIS_TLE[0][:68] + "0"
     with pytest.raises(TLEError, match=r"^orbit\.tle_line1: checksum"):
         precompute(thesis().replace(orbit=OrbitConfig(bad, THESIS_TLE[1])))
-    s = thesis(duration_s=10.0).replace(
-        orbit=OrbitConfig(*THESIS_TLE, onboard_tle_line1=THESIS_TLE[0], onboard_tle_line2="2 99999 bad")
-    )
-    with pytest.raises(TLEError, match=r"^orbit\.onboard_tle_line2: must be 69 characters"):
+    with pytest.raises(TLEError, match=r"^orbit\.onboard_tle_line2: must be 69 characters"):  # at scenario load
+        s = thesis(duration_s=10.0).replace(
+            orbit=OrbitConfig(*THESIS_TLE, onboard_tle_line1=THESIS_TLE[0], onboard_tle_line2="2 99999 bad")
+        )
         precompute(s)
 
 
