@@ -118,7 +118,7 @@ class HistoryRecorder:
     """Writes each step's :class:`~testbed.interfaces.Estimate` into arrays preallocated for ``n`` steps (the
     ``collect`` of :func:`testbed.replay.replay`), so a replay keeps no per-step objects alive beyond a chunk.
 
-    Steps must come in order (``i = 0, 1, 2, …``). References to a chunk of :data:`CHUNK` estimates' arrays
+    Steps must come in order (``i = 0, 1, 2, …``). References to a chunk of ``chunk`` estimates' arrays
     are kept and stacked into the preallocated arrays in one vectorised copy per chunk (a per-step numpy
     item assignment costs ~0.5 µs, a list append ~0.03 µs); memory stays bounded by the chunk. Per-sensor
     arrays are allocated (NaN-filled; ``rejected`` False) when a sensor first appears, in the order of first
@@ -128,10 +128,12 @@ class HistoryRecorder:
 
     CHUNK = 1024
 
-    __slots__ = ("P", "S", "_P", "_i0", "_q", "_rej", "_sens", "_w", "inn", "n", "nis", "q", "rej", "w", "wts")
+    __slots__ = ("P", "S", "_P", "_i0", "_q", "_rej", "_sens", "_w", "chunk", "inn", "n", "nis", "q", "rej", "w",
+                 "wts")
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, chunk: int = CHUNK) -> None:
         self.n = n
+        self.chunk = chunk
         self.q = np.empty((n, 4))
         self.w = np.empty((n, 3))
         self.P = np.empty((n, 6, 6))
@@ -189,11 +191,11 @@ class HistoryRecorder:
                     if nm not in self.rej:
                         self.rej[nm] = np.zeros(self.n, dtype=bool)
                 r.append(i)
-        if len(self._q) >= self.CHUNK:
+        if len(self._q) >= self.chunk:
             self.flush()
 
     def flush(self) -> None:
-        """Copy the kept chunk into the arrays (called every :data:`CHUNK` steps and by :meth:`history`)."""
+        """Copy the kept chunk into the arrays (called every ``chunk`` steps and by :meth:`history`)."""
         m = len(self._q)
         if m == 0:
             return

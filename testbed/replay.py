@@ -6,15 +6,16 @@ commands (:meth:`~testbed.telemetry.Telemetry.controls`), exactly as in the clos
 ``estimators.run`` are thin wrappers over :func:`replay`.
 
 **Read-only inputs.** A pipeline cannot change what the next pipeline sees: :class:`ReplayInputs` copies the
-arrays it serves once per replay and marks the copies read-only (``flags.writeable = False``; a row view of a
+arrays it serves (chunk by chunk) and marks the copies read-only (``flags.writeable = False``; a row view of a
 read-only array cannot be made writeable again), and every mapping of a :class:`~testbed.interfaces.Measurements`
 is a ``types.MappingProxyType``. A ``Measurements`` object is built fresh for each step and pipeline, so
 rebinding one of its attributes changes that object only.
 
-**Cost.** Built once per replay: the read-only copies, the body-frame controls of every step (one batched
-``@``, bit-identical to the closed loop's per-step ``per_wheel @ axes_b``), Python lists of the per-step
-scalars, and the 16 read-only ``valid`` mappings (one per combination of flags), so a step costs a handful of
-row views, two small dicts and the ``Measurements`` constructor.
+**Cost.** Built once per chunk of :data:`ReplayInputs.CHUNK` steps (so the copies stay small for a 30-orbit
+run): the read-only copies, the body-frame controls (one batched ``@``, bit-identical to the closed loop's
+per-step ``per_wheel @ axes_b``), Python lists of the per-step scalars; once per replay the 16 read-only
+``valid`` mappings (one per combination of flags) and the σ mapping. A step then costs a handful of row views,
+two small dicts and the ``Measurements`` constructor.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def _check_shapes(a: dict[str, np.ndarray], n: int, n_wheels: int) -> None:
 
 
 class ReplayInputs:
-    """The read-only inputs of steps ``start … stop − 1`` of a telemetry, prepared once for a replay.
+    """The read-only inputs of steps ``start … stop − 1`` of a telemetry, prepared for a replay.
 
     Parameters
     ----------
@@ -66,23 +67,51 @@ class ReplayInputs:
     start, stop : int
         Step range (``stop`` exclusive; default the whole run). The controls of step ``start − 1`` are
         included (the first step's inputs).
+    chunk : int
+        Steps copied at a time: the read-only copies cover one chunk (:data:`CHUNK` steps, ~2 MB), so a
+        30-orbit replay does not hold a second copy of the telemetry.
 
     Notes
     -----
-    :meth:`measurements` and :meth:`controls` take the telemetry's step index ``k``.
+    :meth:`measurements` and :meth:`controls` take the telemetry's step index ``k``; a replay asks for them in
+    increasing ``k``, and any ``k`` in the range works (a step outside the current chunk loads its chunk).
     """
 
-    def __init__(self, telemetry: Telemetry, start: int = 0, stop: int | None = None) -> None:
+    CHUNK = 4096
+
+    def __init__(self, telemetry: Telemetry, start: int = 0, stop: int | None = None, chunk: int = CHUNK) -> None:
         n = telemetry.n_steps
         stop = n if stop is None else stop
         if not 0 <= start <= stop <= n:
             raise ValueError(f"start/stop: need 0 <= start <= stop <= {n}, got start={start}, stop={stop}")
-        lo = max(start - 1, 0)
-        self.start, self.stop, self.offset = start, stop, lo
+        if not (isinstance(chunk, int) and chunk >= 1):
+            raise ValueError(f"chunk: must be an integer >= 1, got {chunk!r}")
+        self.start, self.stop, self.chunk = start, stop, chunk
+        self.lo = max(start - 1, 0)
         a = telemetry.arrays
         meta = telemetry.meta
         _check_shapes(a, n, len(meta["wheel_axes_b"]))
-        sl = slice(lo, stop)
+        self._a = a
+        self._star_on = bool(meta.get("star_enabled"))
+        self._gyro_on = bool(meta.get("gyro_enabled"))
+        self._axes = np.asarray(meta["wheel_axes_b"], dtype=float)
+        self._valid_maps = tuple(
+            MappingProxyType({s: bool(code >> j & 1) for j, s in enumerate(DIRECTION_SENSORS)})
+            for code in range(1 << len(DIRECTION_SENSORS)))
+        self.sigma = MappingProxyType({s: float(v) for s, v in meta["sigma"].items()})
+        self.star_sigma = float(meta.get("star_sigma", 0.0))
+        self._zero3 = read_only_copy(np.zeros((1, 3)))[0]  # a view of a read-only array: cannot be made writeable
+        self._c0 = self._c1 = -1
+        self._load(self.lo)
+
+    def _load(self, k: int) -> None:
+        """Copy the chunk holding step ``k`` (read-only arrays, Python lists of the per-step scalars)."""
+        if not self.lo <= k < max(self.stop, self.lo + 1):
+            raise IndexError(f"k: step {k} outside this replay's steps {self.lo}..{self.stop - 1}")
+        c0 = self.lo + (k - self.lo) // self.chunk * self.chunk
+        c1 = min(c0 + self.chunk, max(self.stop, self.lo + 1))
+        a = self._a
+        sl = slice(c0, c1)
         ro = read_only_copy
         self._vec = tuple(ro(a[f"meas_{s}"][sl]) for s in DIRECTION_SENSORS)
         refs: dict[str, np.ndarray] = {}
@@ -92,10 +121,6 @@ class ReplayInputs:
         self._ref = tuple(refs[REF_OF[s]] for s in DIRECTION_SENSORS)
         valid = np.stack([np.asarray(a[f"valid_{s}"][sl], dtype=bool) for s in DIRECTION_SENSORS], axis=1)
         self._valid_code = (valid.astype(np.int64) @ (1 << np.arange(len(DIRECTION_SENSORS)))).tolist()
-        self._valid_maps = tuple(
-            MappingProxyType({s: bool(code >> j & 1) for j, s in enumerate(DIRECTION_SENSORS)})
-            for code in range(1 << len(DIRECTION_SENSORS)))
-        self.sigma = MappingProxyType({s: float(v) for s, v in meta["sigma"].items()})
         self._t = np.asarray(a["t_s"][sl], dtype=float).tolist()
         self._omega_o = np.asarray(a["omega_o_ref"][sl], dtype=float).tolist()
         self._radius = np.asarray(a["r_ref_m"][sl], dtype=float).tolist()
@@ -104,19 +129,20 @@ class ReplayInputs:
         self._mag_ref = ro(a["mag_ref_o_T"][sl])
         self._wheel_h = ro(a["wheel_h_meas"][sl])
         self._A_oi = ro(a["A_oi_ref"][sl])
-        self._star = ro(a["star_q_bi"][sl]) if meta.get("star_enabled") else None
-        self._gyro = ro(a["gyro"][sl]) if meta.get("gyro_enabled") else None
-        self.star_sigma = float(meta.get("star_sigma", 0.0))
-        # body-frame controls: the batched (N, 1, W) @ (W, 3) does each row exactly as ``per_wheel @ axes``
-        axes = np.asarray(meta["wheel_axes_b"], dtype=float)
+        self._star = ro(a["star_q_bi"][sl]) if self._star_on else None
+        self._gyro = ro(a["gyro"][sl]) if self._gyro_on else None
+        # body-frame controls: the batched (n, 1, W) @ (W, 3) does each row exactly as ``per_wheel @ axes``
+        axes = self._axes
         self._tau_b = ro((np.asarray(a["wheel_torque_cmd"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._h_b = ro((np.asarray(a["wheel_h_meas"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._dip = ro(a["dipole_cmd_b"][sl])
-        self._zero3 = ro(np.zeros((1, 3)))[0]  # a view of a read-only array: cannot be made writeable
+        self._c0, self._c1 = c0, c1
 
     def measurements(self, k: int) -> Measurements:
         """What the onboard software saw at step ``k`` (read-only arrays and mappings)."""
-        i = k - self.offset
+        if not self._c0 <= k < self._c1:
+            self._load(k)
+        i = k - self._c0
         vf, vc, vn, vm = self._vec
         rf, rc, rn, rm = self._ref
         names = DIRECTION_SENSORS
@@ -134,7 +160,9 @@ class ReplayInputs:
 
     def controls(self, k: int) -> Controls:
         """The commanded actuation of step ``k`` in body (read-only arrays)."""
-        i = k - self.offset
+        if not self._c0 <= k < self._c1:
+            self._load(k)
+        i = k - self._c0
         return Controls(self._tau_b[i], self._dip[i], self._h_b[i])
 
     def initial_controls(self) -> Controls:

@@ -53,10 +53,14 @@ def _reference_controls(tel, k: int) -> Controls:
     return Controls(a["wheel_torque_cmd"][k] @ axes, a["dipole_cmd_b"][k], a["wheel_h_meas"][k] @ axes)
 
 
-def test_inputs_equal_the_reference_bit_for_bit(tel_star_gyro):
+@pytest.mark.parametrize(("start", "chunk"), [(0, ReplayInputs.CHUNK), (0, 7), (5, 7), (13, 1)])
+def test_inputs_equal_the_reference_bit_for_bit(tel_star_gyro, start, chunk):
+    # chunk 7 and 1: every chunk boundary of the read-only copies is crossed (in order, as a replay does)
     t = tel_star_gyro
-    inp = ReplayInputs(t)
-    for k in range(t.n_steps):
+    inp = ReplayInputs(t, start=start, chunk=chunk)
+    if start:
+        np.testing.assert_array_equal(inp.initial_controls().dipole_b, _reference_controls(t, start - 1).dipole_b)
+    for k in range(start, t.n_steps):
         m, r = inp.measurements(k), _reference_measurements(t, k)
         for f in dataclasses.fields(Measurements):
             a, b = getattr(m, f.name), getattr(r, f.name)
@@ -100,12 +104,27 @@ def test_run_equals_direct_steps_on_the_reference_inputs(tel, name):
     assert list(df.columns) == list(dref.columns)
 
 
-def test_recorder_equals_from_estimates_with_sensors_appearing_late(tel):
-    h = run(tel, make("mekf"), rng=np.random.default_rng(0))
+def test_recorder_chunks_equal_one_stack(tel):
+    """The recorder's chunked copies (chunk 7 here: many boundaries) against stacking the whole list at once."""
+    est = make("mekf-huber", inertia_kg_m2=tel.scenario().spacecraft.inertia_kg_m2)
+    q0, w0, P0 = initial_estimate(tel, np.random.default_rng(3), 5.0, 0.01)
+    est.reset(0.0, q0, w0, P0)
+    outs, _ = replay(tel, est.step)
+    rec = HistoryRecorder(len(outs), chunk=7)
+    for i, e in enumerate(outs):
+        rec(i, e)
+    h = rec.history(np.arange(len(outs)), tel["t_s"], np.zeros(len(outs)))
+    np.testing.assert_array_equal(h.P, np.stack([e.P for e in outs]))
+    np.testing.assert_array_equal(h.q_bo, np.stack([e.q_bo for e in outs]))
     # sun_fine first appears after step 343: its columns are NaN before, as the list stacking gave
     assert np.isnan(h.nis["sun_fine"][:343]).all() and np.isfinite(h.nis["sun_fine"]).any()
-    rec = HistoryRecorder(3)
-    assert rec.q.shape == (3, 4) and rec.P.shape == (3, 6, 6)
+    for s in h.nis:
+        for i, e in enumerate(outs):
+            if s in e.nis:
+                assert h.nis[s][i] == e.nis[s] and h.weights[s][i] == e.weights[s]
+                np.testing.assert_array_equal(h.S[s][i], e.S[s])
+            else:
+                assert np.isnan(h.nis[s][i]) and np.isnan(h.innovations[s][i]).all()
 
 
 class _Vandal:
