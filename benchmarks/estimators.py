@@ -88,16 +88,20 @@ def _memory_child(n_orbits: float) -> None:
     import resource
 
     s = Scenario()
+    rss_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     t0 = time.perf_counter()
     tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
     t_sim = time.perf_counter() - t0
     rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    tel_mb = sum(a.nbytes for a in tel.arrays.values()) / 2**20
     t0 = time.process_time()
     h = run(tel, make("mekf"), rng=np.random.default_rng(0))
     cpu = time.process_time() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    hist_mb = sum(v.nbytes for v in (h.q_bo, h.omega_bi_b, h.P, h.cpu_s)) / 2**20 + sum(
+        v.nbytes for d in (h.nis, h.weights, h.innovations, h.S, h.rejected) for v in d.values()) / 2**20
     print(f"MEMORY {tel.n_steps} {t_sim:.2f} {rss_sim:.1f} {rss:.1f} {tel.n_steps * tel.dt_s / cpu:.1f} "
-          f"{h.n_steps}")
+          f"{rss_import:.1f} {tel_mb:.1f} {hist_mb:.1f}")
 
 
 def memory(n_orbits: float) -> dict:
@@ -108,9 +112,10 @@ def memory(n_orbits: float) -> dict:
     out = subprocess.run([sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)],
                          capture_output=True, text=True, check=True, cwd=ROOT).stdout
     line = next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))
-    _, n, t_sim, rss_sim, rss, x, _ = line.split()
+    _, n, t_sim, rss_sim, rss, x, rss_import, tel_mb, hist_mb = line.split()
     return {"orbits": n_orbits, "steps": int(n), "sim_wall_s": float(t_sim), "rss_after_sim_mb": float(rss_sim),
-            "rss_peak_mb": float(rss), "x_replay": float(x)}
+            "rss_peak_mb": float(rss), "x_replay": float(x), "rss_import_mb": float(rss_import),
+            "telemetry_mb": float(tel_mb), "history_mb": float(hist_mb)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -141,7 +146,9 @@ def main(argv: list[str] | None = None) -> None:
         met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
         mem_text = (f"Peak memory of a {mem['orbits']:g}-orbit MEKF worker ({mem['steps']:,} steps; a fresh process "
                     f"that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, and replays them): "
-                    f"{mem['rss_peak_mb']:.0f} MB (after the simulation {mem['rss_after_sim_mb']:.0f} MB); its "
+                    f"{mem['rss_peak_mb']:.0f} MB (after the imports {mem['rss_import_mb']:.0f} MB, peak of the "
+                    f"simulation {mem['rss_after_sim_mb']:.0f} MB; telemetry arrays {mem['telemetry_mb']:.0f} MB, "
+                    f"the MEKF history {mem['history_mb']:.0f} MB); its "
                     f"whole replay ran at {mem['x_replay']:,.0f}× real time. Target ≤ {MEMORY_TARGET_MB:.0f} MB: "
                     f"{met}.")
         print(mem_text)
