@@ -206,19 +206,20 @@ def replay(telemetry: Telemetry, step: Callable[[int, Any, Controls], Any], star
     ctrl = inputs.initial_controls()
     outputs: list[Any] = []
     keep = outputs.append if collect is None else None
-    cpu = np.empty(stop - start)
+    cpu: list[float] = []  # a list append is ~10x cheaper than a numpy item assignment
+    tick = cpu.append
     clock = time.process_time
     for i, k in enumerate(range(start, stop)):
         meas = meas_at(k)
         t0 = clock()
         out = step(k, meas, ctrl)
-        cpu[i] = clock() - t0
+        tick(clock() - t0)
         if keep is None:
             collect(i, out)
         else:
             keep(out)
         ctrl = ctrl_at(k)
-    return outputs, cpu
+    return outputs, np.array(cpu, dtype=float)
 
 
 def initial_estimate(telemetry: Telemetry, rng: np.random.Generator, attitude_error_deg: float,
