@@ -20,16 +20,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from benchmarks.docs_section import write_section
 from estimators import ESTIMATORS, make, run
+from estimators.run import HistoryRecorder
+from testbed.replay import ReplayInputs, initial_estimate
 from testbed.scenario import Scenario
 from testbed.simulator import simulate
 
@@ -45,7 +49,7 @@ def target_of(name: str) -> float:
     return TARGETS["ekf"] if name.startswith("ekf") else TARGETS["mekf"]
 
 
-def bench(n_orbits: float, names: list[str], repeats: int = 3) -> tuple[list[dict], int]:
+def bench(n_orbits: float, names: list[str], repeats: int = 3) -> tuple[list[dict], int, Any]:
     """Per estimator: step and whole-replay CPU figures (the fastest of ``repeats`` replays, to keep other load
     on the machine out of the figure)."""
     s = Scenario()
@@ -67,7 +71,7 @@ def bench(n_orbits: float, names: list[str], repeats: int = 3) -> tuple[list[dic
                      "us_p99": 1e6 * float(np.percentile(cpu, 99)), "x_step": sim_s / step_s,
                      "x_replay": sim_s / cpu_run, "us_harness": 1e6 * (cpu_run - step_s) / tel.n_steps,
                      "target": target_of(name), "replay_target": REPLAY_TARGETS.get(name)})
-    return rows, tel.n_steps
+    return rows, tel.n_steps, tel
 
 
 def table(rows: list[dict]) -> str:
@@ -81,6 +85,61 @@ def table(rows: list[dict]) -> str:
         lines.append(f"| `{r['name']}` | {r['us_median']:.1f} | {r['us_p99']:.1f} | {r['x_step']:,.0f} | "
                      f"{r['x_replay']:,.0f} | {r['us_harness']:.1f} | {r['target']:,.0f} | {met} | {rt_s} | {rmet} |")
     return "\n".join(lines)
+
+
+def mekf_breakdown(tel: Any, repeats: int = 5) -> str:
+    """Where the MEKF's whole-replay time goes (µs per step, fastest of ``repeats``): the harness pieces
+    (measurements, controls, history recorder with the sensors of a mid-run step, the two clock reads), the
+    MEKF's ``step`` and, inside it, the compiled kernel call alone (its arguments of a mid-run step)."""
+    n = tel.n_steps
+
+    def best(f: Any) -> float:
+        b = math.inf
+        for _ in range(repeats):
+            t0 = time.process_time()
+            f()
+            b = min(b, time.process_time() - t0)
+        return 1e6 * b / n
+
+    hs: list[Any] = []
+    t_run = best(lambda: hs.append(run(tel, make("mekf"), rng=np.random.default_rng(0))))
+    t_step = min(1e6 * float(np.sum(h.cpu_s)) / n for h in hs)
+    inp = ReplayInputs(tel)
+    t_meas = best(lambda: [inp.measurements(k) for k in range(n)])
+    t_ctrl = best(lambda: [inp.controls(k) for k in range(n)])
+    est = make("mekf", inertia_kg_m2=tel.scenario().spacecraft.inertia_kg_m2)
+    q, w, P = initial_estimate(tel, np.random.default_rng(0), 5.0, 0.01)
+    est.reset(0.0, q, w, P)
+    kernel = est.kern_.mekf_step  # record one mid-run step's kernel arguments, then time the bare call
+    calls: list[tuple] = []
+
+    class _Spy:
+        @staticmethod
+        def mekf_step(*a: Any) -> Any:
+            calls.append(a)
+            return kernel(*a)
+
+    est.step(0, inp.measurements(0), inp.initial_controls())
+    est.kern_ = _Spy
+    outs = [est.step(k, inp.measurements(k), inp.controls(k - 1)) for k in range(1, n)]
+    args = calls[len(calls) // 2]
+    t_kern = best(lambda: [kernel(*args) for _ in range(n)])
+    e_mid = outs[len(outs) // 2]
+
+    def record() -> None:
+        r = HistoryRecorder(n)
+        for i in range(n):
+            r(i, e_mid)
+        r.flush()
+
+    t_rec = best(record)
+    clock = time.process_time
+    t_clk = best(lambda: [(clock(), clock()) for _ in range(n)])
+    return (f"MEKF whole replay {t_run:.1f} µs/step ({1e6 / t_run:,.0f}×): `step` {t_step:.1f} µs "
+            f"({1e6 / t_step:,.0f}×), of which the compiled kernel call alone {t_kern:.1f} µs and the MEKF's "
+            f"Python around it {t_step - t_kern:.1f} µs; the harness {t_run - t_step:.1f} µs (building "
+            f"`Measurements` {t_meas:.1f}, `Controls` {t_ctrl:.1f}, the history recorder {t_rec:.1f} with "
+            f"{len(e_mid.nis)} sensors, two CPU-clock reads {t_clk:.1f}, the loop and call overheads the rest).")
 
 
 def _memory_child(n_orbits: float) -> None:
@@ -137,9 +196,12 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"--estimators: unknown {unknown} (known: {', '.join(ESTIMATORS)})")
     if not (args.orbits > 0 and np.isfinite(args.orbits)):
         ap.error("--orbits: must be a finite number > 0")
-    rows, n_steps = bench(args.orbits, names)
+    rows, n_steps, tel = bench(args.orbits, names)
     tab = table(rows)
     print(tab)
+    breakdown = mekf_breakdown(tel) if "mekf" in names else ""
+    if breakdown:
+        print(breakdown)
     mem = None
     if args.memory_orbits > 0:
         mem = memory(args.memory_orbits)
@@ -164,10 +226,10 @@ def main(argv: list[str] | None = None) -> None:
                 "*step*: CPU time of `Estimator.step` alone (median, 99th percentile; the × figure from the "
                 "total); *whole replay*: CPU time of the whole `estimators.run`, which adds the replay "
                 "harness (*harness µs/step*: building each step's read-only `Measurements`/`Controls` from arrays "
-                "prepared once per replay, the two CPU-clock reads and writing the history into preallocated "
+                "prepared chunk by chunk, the two CPU-clock reads and writing the history into preallocated "
                 "arrays). Targets: MEKF family ≥ 20,000×, thesis EKF ≥ 5,000× on *step* (DESIGN.md "
                 "\"Budget\"); the MEKF's whole replay ≥ 40,000× (issue 16).\n\n" + tab
-                + ("\n\n" + mem_text if mem else ""))
+                + ("\n\n" + breakdown if breakdown else "") + ("\n\n" + mem_text if mem else ""))
         write_section(HEADING, text, DOC)
         print(f"written to {DOC.relative_to(ROOT)}")
 
