@@ -142,11 +142,11 @@ def test_direction_measurement_everything_off_is_the_thesis_formula():
 
 # ------------------------------------------------------------------ the sensors in the simulator
 def test_misaligned_sensor_measures_the_rotated_vector():
-    """σ = 0: the magnetometer measures R(θ) b̂ exactly, so its error angle is the closed form
+    """noise-free: the magnetometer measures R(θ) b̂ exactly, so its error angle is the closed form
     2 asin(sin(|θ|/2) |ê × b̂|) — the misalignment angle itself where the field is perpendicular to the axis;
     the fine sun sensor's mean error equals the misalignment angle (θ perpendicular to the sun)."""
     theta = np.array([0.0, 0.0, 0.02])
-    _, tel = run(sensors=sensors_with(magnetometer={"sigma": 0.0, "misalignment_rad": tuple(theta)}))
+    _, tel = run(sensors=sensors_with(magnetometer={"noise_free": True, "misalignment_rad": tuple(theta)}))
     b = unit(tel["mag_true_b_T"])
     m = tel["meas_mag"]
     np.testing.assert_allclose(m, b @ rotation_matrix(theta).T, atol=UNIT_ROUND_OFF)
@@ -157,7 +157,8 @@ def test_misaligned_sensor_measures_the_rotated_vector():
     # sun following in steady state (from 1200 s) holds the sun near body +z: a misalignment about body x then
     # turns every fine-sun measurement by the closed form, ≈ |θ| (|x̂ × ŝ| ≥ cos 2° while the sun is within 2°)
     th = 5e-3
-    _, tel3 = run(duration_s=1600.0, sensors=sensors_with(fine_sun={"sigma": 0.0, "misalignment_rad": (th, 0.0, 0.0)}))
+    _, tel3 = run(duration_s=1600.0,
+                  sensors=sensors_with(fine_sun={"noise_free": True, "misalignment_rad": (th, 0.0, 0.0)}))
     ok = tel3["valid_sun_fine"] & (tel3["t_s"] >= 1200.0)
     assert ok.sum() > 250
     v = tel3["sun_true_b"][ok]
@@ -183,9 +184,9 @@ def test_misalignment_with_noise_biases_the_mean_error():
 
 
 def test_bias_and_residual_field_closed_form():
-    """σ = 0: m = normalise(R(B + B_res)/|…| + bias) with R = I."""
+    """Noise-free: m = normalise(R(B + B_res)/|…| + bias) with R = I."""
     bias, b_res = np.array([0.02, -0.01, 0.0]), np.array([3e-7, -2e-7, 5e-7])
-    _, tel = run(sensors=sensors_with(magnetometer={"sigma": 0.0, "bias": tuple(bias),
+    _, tel = run(sensors=sensors_with(magnetometer={"noise_free": True, "bias": tuple(bias),
                                                     "residual_field_b_T": tuple(b_res)}))
     expect = unit(unit(tel["mag_true_b_T"] + b_res) + bias)
     np.testing.assert_allclose(tel["meas_mag"], expect, atol=UNIT_ROUND_OFF)
@@ -195,12 +196,12 @@ def test_bias_and_residual_field_closed_form():
 
 
 def test_quantisation_error_within_half_an_lsb():
-    """σ = 0, n bits over [−1, 1]: each axis moves by ≤ LSB/2, so the direction error is ≤ asin(√3 LSB/2) (a 3-vector
+    """Noise-free, n bits over [−1, 1]: each axis moves by ≤ LSB/2, so the direction error is ≤ asin(√3 LSB/2) (a 3-vector
     displaced by at most √3 LSB/2 from a unit vector); the error is there (not off) and its RMS per tangent axis is
     that of a uniform rounding error, LSB/√12, within 30 % (≈ 300 correlated samples)."""
     bits = 7
     lsb = 2.0 / 2**bits
-    _, tel = run(duration_s=1600.0, sensors=sensors_with(fine_sun={"sigma": 0.0, "quantisation_bits": bits}))
+    _, tel = run(duration_s=1600.0, sensors=sensors_with(fine_sun={"noise_free": True, "quantisation_bits": bits}))
     ok = tel["valid_sun_fine"]
     assert ok.sum() > 200
     m, v = tel["meas_sun_fine"][ok], tel["sun_true_b"][ok]
@@ -213,19 +214,19 @@ def test_quantisation_error_within_half_an_lsb():
 
 
 def test_magnetometer_saturation_clips_and_quantises_in_tesla():
-    """σ = 0: m = normalise(clip(B, ±L)) per axis; with n bits the tesla values sit within LSB/2 = L/2ⁿ of the
+    """Noise-free: m = normalise(clip(B, ±L)) per axis; with n bits the tesla values sit within LSB/2 = L/2ⁿ of the
     clipped field."""
-    _, nominal = run(sensors=sensors_with(magnetometer={"sigma": 0.0}))
+    _, nominal = run(sensors=sensors_with(magnetometer={"noise_free": True}))
     B = nominal["mag_true_b_T"]
     L = 0.6 * np.abs(B).max()  # clips the largest components on part of the run
-    _, tel = run(sensors=sensors_with(magnetometer={"sigma": 0.0, "saturation": L}))
+    _, tel = run(sensors=sensors_with(magnetometer={"noise_free": True, "saturation": L}))
     np.testing.assert_allclose(tel["mag_true_b_T"], B, rtol=0.0, atol=0.0)  # same truth (no torque from a sensor)
     clipped = np.clip(B, -L, L)
     assert (np.abs(B) > L).any(axis=1).sum() > 10
     np.testing.assert_allclose(tel["meas_mag"], unit(clipped), atol=UNIT_ROUND_OFF)
     bits = 10
     lsb = 2 * L / 2**bits
-    _, tq = run(sensors=sensors_with(magnetometer={"sigma": 0.0, "saturation": L, "quantisation_bits": bits}))
+    _, tq = run(sensors=sensors_with(magnetometer={"noise_free": True, "saturation": L, "quantisation_bits": bits}))
     # the measured direction is that of a vector whose axes are within LSB/2 of the clipped field, so its angle
     # from the clipped field is at most asin(√3 LSB/2 / |clip(B)|); and quantisation is on (not a no-op)
     m = tq["meas_mag"]
