@@ -196,7 +196,8 @@ def test_bias_and_residual_field_closed_form():
 
 
 def test_quantisation_error_within_half_an_lsb():
-    """Noise-free, n bits over [−1, 1]: each axis moves by ≤ LSB/2, so the direction error is ≤ asin(√3 LSB/2) (a 3-vector
+    """Noise-free, n bits over [−1, 1]: each axis moves by ≤ LSB/2, so the direction error is ≤ asin(√3 LSB/2)
+    (a 3-vector
     displaced by at most √3 LSB/2 from a unit vector); the error is there (not off) and its RMS per tangent axis is
     that of a uniform rounding error, LSB/√12, within 30 % (≈ 300 correlated samples)."""
     bits = 7
