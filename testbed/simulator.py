@@ -34,7 +34,7 @@ from testbed.controller import Controller
 from testbed.disturbances import OMEGA_EARTH_RAD_S, gravity_gradient_torque, surfaces_of
 from testbed.dynamics import MU_EARTH_M3_S2, wheel_radial_axes
 from testbed.environment import Environment, precompute
-from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements, PlantInput, StepState
+from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements, PlantInput, StepState, read_only
 from testbed.kernels import quat_product
 from testbed.scenario import Scenario, dumps
 from testbed.sensors import (
@@ -333,7 +333,7 @@ class _ReadableLoop:
             a["wheel_torque_cmd"][k] = tau_cmd
             return tau_cmd, dip_cmd
         a["q_bo"][k] = quat_product(q_bi, q_io)
-        cmd = self.onboard.step(k, m, self.ctrl_prev)
+        cmd = self.onboard.step(k, read_only(m), self.ctrl_prev)  # no pipeline may change the telemetry
         tau_cmd = np.asarray(cmd.wheel_torque_Nm, dtype=float)
         a["wheel_torque_cmd"][k] = tau_cmd
         a["mode"][k] = cmd.mode
