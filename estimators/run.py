@@ -251,7 +251,7 @@ def _fill_spacecraft(estimator: Any, scenario: Scenario | None) -> Any:
     est = clone(estimator)
     params = est.get_params()
     if "inertia_kg_m2" in params and params["inertia_kg_m2"] is None and scenario is not None:
-        est.set_params(inertia_kg_m2=scenario.spacecraft.inertia_kg_m2)
+        est.set_params(inertia_kg_m2=scenario.spacecraft.onboard_inertia_kg_m2 or scenario.spacecraft.inertia_kg_m2)
     return est
 
 

@@ -107,7 +107,7 @@ class OnboardPipeline:
         self.rng = rng
         self.initial = initial
         dt = scenario.time.dt_s
-        self.controller = Controller(scenario.controller, scenario.spacecraft.inertia, dt)
+        self.controller = Controller(scenario.controller, scenario.spacecraft.onboard_inertia, dt)
         self.wheels = ReactionWheels(scenario.actuators.wheels, dt)
         self._k: list[int] = []
         self._t: list[float] = []

@@ -304,7 +304,8 @@ def _fill_inertia(estimator: Any, telemetry: Telemetry) -> None:
     params = estimator.get_params()
     if "inertia_kg_m2" in params and params["inertia_kg_m2"] is None:
         try:
-            estimator.set_params(inertia_kg_m2=telemetry.scenario().spacecraft.inertia_kg_m2)
+            sc_ = telemetry.scenario().spacecraft
+            estimator.set_params(inertia_kg_m2=sc_.onboard_inertia_kg_m2 or sc_.inertia_kg_m2)
         except (KeyError, ValueError):
             return
 

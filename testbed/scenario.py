@@ -312,6 +312,13 @@ class SpacecraftConfig:
         """Inertia matrix J (kg·m²) about the centre of mass in SBC, shape (3, 3)."""
         return np.asarray(self.inertia_kg_m2, dtype=float)
 
+    @property
+    def onboard_inertia(self) -> np.ndarray:
+        """The inertia the onboard software knows (kg·m², (3, 3)): ``onboard_inertia_kg_m2``, or the truth's
+        when that is not set (a run's dispersion can make them differ, :mod:`testbed.dispersions`)."""
+        J = self.inertia_kg_m2 if self.onboard_inertia_kg_m2 is None else self.onboard_inertia_kg_m2
+        return np.asarray(J, dtype=float)
+
 
 @dataclass(frozen=True)
 class DirectionSensorConfig:

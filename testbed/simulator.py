@@ -112,7 +112,7 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
     # the centre of pressure's offset from the centre of mass (a run's dispersion) shifts every moment arm
     cp_centres = np.ascontiguousarray(surfaces.centre_m + np.asarray(dist.cp_offset_m, dtype=float))
     # the controller is onboard software: it knows the design inertia, not the run's truth
-    J_onboard = np.asarray(sc.onboard_inertia_kg_m2, dtype=float) if sc.onboard_inertia_kg_m2 is not None else J
+    J_onboard = np.ascontiguousarray(sc.onboard_inertia)
     controller = Controller(scenario.controller, J_onboard, dt)
     root = np.random.SeedSequence(scenario.seed)
     ss_sensors, ss_anomalies = root.spawn(2)

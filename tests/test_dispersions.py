@@ -242,3 +242,15 @@ def test_a_dispersed_run_simulates_with_every_drawn_field():
     tel = simulate(s)
     assert np.all(np.isfinite(tel["q_bo"]))
     assert sc.loads(tel.meta["scenario_toml"]) == s
+
+
+def test_estimators_are_given_the_onboard_inertia_not_the_truth():
+    import estimators
+    from testbed.simulator import simulate
+
+    base = sc.thesis(duration_s=30.0)
+    J_true = ((0.42, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, 0.0, 0.3))
+    s = base.replace(spacecraft=dataclasses.replace(base.spacecraft, inertia_kg_m2=J_true,
+                                                    onboard_inertia_kg_m2=base.spacecraft.inertia_kg_m2))
+    hist = estimators.run(simulate(s), estimators.make("mekf"), rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(np.asarray(hist.params["inertia_kg_m2"]), base.spacecraft.inertia)
