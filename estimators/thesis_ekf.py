@@ -48,11 +48,21 @@ from estimators._base import EstimatorBase, check_controls, check_reset, inertia
 from estimators.mekf import TORQUE_PSD_NM2S
 from testbed.interfaces import Controls, Estimate, Measurements
 
-__all__ = ["THESIS_Q_DIAG", "THESIS_R_VAR", "TUNINGS", "ThesisEKF", "covariance_map"]
+__all__ = ["AUTHOR_OPTIONS", "THESIS_Q_DIAG", "THESIS_R_VAR", "TUNINGS", "ThesisEKF", "author_propagate",
+           "covariance_map"]
 
 THESIS_Q_DIAG = (7.4e-7,) * 4 + (8.89e-8,) * 3  # SCENARIO.md, mapped to the state order [q, ω]
 THESIS_R_VAR = 0.5  # R = 0.5 I3 per vector sensor
 TUNINGS = ("thesis", "matched")
+PROPAGATIONS = ("rk4", "author")  # true RK4 + Eq 4.5 closed form | the author's code (author_propagate)
+PHIS = ("taylor2", "author3")  # Φ = I + TF + T²F²/2 (Eq 4.12) | + T³F³/3 (the author's code)
+UPDATES = ("chained", "last-valid")  # sequential updates chain | restart from the prior (the author's code)
+OUTPUTS = ("posterior", "prior")  # what Estimate.q_bo / P publish
+AUTHOR_WHEEL_H_MAX_NMS = 0.06  # the author's EKF clips its own wheel momentum (propagation="author")
+AUTHOR_RATE_MAX_RAD_S = math.radians(2.0)  # the author's angularSatelliteMax
+# The author's documented EKF behaviour as options of this filter (registered as "ekf-author")
+AUTHOR_OPTIONS: dict[str, Any] = {"tuning": "thesis", "propagation": "author", "phi": "author3",
+                                  "updates": "last-valid", "output": "prior", "normalise_measurements": False}
 NORM_VAR = 1e-12  # variance along q̂ added in the matched tuning (the norm direction; see the module docstring)
 _ZERO3 = np.zeros(3)
 _EYE3 = np.eye(3)
@@ -116,13 +126,23 @@ class ThesisEKF(EstimatorBase):
 
     def __init__(self, tuning: str = "thesis", inertia_kg_m2: Any = None, substeps: int = 10,
                  torque_psd_Nm2s: float = TORQUE_PSD_NM2S, tachometer_sigma_Nms: float = 1e-6,
-                 backend: str = "numba") -> None:
+                 backend: str = "numba", propagation: str = "rk4", phi: str = "taylor2",
+                 updates: str = "chained", output: str = "posterior", normalise_measurements: bool = True,
+                 wheel_h_max_Nms: float = AUTHOR_WHEEL_H_MAX_NMS,
+                 rate_max_rad_s: float = AUTHOR_RATE_MAX_RAD_S) -> None:
         self.tuning = tuning
         self.inertia_kg_m2 = inertia_kg_m2
         self.substeps = substeps
         self.torque_psd_Nm2s = torque_psd_Nm2s
         self.tachometer_sigma_Nms = tachometer_sigma_Nms
         self.backend = backend
+        self.propagation = propagation
+        self.phi = phi
+        self.updates = updates
+        self.output = output
+        self.normalise_measurements = normalise_measurements
+        self.wheel_h_max_Nms = wheel_h_max_Nms
+        self.rate_max_rad_s = rate_max_rad_s
 
     def _validate(self) -> None:
         if self.tuning not in TUNINGS:
@@ -137,6 +157,16 @@ class ThesisEKF(EstimatorBase):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
         if self.backend not in ("numba", "python"):
             raise ValueError(f"backend: must be 'numba' or 'python', got {self.backend!r}")
+        for name, allowed in (("propagation", PROPAGATIONS), ("phi", PHIS), ("updates", UPDATES),
+                              ("output", OUTPUTS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: must be one of {allowed}, got {getattr(self, name)!r}")
+        if not isinstance(self.normalise_measurements, bool):
+            raise ValueError(f"normalise_measurements: must be a bool, got {self.normalise_measurements!r}")
+        for name in ("wheel_h_max_Nms", "rate_max_rad_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and v > 0.0):
+                raise ValueError(f"{name}: must be a number > 0, got {v!r}")
         self.kern_ = _kernels.backend(self.backend)
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
@@ -160,6 +190,8 @@ class ThesisEKF(EstimatorBase):
         self.t_ = t
         self.B_o_ = None
         self.omega_o_ = 0.0
+        self.h_ = None  # the author propagation's own wheel momentum (set at the first step)
+        self.first_ = True
 
     def _map_in(self, q: np.ndarray, P6: np.ndarray) -> np.ndarray:
         """``[δθ, δω]`` covariance (6, 6) → ``[δq, δω]`` (7, 7) with ``δq = ½ Ξ(q̂) δθ``, plus NORM_VAR q̂q̂ᵀ."""
@@ -188,6 +220,9 @@ class ThesisEKF(EstimatorBase):
         if not hasattr(self, "kf_"):
             raise RuntimeError("ThesisEKF.step: call reset() first")
         check_controls(meas, ctrl)
+        if (self.propagation, self.phi, self.updates, self.output, self.normalise_measurements) != \
+                ("rk4", "taylor2", "chained", "posterior", True) or ctrl.magnetic_torque_b is not None:
+            return self._step_options(k, meas, ctrl)
         kern = self.kern_
         kf = self.kf_
         dt = meas.t_s - self.t_
@@ -226,6 +261,162 @@ class ThesisEKF(EstimatorBase):
         return Estimate(q, kf.x[4:].copy(), kern.thesis_covariance_6(q, kf.P), innovations, S, nis, {},
                         {"rejected": tuple(rejected), "P7": kf.P.copy()})
 
+
+    # ------------------------------------------------------------------------ the author-behaviour options
+    def _propagate(self, x: np.ndarray, P: np.ndarray, dt: float, ctrl: Controls) -> tuple[np.ndarray, np.ndarray]:
+        """Model update of ``x = [q, ω]`` and ``P`` over ``dt`` under the ``propagation`` and ``phi`` options."""
+        kern = self.kern_
+        q, w = x[:4].copy(), x[4:].copy()
+        Nw = np.asarray(ctrl.wheel_torque_b, dtype=float)
+        tau_m = None if ctrl.magnetic_torque_b is None else np.asarray(ctrl.magnetic_torque_b, dtype=float)
+        dip = np.zeros(3) if tau_m is not None else np.asarray(ctrl.dipole_b, dtype=float)
+        if self.propagation == "rk4":
+            h0 = np.asarray(ctrl.wheel_h_b, dtype=float)
+            F7 = kern.thesis_F(q, w, h0, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
+            q1, w1 = kern.propagate_state(q, w, dt, self.J_, self.Jinv_, dip, self.B_o_, Nw, h0, self.omega_o_,
+                                          _ZERO3 if tau_m is None else tau_m, self.substeps, _kernels.KIN_END,
+                                          _EYE3, _EYE3)
+        else:
+            q1, w1, self.h_ = author_propagate(q, w, self.h_, dt, self.J_, self.Jinv_, Nw,
+                                               _ZERO3 if tau_m is None else tau_m, self.omega_o_, self.substeps,
+                                               self.wheel_h_max_Nms, self.rate_max_rad_s)
+            F7 = kern.thesis_F(q1, w1, self.h_, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
+        Phi = kern.taylor_phi(F7, dt)
+        if self.phi == "author3":  # the author's code: + Ts³F³/3 (a third, not a sixth)
+            Phi = Phi + (F7 @ F7 @ F7) * (dt**3 / 3.0)
+        Q = self._matched_q(q, w, F7, dt) if self.tuning == "matched" else self.kf_.Q
+        return np.concatenate([q1, w1]), Phi @ P @ Phi.T + Q
+
+    def _update(self, x: np.ndarray, P: np.ndarray, v_b: np.ndarray, v_o: np.ndarray, R: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One direction update (Eq 4.9–4.11): ``(x⁺, P⁺, y, S, hx)``; q renormalised without a sign flip.
+
+        Under ``propagation="author"`` the Joseph form uses H re-evaluated at the updated, not yet normalised q
+        (the author's code); otherwise H of the prior (:func:`estimators._kernels.joseph_update`)."""
+        kern = self.kern_
+        hx, H = kern.thesis_measurement(x, v_o)
+        if self.propagation == "author":
+            S = H @ P @ H.T + R
+            K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S and P symmetric)
+            y = v_b - hx
+            xn = x + K @ y
+            _, H2 = kern.thesis_measurement(xn, v_o)
+            M = np.eye(7) - K @ H2
+            Pn = M @ P @ M.T + K @ R @ K.T
+            Pn = 0.5 * (Pn + Pn.T)
+        else:
+            xn, Pn, y, S, _ = kern.joseph_update(x, P, v_b, H, hx, R)
+        xn = xn.copy()
+        xn[:4] = xn[:4] / math.sqrt(float(xn[:4] @ xn[:4]))
+        return xn, Pn, y, S, hx
+
+    def _step_options(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
+        """The step under non-default options (see :data:`AUTHOR_OPTIONS` and docs/estimators.md)."""
+        kern = self.kern_
+        kf = self.kf_
+        dt = meas.t_s - self.t_
+        if not dt >= 0.0:
+            raise ValueError(f"meas.t_s: {meas.t_s!r} is not finite or earlier than the previous step's {self.t_}")
+        if self.B_o_ is None:
+            self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+            self.omega_o_ = float(meas.omega_o_rad_s)
+        if self.h_ is None:
+            self.h_ = np.array(ctrl.wheel_h_b, dtype=float)
+        if ctrl.magnetic_torque_b is not None and not _finite_vec(ctrl.magnetic_torque_b):
+            raise ValueError("ctrl.magnetic_torque_b: must be finite")
+        used, rejected = usable_directions(meas)
+        if not self.normalise_measurements:  # the author's code compares the raw (non-unit) noisy vector
+            used = [(n, np.asarray(meas.vectors_b[n], dtype=float), v_o, s) for n, _v, v_o, s in used]
+        x, P = kf.x.copy(), kf.P.copy()
+        first = self.first_
+        self.first_ = False
+        innovations, S, nis = {}, {}, {}
+        if first and self.updates == "last-valid" and dt > 0.0 and used:
+            # the author's step 1: every valid sensor propagates dt from the current state, updates chain
+            for name, v_b, v_o, sigma in used:
+                x_prior, P_prior = self._propagate(x, P, dt, ctrl)
+                R = _EYE3 * (THESIS_R_VAR if self.tuning != "matched" else sigma * sigma)
+                x, P, y, S_s, hx = self._update(x_prior, P_prior, v_b, v_o, R)
+                innovations[name], S[name] = y, S_s
+                nis[name] = float(kern.tangent_nis(y, S_s, hx / math.sqrt(float(hx @ hx))))
+        else:
+            if dt > 0.0:
+                x_prior, P_prior = self._propagate(x, P, dt, ctrl)
+            else:
+                x_prior, P_prior = x, P
+            x, P = x_prior, P_prior
+            for name, v_b, v_o, sigma in used:
+                R = _EYE3 * (THESIS_R_VAR if self.tuning != "matched" else sigma * sigma)
+                base_x, base_P = (x_prior, P_prior) if self.updates == "last-valid" else (x, P)
+                x, P, y, S_s, hx = self._update(base_x, base_P, v_b, v_o, R)
+                innovations[name], S[name] = y, S_s
+                nis[name] = float(kern.tangent_nis(y, S_s, hx / math.sqrt(float(hx @ hx))))
+        if not math.isfinite(float(x.sum()) + float(P.trace())):
+            raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
+        kf.x, kf.P = x, P
+        kf.x_prior, kf.P_prior = x_prior.copy(), P_prior.copy()
+        kf.x_post, kf.P_post = x.copy(), P.copy()
+        self.t_ = meas.t_s
+        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        self.omega_o_ = float(meas.omega_o_rad_s)
+        xo, Po = (x_prior, P_prior) if self.output == "prior" else (x, P)
+        q_out = xo[:4] / math.sqrt(float(xo[:4] @ xo[:4]))
+        extra = {"rejected": tuple(rejected), "P7": Po.copy(), "q_prior": x_prior[:4].copy(),
+                 "q_post": x[:4].copy(), "omega_post": x[4:].copy(), "P7_post": P.copy()}
+        return Estimate(q_out, xo[4:].copy(), kern.thesis_covariance_6(q_out, Po), innovations, S, nis, {}, extra)
+
+
+def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: np.ndarray, Jinv: np.ndarray,
+                     N_w: np.ndarray, N_m: np.ndarray, omega_o: float, substeps: int, h_max: float,
+                     rate_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model update of the thesis author's code (SCENARIO.md, "The author's EKF as its code runs").
+
+    1. q by ``substeps`` RK4 steps of ``q̇ = ½ Ω(ω_bo) q`` holding ``ω_bo = ω − A(q)[0, −ω_o, 0]`` of the
+       previous posterior, then normalised (no sign flip): ``q⁻``.
+    2. gravity gradient once from ``q⁻``, ``N_gg = 3ω_o² z × (J z)``, ``z = A(q⁻)[:, 2]`` (third column).
+    3. per substep ``hs``: ``F₀ = J⁻¹(N_m − N_w − ω × (Jω + h) + N_gg)`` evaluated once, ``k₁ = hs F₀``,
+       ``k₂ = hs (F₀ + k₁/2)``, ``k₃ = hs (F₀ + k₂/2)``, ``k₄ = hs (F₀ + k₃)``, ``ω += (k₁ + 2k₂ + 2k₃ + k₄)/6``
+       (Algorithm 4.2 as printed: each k is added to the fixed derivative, so this is a first-order step with
+       the weight 1 + 1/2·… of a Taylor series, not RK4); then ``h += N_w hs`` clipped to ``±h_max``.
+    4. ω clipped to ``±rate_max``.
+
+    Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m). Returns
+    ``(q⁻, ω⁻, h⁻)``.
+    """
+    hs = dt / substeps
+    w_bo = w - _kernels.orbit_rate_b(_kernels._dcm(np.ascontiguousarray(q)), omega_o)
+    Om = _omega4(w_bo)
+    qn = np.array(q, dtype=float)
+    for _ in range(substeps):
+        a1 = 0.5 * (Om @ qn)
+        a2 = 0.5 * (Om @ (qn + 0.5 * hs * a1))
+        a3 = 0.5 * (Om @ (qn + 0.5 * hs * a2))
+        a4 = 0.5 * (Om @ (qn + hs * a3))
+        qn = qn + hs / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    qn = qn / math.sqrt(float(qn @ qn))
+    z = _kernels._dcm(qn)[:, 2].copy()
+    N_gg = _kernels.gravity_gradient(z, J, omega_o)
+    wn = np.array(w, dtype=float)
+    hn = np.array(h, dtype=float)
+    for _ in range(substeps):
+        F0 = Jinv @ (N_m - N_w - np.cross(wn, J @ wn + hn) + N_gg)
+        k1 = hs * F0
+        k2 = hs * (F0 + 0.5 * k1)
+        k3 = hs * (F0 + 0.5 * k2)
+        k4 = hs * (F0 + k3)
+        wn = wn + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+        hn = np.clip(hn + N_w * hs, -h_max, h_max)
+    return qn, np.clip(wn, -rate_max, rate_max), hn
+
+
+def _omega4(w: np.ndarray) -> np.ndarray:
+    """Ω(ω) (4, 4) of ``q̇ = ½ Ω(ω) q`` for scalar-last q (thesis Eq 4.5)."""
+    wx, wy, wz = w
+    return np.array([[0.0, wz, -wy, wx], [-wz, 0.0, wx, wy], [wy, -wx, 0.0, wz], [-wx, -wy, -wz, 0.0]])
+
+
+def _finite_vec(v: Any) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
 
 
 def _const(value: np.ndarray) -> Any:

@@ -96,12 +96,15 @@ class Controls:
     ``wheel_torque_b`` is the commanded wheel motor torque ``N_w`` as a body vector (the body receives
     ``−N_w``); ``dipole_b`` the commanded magnetorquer dipole after coil saturation (an estimator forms the
     torque ``m × B`` with its own attitude and the onboard field model ``Measurements.mag_ref_o_T``);
-    ``wheel_h_b`` the measured wheel momentum as a body vector.
+    ``wheel_h_b`` the measured wheel momentum as a body vector. ``magnetic_torque_b`` (optional, N·m, body) is a
+    commanded magnetic *torque* for telemetry whose actuator model is a torque rather than a dipole (the thesis
+    author's simulator, :mod:`testbed.telemetry_import`); ``None`` for the testbed's own telemetry.
     """
 
     wheel_torque_b: np.ndarray
     dipole_b: np.ndarray
     wheel_h_b: np.ndarray
+    magnetic_torque_b: np.ndarray | None = None
 
 
 @dataclass(slots=True)
