@@ -10,6 +10,7 @@ name                      what it is
 ========================  ============================================================================
 ``ekf-thesis``            the thesis's 7-state additive EKF on filterpy, thesis tuning (P0 = I, R = 0.5 I)
 ``ekf-matched``           the same filter with R from the sensors' σ and Q from the MEKF's noise model
+``ekf-author``            the same filter configured as the thesis author's code runs (``AUTHOR_OPTIONS``)
 ``mekf``                  multiplicative EKF, error state [δθ, δω] (dynamics form; gyro form with a gyro)
 ``mekf-gm``               the MEKF with a Gauss–Markov disturbance-torque state ([δθ, δω, δτ])
 ``mekf-huber``            the MEKF with Huber IRLS measurement updates (robust weights published)
@@ -35,7 +36,7 @@ from estimators._kernels import tangent_nis
 from estimators.mekf import MEKF
 from estimators.robust_mekf import RobustMEKF
 from estimators.run import EstimateHistory, run
-from estimators.thesis_ekf import ThesisEKF
+from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
 
 __all__ = [
     "ESTIMATORS",
@@ -58,6 +59,9 @@ Factory = Callable[[], Any] | tuple[type, dict[str, Any]]
 ESTIMATORS: dict[str, Factory] = {
     "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
     "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
+    # the author's documented EKF behaviour (last-valid update, Φ with T³F³/3, Algorithm 4.2 as printed, prior
+    # published): reproduces the thesis's orbit-1 figures on the author's own telemetry (docs/results.md)
+    "ekf-author": (ThesisEKF, dict(AUTHOR_OPTIONS)),
     "mekf": (MEKF, {}),
     # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
     # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)

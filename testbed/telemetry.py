@@ -4,7 +4,8 @@ A :class:`Telemetry` is a dict of arrays over steps (first axis N) plus metadata
 hash, the anomaly labels' targets). It round-trips through a pandas DataFrame (one column per array
 component, e.g. ``q_bo_0 … q_bo_3``, ``A_oi_ref_0_0``) and Parquet (metadata in the file's schema).
 :meth:`Telemetry.measurements` and :meth:`Telemetry.controls` rebuild exactly what the onboard software saw
-at a step, so every replay sees identical inputs.
+at a step, so every replay sees identical inputs. Telemetry from elsewhere (another simulator, a mission) enters through
+the documented external format of :mod:`testbed.telemetry_import` (docs/telemetry.md).
 
 Array names (W = number of wheels):
 
@@ -34,6 +35,8 @@ wheel_torque_applied   (N, W)       applied motor torques after saturation and a
 dipole_cmd_b           (N, 3)       commanded dipole after coil saturation (A·m²)
 dipole_applied_b       (N, 3)       coil dipole reaching the plant (after plant-side anomalies)
 dipole_extra_b         (N, 3)       anomaly dipole (A·m²)
+magnetic_torque_cmd_b  (N, 3)       optional: commanded magnetic *torque* (N·m) of outside telemetry whose
+                                    actuator is a torque (:mod:`testbed.telemetry_import`); absent otherwise
 magnetic_torque_b      (N, 3)       applied magnetic torque (N·m)
 aero_torque_b          (N, 3)       aerodynamic torque (N·m)
 gg_torque_b            (N, 3)       gravity-gradient torque at the step start (N·m)
@@ -140,6 +143,7 @@ class Telemetry:
             wheel_torque_b=a["wheel_torque_cmd"][k] @ axes,
             dipole_b=a["dipole_cmd_b"][k],
             wheel_h_b=a["wheel_h_meas"][k] @ axes,
+            magnetic_torque_b=a["magnetic_torque_cmd_b"][k] if "magnetic_torque_cmd_b" in a else None,
         )
 
     # ------------------------------------------------------------------------------------------ I/O
