@@ -58,6 +58,10 @@ PROPAGATIONS = ("rk4", "author")  # true RK4 + Eq 4.5 closed form | the author's
 PHIS = ("taylor2", "author3")  # Φ = I + TF + T²F²/2 (Eq 4.12) | + T³F³/3 (the author's code)
 UPDATES = ("chained", "last-valid")  # sequential updates chain | restart from the prior (the author's code)
 OUTPUTS = ("posterior", "prior")  # what Estimate.q_bo / P publish
+# within propagation="author": ω by Algorithm 4.2 as printed or by true RK4; the wheel momentum integrated by the
+# filter from the commanded torque and clipped (the author's code) or the tachometer's at each step start
+INTEGRATORS = ("algorithm-4.2", "rk4")
+WHEEL_MOMENTA = ("internal", "measured")
 AUTHOR_WHEEL_H_MAX_NMS = 0.06  # the author's EKF clips its own wheel momentum (propagation="author")
 AUTHOR_RATE_MAX_RAD_S = math.radians(2.0)  # the author's angularSatelliteMax
 # The author's documented EKF behaviour as options of this filter (registered as "ekf-author")
@@ -129,7 +133,8 @@ class ThesisEKF(EstimatorBase):
                  backend: str = "numba", propagation: str = "rk4", phi: str = "taylor2",
                  updates: str = "chained", output: str = "posterior", normalise_measurements: bool = True,
                  wheel_h_max_Nms: float = AUTHOR_WHEEL_H_MAX_NMS,
-                 rate_max_rad_s: float = AUTHOR_RATE_MAX_RAD_S) -> None:
+                 rate_max_rad_s: float = AUTHOR_RATE_MAX_RAD_S, r_from_sigma: bool = False,
+                 omega_integrator: str = "algorithm-4.2", wheel_momentum: str = "internal") -> None:
         self.tuning = tuning
         self.inertia_kg_m2 = inertia_kg_m2
         self.substeps = substeps
@@ -143,6 +148,9 @@ class ThesisEKF(EstimatorBase):
         self.normalise_measurements = normalise_measurements
         self.wheel_h_max_Nms = wheel_h_max_Nms
         self.rate_max_rad_s = rate_max_rad_s
+        self.r_from_sigma = r_from_sigma
+        self.omega_integrator = omega_integrator
+        self.wheel_momentum = wheel_momentum
 
     def _validate(self) -> None:
         if self.tuning not in TUNINGS:
@@ -158,11 +166,13 @@ class ThesisEKF(EstimatorBase):
         if self.backend not in ("numba", "python"):
             raise ValueError(f"backend: must be 'numba' or 'python', got {self.backend!r}")
         for name, allowed in (("propagation", PROPAGATIONS), ("phi", PHIS), ("updates", UPDATES),
-                              ("output", OUTPUTS)):
+                              ("output", OUTPUTS), ("omega_integrator", INTEGRATORS),
+                              ("wheel_momentum", WHEEL_MOMENTA)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: must be one of {allowed}, got {getattr(self, name)!r}")
-        if not isinstance(self.normalise_measurements, bool):
-            raise ValueError(f"normalise_measurements: must be a bool, got {self.normalise_measurements!r}")
+        for name in ("normalise_measurements", "r_from_sigma"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: must be a bool, got {getattr(self, name)!r}")
         for name in ("wheel_h_max_Nms", "rate_max_rad_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0.0):
@@ -244,7 +254,7 @@ class ThesisEKF(EstimatorBase):
             kf.predict(u=(kern, self.J_, self.Jinv_, dt, dip, self.B_o_, Nw, h0, self.omega_o_, self.substeps))
         innovations, S, nis = {}, {}, {}
         for name, v_b, v_o, sigma in used:
-            R = _EYE3 * (THESIS_R_VAR if self.tuning == "thesis" else sigma * sigma)
+            R = self._r(sigma)
             hx, H = kern.thesis_measurement(kf.x, v_o)
             kf.update(v_b, _const(H), _const(hx), R=R)
             innovations[name] = kf.y
@@ -263,6 +273,12 @@ class ThesisEKF(EstimatorBase):
 
 
     # ------------------------------------------------------------------------ the author-behaviour options
+    def _r(self, sigma: float) -> np.ndarray:
+        """R (3, 3) of a direction sensor: 0.5 I (thesis tuning) or σ² I (matched tuning or ``r_from_sigma``)."""
+        if self.tuning == "matched" or self.r_from_sigma:
+            return _EYE3 * (sigma * sigma)
+        return _EYE3 * THESIS_R_VAR
+
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt: float, ctrl: Controls) -> tuple[np.ndarray, np.ndarray]:
         """Model update of ``x = [q, ω]`` and ``P`` over ``dt`` under the ``propagation`` and ``phi`` options."""
         kern = self.kern_
@@ -277,9 +293,13 @@ class ThesisEKF(EstimatorBase):
                                           _ZERO3 if tau_m is None else tau_m, self.substeps, _kernels.KIN_END,
                                           _EYE3, _EYE3)
         else:
-            q1, w1, self.h_ = author_propagate(q, w, self.h_, dt, self.J_, self.Jinv_, Nw,
-                                               _ZERO3 if tau_m is None else tau_m, self.omega_o_, self.substeps,
-                                               self.wheel_h_max_Nms, self.rate_max_rad_s)
+            if tau_m is None:  # a dipole: its torque m × (A(q̂) B_o) at the step start, held (as the truth holds it)
+                tau_m = np.cross(dip, kern._dcm(np.ascontiguousarray(q)) @ self.B_o_)
+            if self.wheel_momentum == "measured":
+                self.h_ = np.asarray(ctrl.wheel_h_b, dtype=float)
+            q1, w1, self.h_ = author_propagate(q, w, self.h_, dt, self.J_, self.Jinv_, Nw, tau_m, self.omega_o_,
+                                               self.substeps, self.wheel_h_max_Nms, self.rate_max_rad_s,
+                                               self.omega_integrator == "rk4")
             F7 = kern.thesis_F(q1, w1, self.h_, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
         Phi = kern.taylor_phi(F7, dt)
         if self.phi == "author3":  # the author's code: + Ts³F³/3 (a third, not a sixth)
@@ -335,7 +355,7 @@ class ThesisEKF(EstimatorBase):
             # the author's step 1: every valid sensor propagates dt from the current state, updates chain
             for name, v_b, v_o, sigma in used:
                 x_prior, P_prior = self._propagate(x, P, dt, ctrl)
-                R = _EYE3 * (THESIS_R_VAR if self.tuning != "matched" else sigma * sigma)
+                R = self._r(sigma)
                 x, P, y, S_s, hx = self._update(x_prior, P_prior, v_b, v_o, R)
                 innovations[name], S[name] = y, S_s
                 nis[name] = float(kern.tangent_nis(y, S_s, hx / math.sqrt(float(hx @ hx))))
@@ -346,7 +366,7 @@ class ThesisEKF(EstimatorBase):
                 x_prior, P_prior = x, P
             x, P = x_prior, P_prior
             for name, v_b, v_o, sigma in used:
-                R = _EYE3 * (THESIS_R_VAR if self.tuning != "matched" else sigma * sigma)
+                R = self._r(sigma)
                 base_x, base_P = (x_prior, P_prior) if self.updates == "last-valid" else (x, P)
                 x, P, y, S_s, hx = self._update(base_x, base_P, v_b, v_o, R)
                 innovations[name], S[name] = y, S_s
@@ -368,7 +388,7 @@ class ThesisEKF(EstimatorBase):
 
 def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: np.ndarray, Jinv: np.ndarray,
                      N_w: np.ndarray, N_m: np.ndarray, omega_o: float, substeps: int, h_max: float,
-                     rate_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     rate_max: float, true_rk4: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The model update of the thesis author's code (SCENARIO.md, "The author's EKF as its code runs").
 
     1. q by ``substeps`` RK4 steps of ``q̇ = ½ Ω(ω_bo) q`` holding ``ω_bo = ω − A(q)[0, −ω_o, 0]`` of the
@@ -379,6 +399,9 @@ def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: 
        (Algorithm 4.2 as printed: each k is added to the fixed derivative, so this is a first-order step with
        the weight 1 + 1/2·… of a Taylor series, not RK4); then ``h += N_w hs`` clipped to ``±h_max``.
     4. ω clipped to ``±rate_max``.
+
+    ``true_rk4``: step 3 by true RK4 instead (the derivative at each stage's ω and ``h(t) = h + N_w t``; the
+    ablation's switch, docs/results.md).
 
     Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m). Returns
     ``(q⁻, ω⁻, h⁻)``.
@@ -398,8 +421,21 @@ def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: 
     N_gg = _kernels.gravity_gradient(z, J, omega_o)
     wn = np.array(w, dtype=float)
     hn = np.array(h, dtype=float)
+    tau = N_m - N_w + N_gg
+
+    def wdot(x: np.ndarray, hx: np.ndarray) -> np.ndarray:
+        return Jinv @ (tau - np.cross(x, J @ x + hx))
+
     for _ in range(substeps):
-        F0 = Jinv @ (N_m - N_w - np.cross(wn, J @ wn + hn) + N_gg)
+        if true_rk4:
+            a1 = wdot(wn, hn)
+            a2 = wdot(wn + 0.5 * hs * a1, hn + 0.5 * hs * N_w)
+            a3 = wdot(wn + 0.5 * hs * a2, hn + 0.5 * hs * N_w)
+            a4 = wdot(wn + hs * a3, hn + hs * N_w)
+            wn = wn + hs / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            hn = np.clip(hn + N_w * hs, -h_max, h_max)
+            continue
+        F0 = wdot(wn, hn)
         k1 = hs * F0
         k2 = hs * (F0 + 0.5 * k1)
         k3 = hs * (F0 + 0.5 * k2)
