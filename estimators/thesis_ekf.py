@@ -419,29 +419,42 @@ def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: 
     qn = qn / math.sqrt(float(qn @ qn))
     z = _kernels._dcm(qn)[:, 2].copy()
     N_gg = _kernels.gravity_gradient(z, J, omega_o)
-    wn = np.array(w, dtype=float)
-    hn = np.array(h, dtype=float)
-    tau = N_m - N_w + N_gg
+    tau = [float(N_m[i] - N_w[i] + N_gg[i]) for i in range(3)]
+    Jl = J.tolist()
+    Jil = Jinv.tolist()
+    nw = [float(N_w[i]) for i in range(3)]
 
-    def wdot(x: np.ndarray, hx: np.ndarray) -> np.ndarray:
-        return Jinv @ (tau - np.cross(x, J @ x + hx))
+    def wdot(x: list[float], hx: list[float]) -> list[float]:
+        # J⁻¹(τ − ω × (Jω + h)), plain floats (np.cross on 3-vectors costs ~25 µs, DESIGN.md)
+        H = [Jl[i][0] * x[0] + Jl[i][1] * x[1] + Jl[i][2] * x[2] + hx[i] for i in range(3)]
+        r = (tau[0] - (x[1] * H[2] - x[2] * H[1]), tau[1] - (x[2] * H[0] - x[0] * H[2]),
+             tau[2] - (x[0] * H[1] - x[1] * H[0]))
+        return [Jil[i][0] * r[0] + Jil[i][1] * r[1] + Jil[i][2] * r[2] for i in range(3)]
 
+    wl = [float(v) for v in w]
+    hl = [float(v) for v in h]
     for _ in range(substeps):
         if true_rk4:
-            a1 = wdot(wn, hn)
-            a2 = wdot(wn + 0.5 * hs * a1, hn + 0.5 * hs * N_w)
-            a3 = wdot(wn + 0.5 * hs * a2, hn + 0.5 * hs * N_w)
-            a4 = wdot(wn + hs * a3, hn + hs * N_w)
-            wn = wn + hs / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            hn = np.clip(hn + N_w * hs, -h_max, h_max)
-            continue
-        F0 = wdot(wn, hn)
-        k1 = hs * F0
-        k2 = hs * (F0 + 0.5 * k1)
-        k3 = hs * (F0 + 0.5 * k2)
-        k4 = hs * (F0 + k3)
-        wn = wn + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
-        hn = np.clip(hn + N_w * hs, -h_max, h_max)
+            hm = [hl[i] + 0.5 * hs * nw[i] for i in range(3)]
+            he = [hl[i] + hs * nw[i] for i in range(3)]
+            a1 = wdot(wl, hl)
+            a2 = wdot([wl[i] + 0.5 * hs * a1[i] for i in range(3)], hm)
+            a3 = wdot([wl[i] + 0.5 * hs * a2[i] for i in range(3)], hm)
+            a4 = wdot([wl[i] + hs * a3[i] for i in range(3)], he)
+            wl = [wl[i] + hs / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i]) for i in range(3)]
+        else:
+            F0 = wdot(wl, hl)
+            new = []
+            for i in range(3):
+                k1 = hs * F0[i]
+                k2 = hs * (F0[i] + 0.5 * k1)
+                k3 = hs * (F0[i] + 0.5 * k2)
+                k4 = hs * (F0[i] + k3)
+                new.append(wl[i] + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0)
+            wl = new
+        hl = [min(max(hl[i] + nw[i] * hs, -h_max), h_max) for i in range(3)]
+    wn = np.array(wl)
+    hn = np.array(hl)
     return qn, np.clip(wn, -rate_max, rate_max), hn
 
 

@@ -93,7 +93,7 @@ def _rotating_orc(t_s: np.ndarray, omega_o: np.ndarray) -> np.ndarray:
     c, s = np.cos(ang), np.sin(ang)
     A = np.zeros((t_s.size, 3, 3))
     # Ȧ = −[ω×] A with ω = [0, −ω_o, 0]: a rotation about y of the ORC by −angle (passive)
-    A[:, 0, 0], A[:, 0, 2], A[:, 1, 1], A[:, 2, 0], A[:, 2, 2] = c, -s, 1.0, s, c
+    A[:, 0, 0], A[:, 0, 2], A[:, 1, 1], A[:, 2, 0], A[:, 2, 2] = c, s, 1.0, -s, c
     return A
 
 
