@@ -251,6 +251,71 @@ def world_table(estimators: list[str], faults: tuple[str, ...] = FAULTS) -> pd.D
     return pd.DataFrame(rows)
 
 
+# ------------------------------------------------------------------------------------------ gtsam's EqF data
+EQF_P0_ATT_DEG = 10.0  # initial attitude σ of both filters (the truth starts within 1° of the identity)
+EQF_P0_BIAS_RAD_S = 0.01  # initial bias σ of both (the true bias is [4, 8, 1.9]e-3 rad/s)
+EQF_P0_CAL_RAD = 1.0  # the EqF's initial calibration σ (the true calibration is a 38° rotation)
+EQF_BURN_IN_S = 10.0  # errors are quoted after this
+
+
+def eqf_telemetry() -> Telemetry:
+    """gtsam's ``Data/EqFdata.csv`` through :func:`testbed.telemetry_import.from_eqf_csv`."""
+    import os
+
+    import gtsam
+
+    from testbed.telemetry_import import from_eqf_csv
+
+    return from_eqf_csv(os.path.join(os.path.dirname(gtsam.__file__), "Data", "EqFdata.csv"))
+
+
+def run_eqf(tel: Telemetry) -> np.ndarray:
+    """The equivariant filter of gtsam's example ``gtsam/examples/EqF.py`` (Fornasier et al. 2022), imported from
+    the installed package (not copied), on the same telemetry: one calibration state (sensor 0), two sensors,
+    gyro σ and bias walk from the file, propagation with the previous gyro sample, then the updates of the step.
+    Returns its ``q_bo`` (N, 4) (``A_bo = Rᵀ`` of its ``R``)."""
+    from gtsam.examples import EqF as eqf
+
+    from testbed.attitude import dcm_to_quat
+
+    sw, sb = tel.meta["gyro_sigma_rad_s"], tel.meta["gyro_bias_walk_rad_s_sqrt_s"]
+    f = eqf.EqF(np.diag([math.radians(EQF_P0_ATT_DEG) ** 2] * 3 + [EQF_P0_BIAS_RAD_S**2] * 3
+                        + [EQF_P0_CAL_RAD**2] * 3), 1, 2)
+    Su = np.diag([sw**2] * 3 + [sb**2] * 3)
+    R0 = np.eye(3) * tel.meta["sigma"]["sun_fine"] ** 2
+    R1 = np.eye(3) * tel.meta["sigma"]["mag"] ** 2
+    out = np.empty((tel.n_steps, 4))
+    for k in range(tel.n_steps):
+        if k > 0:
+            f.propagation(eqf.Input(tel["gyro"][k - 1].copy(), Su), tel.dt_s)
+        if tel["valid_sun_fine"][k]:
+            f.update(eqf.Measurement(tel["eqf_y0_sensor"][k].copy(), tel["ref_sun_o"][k].copy(), R0, 0))
+        if tel["valid_mag"][k]:
+            f.update(eqf.Measurement(tel["meas_mag"][k].copy(), tel["ref_mag_o"][k].copy(), R1, -1))
+        out[k] = dcm_to_quat(f.stateEstimate().R.matrix().T)
+    return out
+
+
+def eqf_comparison(estimators: tuple[str, ...] = ("mekf", "mekf-huber", "mekf-cauchy")) -> pd.DataFrame:
+    """Attitude error (after :data:`EQF_BURN_IN_S`) of the gyro-form estimators and of gtsam's EqF on its data."""
+    tel = eqf_telemetry()
+    P0 = np.diag([math.radians(EQF_P0_ATT_DEG) ** 2] * 3 + [EQF_P0_BIAS_RAD_S**2] * 3)
+    after = tel["t_s"] >= tel["t_s"][0] + EQF_BURN_IN_S
+    rows = []
+    for name in estimators:
+        est = make(name, model="gyro", gyro_sigma_rad_s=tel.meta["gyro_sigma_rad_s"],
+                   gyro_bias_walk_rad_s_sqrt_s=tel.meta["gyro_bias_walk_rad_s_sqrt_s"],
+                   gyro_bias_sigma0_rad_s=EQF_P0_BIAS_RAD_S)
+        rows.append((name + " (known calibration)", replay_external(tel, est, P0=P0).q_bo))
+    rows.append(("gtsam EqF (estimates the calibration)", run_eqf(tel)))
+    out = []
+    for name, q in rows:
+        err = M.attitude_error_deg(tel["q_bo"], q)
+        out.append({"filter": name, "rms_deg": float(np.sqrt(np.mean(err[after] ** 2))),
+                    "median_deg": float(np.median(err[after])), "p95_deg": float(np.percentile(err[after], 95))})
+    return pd.DataFrame(out)
+
+
 def _md(df: pd.DataFrame, digits: int = 3) -> str:
     """Markdown table, floats to ``digits`` decimals (small ones in scientific notation)."""
     from studies.estimator_vs_anomaly import to_markdown
@@ -269,10 +334,17 @@ def main(argv: list[str] | None = None) -> dict[str, pd.DataFrame]:
     p.add_argument("--faults", default=",".join(FAULTS))
     p.add_argument("--seed", type=int, default=0, help="seed of our preset's telemetry in the ablation")
     p.add_argument("--no-ablation", action="store_true")
+    p.add_argument("--eqf-only", action="store_true", help="only the gtsam EqF data comparison")
     p.add_argument("--out", type=Path, default=Path("out/author_telemetry"))
     args = p.parse_args(argv)
     faults = tuple(args.faults.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
+    eqf = eqf_comparison()
+    t_eqf = (f"## gtsam's EqF data (Fornasier et al. 2022; 12,001 steps at 200 Hz), error after {EQF_BURN_IN_S:g} s "
+             "(deg)\n\n" + _md(eqf, 3) + "\n")
+    print(t_eqf, flush=True)
+    if args.eqf_only:
+        return {"eqf": eqf}
     rep_rows = []
     for fault in faults:
         r = reproduction(load(fault))
@@ -288,7 +360,8 @@ def main(argv: list[str] | None = None) -> dict[str, pd.DataFrame]:
     piv.columns = [f"{m.replace('_deg', '')} {f}" for m, f in piv.columns]
     t2 = "## The author's world, our estimators (deg)\n\n" + _md(piv.reset_index(), 3) + "\n"
     print(t2, flush=True)
-    text += "\n" + t2
+    text += "\n" + t2 + "\n" + t_eqf
+    out["eqf"] = eqf
     if not args.no_ablation:
         abl = ablation(load("None"), seed=args.seed)
         out["ablation"] = abl
