@@ -120,3 +120,87 @@ def test_detection_report_has_every_metric():
     for key in ("precision", "recall", "f1", "mcc", "auc_pr", "precision_e", "recall_e", "f05_e",
                 "delay_median_s", "delay_p95_s", "false_alarms_per_h"):
         assert key in rep
+
+
+# ---------------------------------------------------------------------------------------------- telemeval oracle
+# telemeval 0.3.4 (ESA-ADB's event-wise metrics, an outside implementation) on the same sequences, exported in the
+# ESA-ADB layout by fdir.export. Its module docstring states its semantics; against ours:
+# * recall: identical definition (an event is detected if any flagged step lies in it) → equal to round-off;
+# * precision: telemeval's is run-based, true alarm runs / all alarm runs, with no false-positive-time
+#   correction; ours is TP_e/(TP_e + FP_e)·(1 − t_FP/t_nominal) with TP_e counted over *true events*. Our
+#   ``precision_uncorrected`` therefore equals telemeval's exactly unless one alarm run spans several events
+#   or one event is hit by several runs (then the counts TP_e and "true alarm runs" differ) — the test
+#   asserts equality where that cannot happen and the stated inequality where it does;
+# * F0.5 follows from P and R with the same formula.
+import telemeval  # noqa: E402 - a test extra (pyproject.toml); imported, never skipped
+
+
+def _telemeval_scores(y_true, y_pred):
+    from fdir.export import to_esa_adb
+
+    tables = to_esa_adb(y_true, y_pred, np.arange(len(y_true), dtype=float))
+    inputs = telemeval.build_metric_inputs(tables["labels"], tables["predictions"])
+    return telemeval.score_event_wise(inputs, beta=0.5)
+
+
+def _one_to_one(y_true, y_pred):
+    """Every alarm run hits at most one event and every event is hit by at most one alarm run."""
+    t_ev = metrics.event_bounds(y_true)
+    p_ev = metrics.event_bounds(y_pred)
+    # an alarm run hits an event when their step ranges overlap (every step of a run is flagged)
+    hits = np.array([[min(b, d) > max(a, c) for c, d in p_ev] for a, b in t_ev], dtype=bool).reshape(
+        len(t_ev), len(p_ev))
+    return bool(np.all(hits.sum(axis=0) <= 1) and np.all(hits.sum(axis=1) <= 1))
+
+
+def test_telemeval_oracle_on_the_hand_case():
+    tm = _telemeval_scores(Y_TRUE, Y_PRED)
+    ev = metrics.eventwise(Y_TRUE, Y_PRED)
+    assert tm["total_events"] == ev["n_events"] == 2
+    assert tm["event_wise_recall"] == pytest.approx(ev["recall"], abs=EXACT)
+    assert tm["event_wise_precision"] == pytest.approx(ev["precision_uncorrected"], abs=EXACT)
+    assert tm["false_alarms"] == ev["fp_e"]
+    # the ESA correction (1 − t_FP/t_nominal) is ours only: 1 false step of 7 nominal
+    assert ev["precision"] == pytest.approx(ev["precision_uncorrected"] * (1 - 1 / 7), abs=EXACT)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.booleans(), min_size=2, max_size=80), st.lists(st.booleans(), min_size=2, max_size=80))
+def test_telemeval_oracle_on_random_sequences(a, b):
+    n = min(len(a), len(b))
+    y_true, y_pred = np.array(a[:n]), np.array(b[:n])
+    tm = _telemeval_scores(y_true, y_pred)
+    ev = metrics.eventwise(y_true, y_pred)
+    assert tm["total_events"] == ev["n_events"]
+    if ev["n_events"]:
+        assert tm["event_wise_recall"] == pytest.approx(ev["recall"], abs=EXACT)
+    assert tm["false_alarms"] == ev["fp_e"]  # alarm runs hitting no event: the same count in both
+    if tm["predicted_alarms"]:
+        # the whole difference in precision is the true-positive count (see above): both are that count over
+        # itself plus the same false-alarm count
+        t_a = tm["true_alarms"]
+        assert tm["event_wise_precision"] == pytest.approx(t_a / (t_a + ev["fp_e"]), abs=EXACT)
+        assert ev["precision_uncorrected"] == pytest.approx(ev["tp_e"] / (ev["tp_e"] + ev["fp_e"]), abs=EXACT)
+        if _one_to_one(y_true, y_pred):
+            assert t_a == ev["tp_e"]
+            assert tm["event_wise_precision"] == pytest.approx(ev["precision_uncorrected"], abs=EXACT)
+            assert tm["event_wise_fbeta"] == pytest.approx(
+                metrics.f_beta(ev["precision_uncorrected"], ev["recall"], 0.5), abs=EXACT)
+
+
+def test_esa_adb_export_layout(tmp_path):
+    from fdir.export import to_esa_adb, write_esa_adb
+
+    y = np.array([0, 1, 1, 0, 1, 1, 1, 0], dtype=bool)
+    run = np.array([0, 0, 0, 0, 0, 1, 1, 1])  # the run boundary splits the second event
+    tables = to_esa_adb({"mag": y}, {"mag": y}, np.arange(8.0), run_ids=run)
+    lab = tables["labels"]
+    assert list(lab.columns) == ["ID", "Channel", "StartTime", "EndTime"]
+    assert len(lab) == 3 and list(tables["anomaly_types"]["Length"]) == ["Subsequence", "Point", "Subsequence"]
+    assert lab["EndTime"].iloc[0] == "2017-06-20T15:30:16.000000Z"  # inclusive: the last labelled step (t = 2 s)
+    out = write_esa_adb(tmp_path / "adb", tables)
+    back = telemeval.validate_labels(__import__("pandas").read_csv(out / "labels.csv"))
+    assert len(back) == 3
+    assert (out / "predictions" / "mag.csv").exists()
+    with pytest.raises(ValueError, match="mag"):
+        to_esa_adb({"mag": y[:5]}, {"mag": y}, np.arange(8.0))
