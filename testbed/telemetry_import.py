@@ -488,6 +488,10 @@ def from_author(source: str | Path | Mapping[str, Any]) -> Telemetry:
             "dipole_lost_fraction": lost,
             "initial": {"t_s": 0.0, "q_bo": [0.0, 0.0, 1.0, 0.0], "omega_bi_b": [0.0, wo, 0.0]},
             "labels": {fault: {"target": "", "kind": "author"}}}
+    if "author_metric_mean_deg" in am:  # the mean of the author's own per-step metric (trimmed copies)
+        meta["author_metric_mean_deg"] = float(am["author_metric_mean_deg"])
+    elif "author_metric_deg" in arrays:
+        meta["author_metric_mean_deg"] = float(np.mean(arrays["author_metric_deg"]))
     return from_arrays(arrays, meta)
 
 

@@ -60,7 +60,8 @@ def replays():
 def test_ekf_author_reproduces_the_author_metric_and_prior(replays, fault):
     tel, h = replays[fault]
     author = float(np.mean(M.estimation_metric_deg(tel["q_bo"], tel["author_q_prior"])))
-    assert abs(author - tel.meta.get("author_metric_mean_deg", author)) < 1e-9  # the file's own figure
+    # the metric recomputed from the saved prior is the author's own figure (its README §5: ≤ 7e-11° per step)
+    assert abs(author - tel.meta["author_metric_mean_deg"]) < 1e-9
     ours = float(np.mean(M.estimation_metric_deg(tel["q_bo"], h.q_bo)))
     assert abs(ours - author) < ROUND_OFF_DEG, (ours, author)
     assert abs(ours - author) < 0.05 * author  # the 5 %

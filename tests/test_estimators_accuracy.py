@@ -4,7 +4,8 @@ gyro + star-tracker variant), and the pure-Python backend against the compiled o
 Figures measured when these bounds were set (5 seeds, one orbit, thesis preset; docs/estimators.md):
 MEKF attitude error RMS (after 120 s) 0.13–0.19° sunlit and 0.30–0.41° in eclipse per seed; NEES band
 fraction 0.54 (below 0.46, above 0.00; one seed alone 0.85–0.90), ANEES 0.60; NIS in band 0.95–0.96 for every
-sensor; MEKF-GM band 0.74, ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1. Matched
+sensor; MEKF-GM band 0.74, ANEES 0.81; thesis EKF (thesis tuning) estimation metric 0.15° over orbit 1
+(ekf-author on the author's telemetry: 2.3217°, the author's own figure to 1e-13°). Matched
 model (aerodynamics off, onboard IGRF degree 13, thesis inertia; 10 seeds) with honest Q: NEES band fraction
 0.98, ANEES 1.04.
 """
@@ -133,14 +134,25 @@ def test_mekf_consistent_when_the_model_matches_the_truth(matched_runs):
 
 
 def test_thesis_ekf_estimation_metric(thesis_runs):
+    # The thesis's 2.32° (orbit 1, no fault) is reproduced, not bounded: the thesis EKF configured as its
+    # author's code runs (``ekf-author``) on the author's own telemetry (tests/data/author/) gives the author's
+    # metric to round-off (1e-9°: see tests/test_author_telemetry.py for the reason and the step-by-step check),
+    # hence the thesis's figure to its two decimals.
+    from studies.author_telemetry import load, replay_external
+
+    author = load("None")
+    h_a = replay_external(author, make("ekf-author"))
+    reproduced = float(np.mean(M.estimation_metric_deg(author["q_bo"], h_a.q_bo)))
+    assert abs(reproduced - author.meta["author_metric_mean_deg"]) < 1e-9, reproduced
+    assert round(reproduced, 2) == 2.32
+    # On the testbed's preset the same filter with the thesis's text (chained updates, true RK4, posterior)
+    # measures 0.15°; docs/results.md's ablation attributes the difference to the author's last-valid update.
+    # Here: it must run the preset orbit without diverging and beat the author's configuration on the author's
+    # own data's figure (it fuses every sensor of a step instead of the last one).
     tel = thesis_runs[0]
     h = run(tel, make("ekf-thesis"), rng=np.random.default_rng(100))
     metric = float(np.mean(M.estimation_metric_deg(tel["q_bo"], h.q_bo)))
-    # The thesis reports 2.32° for orbit 1. This implementation (thesis text with its errata fixed: true RK4,
-    # corrected gyroscopic term, rate reference per mode, consistent geometry) measures 0.15°: far better than
-    # the author's code, so the issue's lower bound (1.16°) is not met and is not tuned toward; the upper
-    # bound (twice the thesis figure) holds.
-    assert metric < 2 * 2.32, metric
+    assert metric < reproduced, metric
     assert not M.diverged(M.attitude_error_deg(tel["q_bo"], h.q_bo), tel.dt_s, h.q_bo)
 
 
