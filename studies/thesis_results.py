@@ -63,16 +63,52 @@ LEARNED_ISOLATORS = ("dt", "rf", "svm")
 
 _GEOM = ("the author's geometry reflected on 4–5 % of the steps, the testbed's (SCENARIO.md, field of view "
          "checked) on ~0.5 % (one ~30 s event per orbit, at sunrise)")
-_QUIRKS = "the author's code had a noise-free fine sun sensor, mixed nT/T field units and its own EKF code"
+#: What the thesis's nominal 2.32° is made of, measured by the ablation of ``python -m studies.author_telemetry``
+#: (docs/results.md, "Ablation"; rows of :data:`ABLATION` below): on the author's own telemetry our filter
+#: configured as the author's code (``ekf-author``) reproduces 2.3217°, the thesis text's filter gives 0.305°.
+_QUIRKS = ("measured on the author's own telemetry: the thesis text's filter gives 0.305°, the author's "
+           "non-chaining update alone (only the last valid sensor of a step counts) 2.585°, every other difference "
+           "together < 0.1° (table: ABLATION, docs/results.md)")
+#: (difference, effect on ekf-thesis replayed on the author's None run, effect on ekf-author on our preset) in
+#: degrees of the orbit-1 estimation metric, from ``python -m studies.author_telemetry`` (2026-12-16, seed 0).
+#: This table replaces the earlier "quirks" explanations; rerun the study to refresh it.
+ABLATION: list[tuple[str, str, str]] = [
+    ("baseline (metric)", "0.305 (ekf-thesis on the author's data)", "8.408 (ekf-author on the preset)"),
+    ("sequential updates: last valid only / chained", "+2.281", "−8.256"),
+    ("R = 0.5 I / σ² I (both filters switched)", "+1.908", "+69.586 (diverges)"),
+    ("metric on the prior / posterior", "+0.004", "−0.007"),
+    ("model update: the author's / ours", "−0.076", "−6.133"),
+    ("  of it: Algorithm 4.2's ω integrator", "−0.076", "−4.033"),
+    ("  of it: the filter's own wheel momentum", "−0.016", "+0.002"),
+    ("Φ with T³F³/3 / without", "+1e-7", "−9e-6"),
+    ("measurements raw / normalised", "−0.021", "−8e-13"),
+    ("fine sun noise-free / σ = 1e-3 (telemetry)", "−1e-4", "−0.002"),
+    ("fields of view hemispherical / the preset's (telemetry)", "+0.054", "0.000"),
+    ("earth sensor zenith / nadir (telemetry)", "0 (exact)", "0 (exact)"),
+    ("every option together", "+2.017 (= 2.322, ekf-author)", "−8.254 (= 0.154, ekf-thesis)"),
+    ("the author's controller", "not switchable on recorded telemetry", "not implemented in the testbed"),
+]
+
+
+def ablation_markdown() -> str:
+    """:data:`ABLATION` as a Markdown table (what explains the thesis's 2.32°)."""
+    from studies.estimator_vs_anomaly import to_markdown
+
+    return to_markdown(pd.DataFrame(ABLATION, columns=["difference (author / ours)",
+                                                       "ekf-thesis on the author's telemetry",
+                                                       "ekf-author on the testbed preset"]), index=False)
+
 #: (case, pipeline, metric column, thesis value, where/why the testbed differs)
 THESIS: list[tuple[str, str, str, str, str]] = [
     ("nominal", "ekf", "estimation_metric_mean_deg", "2.32",
-     f"same filter and tuning (R = 0.5 I, Q of the author's code); {_QUIRKS}; the testbed's truth and onboard "
-     "models are consistent (SI units), so the nominal error is set by the sensors' noise"),
+     f"same filter and tuning (R = 0.5 I, Q of the author's code); {_QUIRKS}"),
     ("reflection", "ekf", "estimation_metric_mean_deg", "15.94", _GEOM + "; the mean over the orbit scales with it"),
     ("panel_dipole", "ekf", "estimation_metric_mean_deg", "7.50",
      "in SI units the dipole field at the magnetometer is ~95 nT (0.1–0.2°, below the 0.57° noise); the thesis's "
-     "large effect came from its nT/T unit mix; the testbed's effect is mostly the unmodelled torque"),
+     "large effect came from its nT/T unit mix (44° median magnetometer error while lit, its telemetry); the "
+     "testbed's effect is mostly the unmodelled torque. On the author's dipole telemetry ekf-author reproduces "
+     "7.497°; filters that fuse every sensor give 23–58° there: the author's last-valid update drops the "
+     "corrupted magnetometer whenever a sun sensor is valid"),
     ("moon_horizon", "ekf", "estimation_metric_mean_deg", "2.52 (author's code)",
      "tangent-cone limb instead of the thesis's disc projection; active on < 1 % of steps in both: no real effect"),
     ("wheel_failure", "ekf", "estimation_metric_mean_deg", "35.2 (author's code)",
@@ -162,8 +198,10 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     header = (f"## Thesis results chapter on the testbed (thesis EKF): {orbits:g} orbit(s) from t0 + "
               f"{args.start_s:g} s, seeds 0–{seeds - 1}, {len(df)} runs, {wall:.0f} s wall on {args.jobs} "
               f"worker(s) (training {t_train:.0f} s, {train_seeds} training seed(s) from 10,000)\n\n"
-              f"Versions: {fc.versions_line()}. The thesis's numbers come from its author's code with its quirks "
-              "(SCENARIO.md): they are a reference, and the testbed is not tuned to hit them.\n\n"
+              f"Versions: {fc.versions_line()}. The thesis's numbers come from its author's code: they are a "
+              "reference, and the testbed is not tuned to hit them. What separates its nominal 2.32° from the "
+              "testbed's, measured on the author's own telemetry (`python -m studies.author_telemetry`):\n\n"
+              + ablation_markdown() + "\n\n"
               "### The thesis's figures beside the testbed's\n\n" + comp_md)
     text = header + "\n" + fc.sections(df, cases, pipes, TABLES)
     fc.write_outputs(df, args.out, text)
