@@ -105,3 +105,10 @@ def test_thesis_ekf_last_valid_is_the_dominant_difference(replays):
     # 0.2–0.7°, and R = 0.5 I over-weights the model), and switching the one behaviour moves most of the way
     assert m_ours < 0.5 * m_author, (m_ours, m_author)
     assert m_last - m_ours > 0.5 * (m_author - m_ours), (m_ours, m_last, m_author)
+    # the ablation table the thesis-results study prints (studies.thesis_results.ABLATION, from
+    # `python -m studies.author_telemetry`) matches the code to its printed precision (3 decimals)
+    from studies.thesis_results import ABLATION
+
+    rows = {r[0]: r[1] for r in ABLATION}
+    assert abs(float(rows["baseline (metric)"].split()[0]) - m_ours) < 5e-4
+    assert abs(float(rows["sequential updates: last valid only / chained"]) - (m_last - m_ours)) < 5e-4
