@@ -136,6 +136,8 @@ class ReplayInputs:
         self._tau_b = ro((np.asarray(a["wheel_torque_cmd"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._h_b = ro((np.asarray(a["wheel_h_meas"][sl], dtype=float)[:, None, :] @ axes)[:, 0, :])
         self._dip = ro(a["dipole_cmd_b"][sl])
+        # a commanded magnetic torque (outside telemetry whose actuator model is a torque: telemetry_import)
+        self._tau_m = ro(a["magnetic_torque_cmd_b"][sl]) if "magnetic_torque_cmd_b" in a else None
         self._c0, self._c1 = c0, c1
 
     def measurements(self, k: int) -> Measurements:
@@ -163,7 +165,8 @@ class ReplayInputs:
         if not self._c0 <= k < self._c1:
             self._load(k)
         i = k - self._c0
-        return Controls(self._tau_b[i], self._dip[i], self._h_b[i])
+        tau_m = self._tau_m
+        return Controls(self._tau_b[i], self._dip[i], self._h_b[i], None if tau_m is None else tau_m[i])
 
     def initial_controls(self) -> Controls:
         """The controls the first step ``start`` receives: zeros at step 0 (nothing commanded before), else
