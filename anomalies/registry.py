@@ -21,6 +21,7 @@ from anomalies.generic import (
 )
 from anomalies.physical import MoonOnHorizon, PanelDipole, Reflection
 from anomalies.wheels import WheelFailure, WheelOscillation, WheelRamp
+from testbed.plugins import GROUPS, Registry, load_entry_points
 from testbed.scenario import AnomalySpec, Scenario
 
 __all__ = ["ANOMALIES", "from_scenario", "from_spec", "make"]
@@ -33,6 +34,10 @@ ANOMALIES: dict[str, type[Anomaly]] = {
         InvertedPolarity,
     )
 }
+# installed packages add anomalies through entry points (testbed.plugins), loaded on the registry's first use:
+# ``ANOMALIES[cls.name] = cls`` in the module (or callable) an entry point of this group names
+ENTRY_POINT_GROUP = GROUPS["anomalies"]
+ANOMALIES = Registry(ANOMALIES, loader=lambda: load_entry_points(ENTRY_POINT_GROUP), group=ENTRY_POINT_GROUP)
 
 
 def _coerce(cls: type[Anomaly], key: str, value: Any) -> Any:

@@ -27,17 +27,17 @@ name                      what it is
 
 from __future__ import annotations
 
+import importlib
+import sys
+import types
 from collections.abc import Callable
 from typing import Any
 
-from estimators._base import UPDATE_ORDER, EstimatorBase, clone, usable_directions
-from estimators._kernels import tangent_nis
-from estimators.mekf import MEKF
-from estimators.robust_mekf import RobustMEKF
-from estimators.run import EstimateHistory, run
-from estimators.thesis_ekf import ThesisEKF
+from testbed.plugins import GROUPS, Registry, load_entry_points
 
 __all__ = [
+    "BUILTIN_NAMES",
+    "ENTRY_POINT_GROUP",
     "ESTIMATORS",
     "MEKF",
     "UPDATE_ORDER",
@@ -47,6 +47,7 @@ __all__ = [
     "ThesisEKF",
     "clone",
     "make",
+    "names",
     "register",
     "run",
     "tangent_nis",
@@ -55,20 +56,56 @@ __all__ = [
 
 Factory = Callable[[], Any] | tuple[type, dict[str, Any]]
 
-ESTIMATORS: dict[str, Factory] = {
-    "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
-    "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
-    "mekf": (MEKF, {}),
-    # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
-    # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)
-    "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
-    "mekf-huber": (RobustMEKF, {"loss": "huber"}),
-    "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+#: Entry-point group through which installed packages register estimators (``testbed.plugins``).
+ENTRY_POINT_GROUP = GROUPS["estimators"]
+
+#: The built-in names, known without importing any estimator module (numba, filterpy, gtsam): ``--help`` lists
+#: them. ``tests/test_common.py`` checks that they are exactly the built-in entries of :data:`ESTIMATORS`.
+BUILTIN_NAMES = ("ekf-thesis", "ekf-matched", "mekf", "mekf-gm", "mekf-huber", "mekf-cauchy", "fg-l2", "fg-huber",
+                 "fg-cauchy", "fg-gnc", "fg-batch-huber")
+
+# The public classes and functions, imported on first use (so that ``import estimators`` stays cheap).
+_LAZY = {
+    "UPDATE_ORDER": "estimators._base", "EstimatorBase": "estimators._base", "clone": "estimators._base",
+    "usable_directions": "estimators._base", "tangent_nis": "estimators._kernels", "MEKF": "estimators.mekf",
+    "RobustMEKF": "estimators.robust_mekf", "EstimateHistory": "estimators.run", "run": "estimators.run",
+    "ThesisEKF": "estimators.thesis_ekf",
 }
 
-from estimators.factor_graph import FACTOR_GRAPH_CONFIGS  # noqa: E402 - after the filters it builds on
 
-ESTIMATORS.update(FACTOR_GRAPH_CONFIGS)
+def _builtins() -> dict[str, Factory]:
+    from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
+    from estimators.mekf import MEKF
+    from estimators.robust_mekf import RobustMEKF
+    from estimators.thesis_ekf import ThesisEKF
+
+    return {
+        "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
+        "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
+        "mekf": (MEKF, {}),
+        # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
+        # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)
+        "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
+        "mekf-huber": (RobustMEKF, {"loss": "huber"}),
+        "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+        **FACTOR_GRAPH_CONFIGS,
+    }
+
+
+def _load() -> None:
+    """First use of the registry: the built-in entries (not replacing a plug-in's), then the entry points."""
+    for name, factory in _builtins().items():
+        dict.setdefault(ESTIMATORS, name, factory)
+    load_entry_points(ENTRY_POINT_GROUP)
+
+
+#: name -> factory (a zero-argument callable or a ``(class, kwargs)`` pair); filled on first use.
+ESTIMATORS: Registry = Registry(loader=_load, group=ENTRY_POINT_GROUP)
+
+
+def names() -> list[str]:
+    """The registered names without loading anything new: built-ins, then whatever is registered already."""
+    return [*BUILTIN_NAMES, *(n for n in ESTIMATORS.builtin_names() if n not in BUILTIN_NAMES)]
 
 
 def register(name: str, factory: Factory, replace: bool = False) -> None:
@@ -95,3 +132,27 @@ def make(name: str, **overrides: Any) -> Any:
     if overrides:
         est.set_params(**overrides)
     return est
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        setattr(sys.modules[__name__], name, value)
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
+
+
+class _Package(types.ModuleType):
+    """Keeps ``estimators.run`` the replay function when the submodule ``estimators.run`` gets imported."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "run" and isinstance(value, types.ModuleType):
+            value = value.run
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -35,6 +35,7 @@ from fdir.isolators import (
     SVMIsolator,
 )
 from fdir.recovery import Combination, Ignore, NoRecovery, Reset, Top2
+from testbed.plugins import GROUPS, Registry, load_entry_points
 
 __all__ = ["DETECTORS", "FEATURE_BLOCKS", "ISOLATORS", "RECOVERY_POLICIES", "REFERENCE", "make"]
 
@@ -64,6 +65,10 @@ ISOLATORS: dict[str, Callable[..., Any]] = {
     "simulated": SimulatedIsolator,
     "perfect": PerfectIsolator,
 }
+
+# installed packages add detectors and isolators through entry points (testbed.plugins), loaded on first use
+DETECTORS = Registry(DETECTORS, loader=partial(load_entry_points, GROUPS["detectors"]), group=GROUPS["detectors"])
+ISOLATORS = Registry(ISOLATORS, loader=partial(load_entry_points, GROUPS["isolators"]), group=GROUPS["isolators"])
 
 RECOVERY_POLICIES: dict[str, Callable[..., Any]] = {
     "none": NoRecovery,

@@ -7,7 +7,7 @@ from testbed.runner import Cell, PipelineSpec, StudyError, collect, run_study
 from tests.study_helpers import evaluate, short_scenario, simulate_cell
 
 PIPES = [PipelineSpec("x1", {"scale": 1.0}), PipelineSpec("x2", {"scale": 2.0})]
-TIMING = ("wall_s", "cpu_us_per_step", "versions", "traceback")
+TIMING = ("wall_s", "cpu_s", "cpu_us_per_step", "versions", "traceback")
 
 
 def cells(n=3):
