@@ -2,8 +2,8 @@
 
 The FDIR studies (:mod:`studies.exclusion_vs_robust`, :mod:`studies.thesis_results`,
 :mod:`studies.generic_vs_practical`, :mod:`studies.closed_loop`) run on the same runner as
-:mod:`studies.estimator_vs_anomaly` and reuse its grid (``CASES``, ``build_cells``, ``simulate_cell``) and table
-helpers. This module adds:
+:mod:`studies.estimator_vs_anomaly` and share its grid (``CASES``, ``build_cells``, ``simulate_cell``) and table
+helpers through :mod:`studies._common`. This module adds:
 
 * **models** — a labelled database built with :func:`fdir.dataset.build` (training seeds 10,000 + i, disjoint
   from the evaluation seeds 0, 1, …) and components fitted with :func:`fdir.train.fit_component` on a subset
@@ -31,7 +31,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from studies.estimator_vs_anomaly import BURN_IN_S, _window, save_series
+from studies import _common as sc
+from studies._common import BURN_IN_S, save_series, sections, to_markdown, write_outputs  # noqa: F401 - re-exported
+from studies._common import window as _window
 from testbed import metrics
 from testbed.runner import Cell, PipelineSpec, StudyError
 from testbed.scenario import Scenario
@@ -192,11 +194,31 @@ def load_models(path: str | Path) -> dict[str, Any]:
 def make_spec(name: str, estimator: str, detector: str | None = None, isolator: str | None = None,
               recovery: str | None = None, models: Path | str | None = None, accuracy: float | None = None,
               **extra: Any) -> PipelineSpec:
-    """A pipeline specification (``params`` recorded in every result row)."""
+    """A pipeline specification: ``params`` (recorded in every result row, hashed into its result key) hold the
+    names and the full configuration of each part: the estimator's class and parameters, the detector's, isolator's
+    and recovery policy's registry entries (class and preset arguments) and a content hash of the model file."""
     p: dict[str, Any] = {"estimator": estimator, "detector": detector, "isolator": isolator,
                          "recovery": recovery, "models": str(models) if models else None, "accuracy": accuracy}
     p.update(extra)
+    p["config"] = _full_config(estimator, detector, isolator, recovery, models)
     return PipelineSpec(name, p)
+
+
+def _full_config(estimator: str, detector: str | None, isolator: str | None, recovery: str | None,
+                 models: Path | str | None) -> dict[str, Any]:
+    import hashlib
+
+    from fdir.registry import DETECTORS, ISOLATORS, RECOVERY_POLICIES
+
+    def entry(reg: dict[str, Any], name: str | None) -> str | None:
+        return None if name is None else repr(reg.get(name, "unknown"))
+
+    out: dict[str, Any] = {"estimator": sc.estimator_params(estimator), "detector": entry(DETECTORS, detector),
+                           "isolator": entry(ISOLATORS, isolator),
+                           "recovery": entry(RECOVERY_POLICIES, recovery or ("ignore" if detector else None))}
+    if models and Path(models).is_file():
+        out["models_sha256"] = hashlib.sha256(Path(models).read_bytes()).hexdigest()[:16]
+    return out
 
 
 def family_of_spec(params: dict[str, Any]) -> str:
@@ -401,43 +423,12 @@ def iqr_overlap(a: pd.Series, b: pd.Series) -> bool:
     return bool(a1 <= b3 and b1 <= a3)
 
 
-def write_outputs(df: pd.DataFrame, out: Path, text: str) -> None:
-    """``runs.csv``, ``runs.parquet`` and ``tables.md`` of a study."""
-    df.to_csv(out / "runs.csv", index=False)
-    df.astype({c: str for c in df.columns if df[c].dtype == object}).to_parquet(out / "runs.parquet")
-    (out / "tables.md").write_text(text)
-
-
 # ---------------------------------------------------------------------------------------------- grid and CLI
 def build_cells(cases: dict[str, tuple[list[dict[str, Any]], bool]], names: Sequence[str], seeds: int,
                 orbits: float, start_s: float = 0.0) -> list[Cell]:
-    """Truth cells of ``names`` from a case table in the format of ``estimator_vs_anomaly.CASES``.
-
-    Cases of :data:`studies.estimator_vs_anomaly.CASES` are built by its :func:`build_cells`; the others on the
-    same base scenario, a windowed case acting over the middle third of the run as there.
-    """
-    from studies import estimator_vs_anomaly as eva
-    from testbed.environment import n_steps
-    from testbed.scenario import AnomalySpec
-
-    out: list[Cell] = []
-    base = eva.build_cells(["nominal"], 1, orbits, start_s=start_s)[0].scenario
-    length_s = n_steps(base) * base.time.dt_s
-    for case in names:
-        if case in eva.CASES and eva.CASES[case] == cases[case]:
-            out.extend(eva.build_cells([case], seeds, orbits, start_s=start_s))
-            continue
-        specs, windowed = cases[case]
-        tables = []
-        for spec in specs:
-            spec = dict(spec)
-            if windowed:
-                spec.setdefault("onset_s", round(length_s / 3.0))
-                spec.setdefault("duration_s", round(length_s / 3.0))
-            tables.append(AnomalySpec.from_mapping(spec))
-        sc = base.replace(anomalies=tuple(tables))
-        out.extend(Cell(case, sc, eva.SEED_OFFSET + s) for s in range(seeds))
-    return out
+    """Truth cells of ``names`` from a case table in the format of :data:`studies._common.CASES` (a windowed
+    case acting over the middle third of the run)."""
+    return sc.build_cells(list(names), seeds, orbits, start_s=start_s, table=cases)
 
 
 @dataclass(frozen=True)
@@ -456,64 +447,56 @@ class StudyArgs:
 
 def parse_study_args(description: str, default_out: str, cases: list[str], pipelines: list[str],
                      argv: list[str] | None, default_pipelines: list[str] | None = None) -> StudyArgs:
-    """The common command line of the FDIR studies, checked (bad values end in ``ArgumentParser.error``)."""
+    """The common command line of the FDIR studies, checked (bad values end in ``ArgumentParser.error``, exit 2,
+    before anything is created); ``--plugin`` modules are imported here."""
     import argparse
 
     ap = argparse.ArgumentParser(description=description)
-    add_common_args(ap, default_out, 2, 1.0)
+    add_common_args(ap, default_out, 2, 1.0, cases, pipelines)
     args = ap.parse_args(argv)
+    sc.check_out(ap, args.out)
+    sc.load_plugins(ap, args)
     try:
         seeds, orbits, train_seeds = resolve_sizes(args, 2, 1.0)
-        sel_cases = select(args.anomalies, cases, "anomalies")
+        sel_cases = sc.parse_list(args.anomalies, cases, "anomalies")
         if args.pipelines or default_pipelines is None:
-            sel_pipes = select(args.pipelines, pipelines, "pipelines")
+            sel_pipes = sc.parse_list(args.pipelines, pipelines, "pipelines")
         else:
             sel_pipes = list(default_pipelines)
         t_orbits, t_dur = train_length(args, orbits)
-    except StudyError as exc:
+    except (StudyError, sc.StudyUsageError) as exc:
         ap.error(str(exc))
     args.out.mkdir(parents=True, exist_ok=True)
     return StudyArgs(args, seeds, orbits, train_seeds, sel_cases, sel_pipes, t_orbits, t_dur)
 
 
-def add_common_args(ap: Any, default_out: str, default_seeds: int, default_orbits: float) -> None:
-    """The options every FDIR study shares (as in :mod:`studies.estimator_vs_anomaly`)."""
+def add_common_args(ap: Any, default_out: str, default_seeds: int, default_orbits: float,
+                    cases: Sequence[str] = (), pipelines: Sequence[str] = ()) -> None:
+    """The options every FDIR study shares (sizes and runner options from :mod:`studies._common`)."""
     from pathlib import Path as _P
 
-    ap.add_argument("--orbits", type=float, default=None,
-                    help=f"run length in orbits (default {default_orbits:g}; --full: 30)")
-    ap.add_argument("--seeds", type=int, default=None,
-                    help=f"Monte-Carlo seeds per cell (default {default_seeds}; --full: 20)")
-    ap.add_argument("--jobs", type=int, default=2, help="local worker processes")
-    ap.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
-    ap.add_argument("--anomalies", default=None, help="comma-separated case names")
-    ap.add_argument("--pipelines", default=None, help="comma-separated pipeline names")
-    ap.add_argument("--start-s", type=float, default=0.0, help="start of the runs after the TLE epoch (s)")
-    ap.add_argument("--train-seeds", type=int, default=None, help="training seeds (indices; scenario seed "
-                    "10,000 + i; default 1)")
-    ap.add_argument("--train-duration-s", type=float, default=None,
+    sc.add_size_args(ap, default_seeds, default_orbits)
+    sc.add_runner_args(ap)
+    ap.add_argument("--anomalies", default=None, help="comma-separated case names (default: all); "
+                    + sc.names_help(list(cases), plugins=False))
+    ap.add_argument("--pipelines", default=None, help="comma-separated pipeline names; "
+                    + sc.names_help(list(pipelines), plugins=False))
+    ap.add_argument("--start-s", type=sc.finite_nonnegative_float, default=0.0,
+                    help="start of the runs after the TLE epoch (s)")
+    ap.add_argument("--train-seeds", type=sc.positive_int, default=None, help="training seeds (indices; scenario "
+                    "seed 10,000 + i; default 1)")
+    ap.add_argument("--train-duration-s", type=sc.positive_float, default=None,
                     help="length of each training run (s; default: the evaluation run length)")
-    ap.add_argument("--train-rows", type=int, default=20_000, help="training rows per model at most")
+    ap.add_argument("--train-rows", type=sc.positive_int, default=20_000, help="training rows per model at most")
     ap.add_argument("--models-dir", type=_P, default=None,
                     help="where the training database and models live (default OUT/models)")
     ap.add_argument("--out", type=_P, default=_P(default_out))
-    ap.add_argument("--full", action="store_true", help="thesis scale: 30 orbits, 20 seeds, 5 training seeds")
-    ap.add_argument("--no-progress", action="store_true")
 
 
 def resolve_sizes(args: Any, default_seeds: int, default_orbits: float) -> tuple[int, float, int]:
-    """Seeds, orbits and training seeds from the options (``StudyError`` naming a bad one)."""
-    orbits = args.orbits if args.orbits is not None else (30.0 if args.full else default_orbits)
-    seeds = args.seeds if args.seeds is not None else (20 if args.full else default_seeds)
+    """Seeds, orbits and training seeds from the options (``--full``: 30 orbits, 20 seeds, 5 training seeds)."""
+    seeds, orbits = sc.sizes(args, default_seeds, default_orbits)
     train_seeds = args.train_seeds if args.train_seeds is not None else (5 if args.full else 1)
-    if seeds < 1:
-        raise StudyError(f"--seeds: must be >= 1, got {seeds}")
-    if not orbits > 0:
-        raise StudyError(f"--orbits: must be > 0, got {orbits}")
-    if train_seeds < 1:
-        raise StudyError(f"--train-seeds: must be >= 1, got {train_seeds}")
-    if args.jobs < 1:
-        raise StudyError(f"--jobs: must be >= 1, got {args.jobs}")
     return seeds, orbits, train_seeds
 
 
@@ -527,37 +510,6 @@ def train_length(args: Any, orbits: float) -> tuple[float, float | None]:
     return min(orbits, 1.0), None
 
 
-def sections(df: pd.DataFrame, cases: list[str], pipes: list[str], spec: Sequence[tuple[str, str, int]]) -> str:
-    """Markdown sections, one case × pipeline table (median [IQR] over seeds) per metric present."""
-    from studies.estimator_vs_anomaly import table, to_markdown
-
-    parts = []
-    for col, title, digits in spec:
-        if col not in df.columns or df[col].isna().all():
-            continue
-        parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, pipes, digits)))
-    errors = df[df["status"] != "ok"]
-    if not errors.empty:
-        parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]],
-                                                            index=False))
-    return "\n".join(parts) + "\n"
-
-
-def select(text: str | None, known: list[str], what: str) -> list[str]:
-    """A comma-separated selection from ``known`` (all when ``None``)."""
-    from studies.estimator_vs_anomaly import parse_list
-
-    return parse_list(text, known, what)
-
-
-def versions_line() -> str:
-    """Versions of the testbed and its main dependencies, for a study header."""
-    import platform
-
-    import scipy
-    import sklearn
-
-    from testbed import __version__
-
-    return (f"testbed {__version__}, numpy {np.__version__}, scipy {scipy.__version__}, scikit-learn "
-            f"{sklearn.__version__}, Python {platform.python_version()}")
+def versions_line(df: pd.DataFrame | None = None) -> str:
+    """Versions of the testbed, its number-changing dependencies and the commit, for a study header."""
+    return sc.versions_line(df)

@@ -82,12 +82,16 @@ def plot_case(name: str, tel, nominal, path: Path) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from studies import _common as sc
+
     ap = argparse.ArgumentParser(description="Figures of the thesis's physical anomalies.")
-    ap.add_argument("--orbits", type=float, default=1.0)
+    ap.add_argument("--orbits", type=sc.positive_float, default=1.0)
+    ap.add_argument("--plugin", action="append", default=None, metavar="MODULE[,MODULE]",
+                    help="import these modules first; repeatable")
     ap.add_argument("--out", type=Path, default=Path("out/anomaly_gallery"))
     args = ap.parse_args(argv)
-    if args.orbits <= 0:
-        ap.error("--orbits: must be > 0")
+    sc.check_out(ap, args.out)
+    sc.load_plugins(ap, args)
     s = Scenario()
     s = s.replace(time=dataclasses.replace(s.time, n_orbits=args.orbits))
     env = precompute(s)

@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from studies import _common as sc
 from studies import _fdir_common as fc
-from studies.estimator_vs_anomaly import BURN_IN_S, simulate_cell
-from studies.estimator_vs_anomaly import CASES as EVA_CASES
+from studies._common import BURN_IN_S, simulate_cell
+from studies._common import CASES as EVA_CASES
 from testbed import metrics
 from testbed.actuators import ReactionWheels
 from testbed.controller import Controller
@@ -184,12 +185,12 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         est, det, iso, rec = PIPELINES[p]
         specs.append(fc.make_spec(p, est, det, iso, rec, models if "rf" in (det, iso) else None))
     cells = fc.build_cells(CASES, cases, seeds, orbits, start_s=args.start_s)
-    df = run_study(cells, specs, simulate_cell, _Evaluate(args.out), args.out, jobs=args.jobs,
-                   scheduler=args.scheduler, progress=not args.no_progress)
+    df = run_study(cells, specs, simulate_cell, _Evaluate(args.out), args.out,
+                   warm=sc.warm_up(cells, specs, simulate_cell, evaluate), **sc.runner_kwargs(args))
     wall = time.perf_counter() - t0
     header = (f"## Closed loop: {orbits:g} orbit(s) from t0 + {args.start_s:g} s, seeds 0–{seeds - 1}, {len(df)} "
-              f"runs, {wall:.0f} s wall on {args.jobs} worker(s) (training {t_train:.0f} s)\n\n"
-              f"Versions: {fc.versions_line()}. Closed loop: the pipeline's estimate drives the controller; "
+              f"runs, {sc.run_time(df, args.jobs)}, this invocation {wall:.0f} s wall (training {t_train:.0f} s)\n\n"
+              f"Versions: {fc.versions_line(df)}. Closed loop: the pipeline's estimate drives the controller; "
               "replay: the same pipeline on the reference loop's telemetry (controller on the truth; its pointing "
               "metric is the controller's own, the same for every pipeline).")
     text = header + "\n" + fc.sections(df, cases, pipes, TABLES)
@@ -197,6 +198,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     _figure(df, cases, pipes, args.out)
     print(text)
     print(f"wrote {args.out / 'tables.md'}, runs.csv/parquet and figures/ in {args.out}", file=sys.stderr)
+    sc.report_failures(df)
     return df
 
 
@@ -235,4 +237,4 @@ def _figure(df: pd.DataFrame, cases: list[str], pipes: list[str], out: Path) -> 
 
 if __name__ == "__main__":
     np.seterr(invalid="ignore")
-    main()
+    sys.exit(sc.exit_code(main()))

@@ -94,9 +94,15 @@ def plot(env: Environment, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from studies import _common as sc
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out/)")
+    parser.add_argument("--plugin", action="append", default=None, metavar="MODULE[,MODULE]",
+                        help="import these modules first; repeatable")
     args = parser.parse_args(argv)
+    sc.check_out(parser, args.out)
+    sc.load_plugins(parser, args)
     scenario = thesis()
     env = precompute(scenario)
     for key, value in summary(scenario, env).items():

@@ -28,9 +28,10 @@ from typing import Any
 
 import pandas as pd
 
+from studies import _common as sc
 from studies import _fdir_common as fc
-from studies.estimator_vs_anomaly import CASES as EVA_CASES
-from studies.estimator_vs_anomaly import figures, simulate_cell, to_markdown
+from studies._common import CASES as EVA_CASES
+from studies._common import figures, simulate_cell, to_markdown
 from testbed.runner import PipelineSpec, run_study
 
 #: Anomaly cases (format of ``estimator_vs_anomaly.CASES``): practical from the first step, generic windowed.
@@ -152,15 +153,16 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
                                  start_s=args.start_s, max_rows=args.train_rows, n_jobs=args.jobs)["all"]
     t_train = time.perf_counter() - t0
     cells = fc.build_cells(CASES, cases, seeds, orbits, start_s=args.start_s)
-    df = run_study(cells, specs(pipes, models), simulate_cell, fc.Evaluate(args.out / "series"), args.out,
-                   jobs=args.jobs, scheduler=args.scheduler, progress=not args.no_progress)
+    pspecs = specs(pipes, models)
+    df = run_study(cells, pspecs, simulate_cell, fc.Evaluate(args.out / "series"), args.out,
+                   warm=sc.warm_up(cells, pspecs, simulate_cell, fc.evaluate_run), **sc.runner_kwargs(args))
     df = fc.add_time_to_recover(df, args.out)
     wall = time.perf_counter() - t0
     summ = summary(df, cases, pipes)
     header = (f"## Exclusion versus robust-cost rejection: {orbits:g} orbit(s) from t0 + {args.start_s:g} s, "
-              f"seeds 0–{seeds - 1}, {len(df)} runs, {wall:.0f} s wall on {args.jobs} worker(s) "
+              f"seeds 0–{seeds - 1}, {len(df)} runs, {sc.run_time(df, args.jobs)}, this invocation {wall:.0f} s wall "
               f"(training {t_train:.0f} s, {train_seeds} training seed(s) from 10,000)\n\n"
-              f"Versions: {fc.versions_line()}. Cells: median [IQR] over seeds. Families: none = "
+              f"Versions: {fc.versions_line(df)}. Cells: median [IQR] over seeds. Families: none = "
               "L2 estimator without FDIR; exclusion = detector + isolator + ignore on the MEKF (`ref-` = oracle "
               "reference); robust = robust-cost estimator without FDIR; both = exclusion in front of a robust "
               "estimator.\n\n### Summary (generated): best pipeline of each family by median RMS\n\n"
@@ -172,8 +174,9 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     print(text)
     print(f"wrote {args.out / 'tables.md'}, runs.csv/parquet, summary.csv and figures/ in {args.out}",
           file=sys.stderr)
+    sc.report_failures(df)
     return df
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(sc.exit_code(main()))

@@ -23,9 +23,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from studies import _common as sc
 from studies import _fdir_common as fc
-from studies.estimator_vs_anomaly import CASES as EVA_CASES
-from studies.estimator_vs_anomaly import _fmt, figures, simulate_cell, to_markdown
+from studies._common import CASES as EVA_CASES
+from studies._common import figures, simulate_cell, to_markdown
+from studies._common import fmt as _fmt
 from testbed.runner import run_study
 
 PRACTICAL_CASES = ("reflection", "moon_horizon", "panel_dipole", "wheel_failure")
@@ -86,8 +88,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         else:
             specs.append(fc.make_spec(p, "mekf", det, "rf", "ignore", paths[sub], training_set=sub))
     cells = fc.build_cells(CASES, cases, seeds, orbits, start_s=args.start_s)
-    df = run_study(cells, specs, simulate_cell, fc.Evaluate(args.out / "series"), args.out, jobs=args.jobs,
-                   scheduler=args.scheduler, progress=not args.no_progress)
+    df = run_study(cells, specs, simulate_cell, fc.Evaluate(args.out / "series"), args.out,
+                   warm=sc.warm_up(cells, specs, simulate_cell, fc.evaluate_run), **sc.runner_kwargs(args))
     wall = time.perf_counter() - t0
     learned = [p for p in pipes if PIPELINES[p][1]]
     refs = [p for p in pipes if not PIPELINES[p][1]]
@@ -100,8 +102,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
                     + to_markdown(m))
     header = (f"## Generic versus practical training: {orbits:g} orbit(s) from t0 + {args.start_s:g} s, "
               f"evaluation seeds 0–{seeds - 1}, training seeds 10,000–{10_000 + train_seeds - 1}, {len(df)} runs, "
-              f"{wall:.0f} s wall on {args.jobs} worker(s) (training {t_train:.0f} s)\n\n"
-              f"Versions: {fc.versions_line()}. Every learned pipeline: detector + random-forest isolator "
+              f"{sc.run_time(df, args.jobs)}, this invocation {wall:.0f} s wall (training {t_train:.0f} s)\n\n"
+              f"Versions: {fc.versions_line(df)}. Every learned pipeline: detector + random-forest isolator "
               "trained on the named subset, ignore, MEKF. Practical test cases: "
               f"{', '.join(c for c in PRACTICAL_CASES if c in cases)}; generic: "
               f"{', '.join(c for c in GENERIC_CASES if c in cases)}.\n" + "".join(mats))
@@ -111,9 +113,10 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     print(text)
     print(f"wrote {args.out / 'tables.md'}, transfer_*.csv, runs.csv/parquet and figures/ in {args.out}",
           file=sys.stderr)
+    sc.report_failures(df)
     return df
 
 
 if __name__ == "__main__":
     np.seterr(invalid="ignore")
-    main()
+    sys.exit(sc.exit_code(main()))

@@ -76,24 +76,29 @@ def nees_table(nees: np.ndarray, mask: np.ndarray) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> pd.DataFrame:
+    import estimators
+    from studies import _common as sc
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, default=16)
-    p.add_argument("--orbits", type=float, default=1.0)
-    p.add_argument("--duration-s", type=float, default=None, help="run length (s); overrides --orbits")
-    p.add_argument("--from-s", type=float, default=600.0, help="judge the NEES after this time (s)")
-    p.add_argument("--estimators", default=",".join(DEFAULT_ESTIMATORS))
-    p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--seeds", type=sc.positive_int, default=16)
+    p.add_argument("--orbits", type=sc.positive_float, default=1.0)
+    p.add_argument("--duration-s", type=sc.positive_float, default=None, help="run length (s); overrides --orbits")
+    p.add_argument("--from-s", type=sc.finite_nonnegative_float, default=600.0,
+                   help="judge the NEES after this time (s)")
+    p.add_argument("--estimators", default=",".join(DEFAULT_ESTIMATORS),
+                   help="comma-separated; " + sc.names_help(sc.estimator_names()))
+    p.add_argument("--scenarios", default=",".join(SCENARIOS), help=sc.names_help(SCENARIOS, plugins=False))
+    p.add_argument("--plugin", action="append", default=None, metavar="MODULE[,MODULE]",
+                   help="import these modules (which register estimators) first; repeatable")
     p.add_argument("--out", type=Path, default=Path("out/nees_vs_seeds"))
     a = p.parse_args(argv)
-    if a.seeds < 1:
-        p.error(f"--seeds: must be >= 1, got {a.seeds}")
-    names = [n for n in a.estimators.split(",") if n]
-    scenarios = [n for n in a.scenarios.split(",") if n]
-    for n in scenarios:
-        if n not in SCENARIOS:
-            p.error(f"--scenarios: unknown scenario {n!r} (known: {', '.join(SCENARIOS)})")
-    for n in names:
-        make(n)  # unknown names fail here, before any simulation
+    sc.check_out(p, a.out)
+    sc.load_plugins(p, a)
+    try:
+        names = sc.parse_list(a.estimators, list(estimators.ESTIMATORS), "estimators")
+        scenarios = sc.parse_list(a.scenarios, SCENARIOS, "scenarios")
+    except sc.StudyUsageError as exc:
+        p.error(str(exc))
     a.out.mkdir(parents=True, exist_ok=True)
     csv = a.out / "nees_vs_seeds.csv"
     csv.unlink(missing_ok=True)

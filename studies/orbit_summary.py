@@ -99,14 +99,22 @@ def figure(tel: Telemetry, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from studies import _common as sc
+
     ap = argparse.ArgumentParser(description="Simulate one orbit of a scenario and summarise it.")
-    ap.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the thesis preset)")
-    ap.add_argument("--orbits", type=float, default=1.0)
+    ap.add_argument("--scenario", type=sc.existing_file, default=None,
+                    help="scenario TOML (default: the thesis preset)")
+    ap.add_argument("--orbits", type=sc.positive_float, default=1.0)
+    ap.add_argument("--plugin", action="append", default=None, metavar="MODULE[,MODULE]",
+                    help="import these modules (which register anomalies) first; repeatable")
     ap.add_argument("--out", type=Path, default=Path("out/orbit_summary"))
     args = ap.parse_args(argv)
-    if args.orbits <= 0:
-        ap.error("--orbits: must be > 0")
-    s = load(args.scenario) if args.scenario else Scenario()
+    sc.check_out(ap, args.out)
+    sc.load_plugins(ap, args)
+    try:
+        s = load(args.scenario) if args.scenario else Scenario()
+    except (ValueError, OSError) as exc:  # a scenario that does not parse or validate: named, exit 2
+        ap.error(f"--scenario {args.scenario}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
     s = s.replace(time=dataclasses.replace(s.time, n_orbits=args.orbits, duration_s=None))
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from studies import _common as sc
 from studies import _fdir_common as fc
-from studies.estimator_vs_anomaly import CASES as EVA_CASES
-from studies.estimator_vs_anomaly import figures, simulate_cell, to_markdown
+from studies._common import CASES as EVA_CASES
+from studies._common import figures, simulate_cell, to_markdown
 from testbed.runner import run_study
 
 #: Thesis convention: every anomaly on from the first step (its label follows its physical condition).
@@ -116,7 +117,7 @@ TABLES = [
 
 def comparison(df: pd.DataFrame) -> pd.DataFrame:
     """The thesis's published figures beside the testbed's (median [IQR] over seeds)."""
-    from studies.estimator_vs_anomaly import _fmt
+    from studies._common import fmt as _fmt
 
     ok = df[df["status"] == "ok"]
     rows = []
@@ -152,8 +153,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     specs = [fc.make_spec(p, EST, *PIPELINES[p][:3], models=models if p in learned else None,
                           accuracy=PIPELINES[p][3]) for p in pipes]
     cells = fc.build_cells(CASES, cases, seeds, orbits, start_s=args.start_s)
-    df = run_study(cells, specs, simulate_cell, fc.Evaluate(args.out / "series"), args.out, jobs=args.jobs,
-                   scheduler=args.scheduler, progress=not args.no_progress)
+    df = run_study(cells, specs, simulate_cell, fc.Evaluate(args.out / "series"), args.out,
+                   warm=sc.warm_up(cells, specs, simulate_cell, fc.evaluate_run), **sc.runner_kwargs(args))
     wall = time.perf_counter() - t0
     comp = comparison(df)
     comp_md = to_markdown(comp, index=False)
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     header = (f"## Thesis results chapter on the testbed (thesis EKF): {orbits:g} orbit(s) from t0 + "
               f"{args.start_s:g} s, seeds 0–{seeds - 1}, {len(df)} runs, {wall:.0f} s wall on {args.jobs} "
               f"worker(s) (training {t_train:.0f} s, {train_seeds} training seed(s) from 10,000)\n\n"
-              f"Versions: {fc.versions_line()}. The thesis's numbers come from its author's code with its quirks "
+              f"Versions: {fc.versions_line(df)}. The thesis's numbers come from its author's code with its quirks "
               "(SCENARIO.md): they are a reference, and the testbed is not tuned to hit them.\n\n"
               "### The thesis's figures beside the testbed's\n\n" + comp_md)
     text = header + "\n" + fc.sections(df, cases, pipes, TABLES)
@@ -171,9 +172,10 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     print(text)
     print(f"wrote {args.out / 'tables.md'}, comparison.md/csv, runs.csv/parquet and figures/ in {args.out}",
           file=sys.stderr)
+    sc.report_failures(df)
     return df
 
 
 if __name__ == "__main__":
     np.seterr(invalid="ignore")
-    main()
+    sys.exit(sc.exit_code(main()))

@@ -1,0 +1,468 @@
+"""Helpers every study shares: the anomaly grid, the command line, tables, series, figures, warm-up, exit code.
+
+No study imports from another study: what two studies share lives here (FDIR-specific machinery in
+:mod:`studies._fdir_common`). The module imports only the standard library at the top, so that
+``python -m studies.NAME --help`` answers at once (numpy, pandas, numba, gtsam and scikit-learn are imported inside
+the functions that need them).
+
+Command line (every study with a runner): ``--jobs`` (integer ≥ 1), ``--scheduler`` (Dask), ``--plugin
+module[,module]`` (imported here and in every worker), ``--reuse-stale``, ``--keep-failed``, ``--no-progress``;
+sizes ``--orbits`` (finite, > 0), ``--seeds`` (integer ≥ 1), ``--full``. A mistake ends in a one-line usage error
+with exit status 2 (``argparse``'s ``parser.error``) before anything is created; a study whose runs failed exits
+with status 1 after listing them (:func:`exit_code`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pandas as pd
+
+    from testbed.runner import Cell, PipelineSpec
+    from testbed.scenario import Scenario
+    from testbed.telemetry import Telemetry
+
+# ---------------------------------------------------------------------------------------------- the grid
+#: anomaly cases: name -> (list of anomaly tables, windowed?) ; a windowed case acts in the middle third
+CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
+    "nominal": ([], False),
+    "reflection": ([{"name": "reflection", "target": "sun_fine"}], False),
+    "moon_horizon": ([{"name": "moon_horizon"}], False),
+    "panel_dipole": ([{"name": "panel_dipole"}], False),
+    "wheel_failure": ([{"name": "wheel_failure", "target": "wheel_y"}], True),
+    "bias_mag": ([{"name": "bias", "target": "mag", "magnitude": 0.05}], True),
+    "drift_sun_fine": ([{"name": "drift", "target": "sun_fine", "rate_per_s": 5e-5}], True),
+    "noise_x5_nadir": ([{"name": "noise", "target": "nadir", "factor": 5.0}], True),
+    "stuck_mag": ([{"name": "stuck", "target": "mag"}], True),
+    "dropout_sun_fine": ([{"name": "dropout", "target": "sun_fine"}], True),
+    "spikes_sun_fine": ([{"name": "spikes", "target": "sun_fine", "event_probability": 0.1, "angle_deg": 30.0}],
+                        True),
+}
+
+BURN_IN_S = 300.0  # convergence from the 5° initial error is excluded from the error statistics
+SEED_OFFSET = 0  # evaluation seeds 0..N-1; FDIR training data uses disjoint seeds (fdir.build_dataset)
+#: Modules (besides the library packages and the study's own) whose sources decide a study's numbers.
+CODE = ("studies._common", "studies._fdir_common")
+
+
+def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | None = None,
+                start_s: float = 0.0, table: dict[str, tuple[list[dict[str, Any]], bool]] | None = None
+                ) -> list[Cell]:
+    """Truth cells: one per (case, seed); generic faults scheduled over the middle third of the run.
+
+    ``start_s`` moves the start of the runs that many seconds after the TLE epoch (e.g. 4700 s puts the
+    thesis orbit's sunrise, and with it the reflection, into a short run). ``table`` is the case table
+    (default :data:`CASES`).
+    """
+    from testbed.environment import n_steps, start_time
+    from testbed.runner import Cell
+    from testbed.scenario import AnomalySpec, Scenario
+
+    table = CASES if table is None else table
+    base = base or Scenario()
+    start_jd = None
+    if start_s:
+        jd, fr = start_time(base)
+        start_jd = jd + fr + start_s / 86400.0
+    base = base.replace(time=dataclasses.replace(base.time, n_orbits=orbits, duration_s=None, start_jd=start_jd))
+    length_s = n_steps(base) * base.time.dt_s
+    cells = []
+    for case in cases:
+        specs, windowed = table[case]
+        tables = []
+        for spec in specs:
+            spec = dict(spec)
+            if windowed:
+                spec.setdefault("onset_s", round(length_s / 3.0))
+                spec.setdefault("duration_s", round(length_s / 3.0))
+            tables.append(AnomalySpec.from_mapping(spec))
+        sc = base.replace(anomalies=tuple(tables))
+        cells.extend(Cell(case, sc, SEED_OFFSET + s) for s in range(seeds))
+    return cells
+
+
+def simulate_cell(cell: Cell) -> Telemetry:
+    """Reference-loop telemetry of a cell (anomalies built by the registry from the scenario's tables)."""
+    import anomalies
+    from testbed.simulator import simulate
+
+    sc = cell.scenario.replace(seed=cell.seed)
+    return simulate(sc, anomalies=anomalies.from_scenario(sc))
+
+
+def window(cell: Cell) -> tuple[float, float] | None:
+    """(start, end) in s of a windowed anomaly of the cell, None when its anomalies act from the first step."""
+    for a in cell.scenario.anomalies:
+        d = a.as_dict()
+        if "duration_s" in d:
+            return float(d.get("onset_s", 0.0)), float(d.get("onset_s", 0.0)) + float(d["duration_s"])
+    return None
+
+
+def estimator_params(name: str) -> dict[str, Any]:
+    """The full configuration of registered estimator ``name``: name, class and every constructor parameter."""
+    import estimators
+
+    est = estimators.make(name)
+    cls = type(est)
+    return {"estimator": name, "class": f"{cls.__module__}.{cls.__qualname__}", **est.get_params()}
+
+
+# ---------------------------------------------------------------------------------------------- series
+def save_series(series_dir: Path, cell: Cell, pipeline: PipelineSpec, t_s: np.ndarray, err_deg: np.ndarray,
+                eclipse: np.ndarray, active: np.ndarray) -> None:
+    """Write one run's error history (read back by :func:`figures`) as ``<cell key>__<pipeline>.npz``."""
+    import numpy as np
+
+    series_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", t_s=t_s, err_deg=err_deg.astype(np.float32),
+                        eclipse=eclipse, active=active)
+
+
+# ---------------------------------------------------------------------------------------------- tables
+def fmt(x: pd.Series, digits: int) -> str:
+    """Median [interquartile range] of a sample (``–`` when empty; the value alone for one run)."""
+    import numpy as np
+
+    x = x.dropna()
+    if x.empty:
+        return "–"
+    q1, med, q3 = np.percentile(x, [25, 50, 75])
+    if len(x) == 1:
+        return f"{med:.{digits}f}"
+    return f"{med:.{digits}f} [{q1:.{digits}f}–{q3:.{digits}f}]"
+
+
+def table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str], digits: int = 2) -> pd.DataFrame:
+    """Case × pipeline table of ``column``: median [IQR] over seeds (failed runs shown as 'error')."""
+    import pandas as pd
+
+    out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
+    for case in cases:
+        for p in pipelines:
+            sel = df[(df["case"] == case) & (df["pipeline"] == p)]
+            if sel.empty:
+                out.loc[case, p] = "–"
+            elif (sel["status"] != "ok").all():
+                out.loc[case, p] = "error"
+            else:
+                out.loc[case, p] = fmt(sel.loc[sel["status"] == "ok", column].astype(float), digits)
+    return out
+
+
+def to_markdown(df: pd.DataFrame, index: bool = True) -> str:
+    """A DataFrame as a GitHub Markdown table (no extra dependency)."""
+    cols = ([df.index.name or ""] if index else []) + [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for idx, row in df.iterrows():
+        cells = ([str(idx)] if index else []) + [str(v) for v in row.tolist()]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def sections(df: pd.DataFrame, cases: list[str], pipes: list[str], spec: Sequence[tuple[str, str, int]]) -> str:
+    """Markdown sections, one case × pipeline table (median [IQR] over seeds) per metric present, then the
+    failed runs."""
+    parts = []
+    for col, title, digits in spec:
+        if col not in df.columns or df[col].isna().all():
+            continue
+        parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, pipes, digits)))
+    errors = df[df["status"] != "ok"]
+    if not errors.empty:
+        parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]],
+                                                            index=False))
+    return "\n".join(parts) + "\n"
+
+
+def write_outputs(df: pd.DataFrame, out: Path, text: str) -> None:
+    """``runs.csv``, ``runs.parquet`` and ``tables.md`` of a study."""
+    df.to_csv(out / "runs.csv", index=False)
+    df.astype({c: str for c in df.columns if df[c].dtype == object}).to_parquet(out / "runs.parquet")
+    (out / "tables.md").write_text(text)
+
+
+def run_time(df: pd.DataFrame, jobs: int) -> str:
+    """The compute of the runs behind a table (summed from their rows, so a resumed rerun states it too)."""
+    wall = float(df["wall_s"].sum()) if "wall_s" in df and len(df) else 0.0
+    cpu = float(df["cpu_s"].sum()) if "cpu_s" in df and len(df) else float("nan")
+    cpu_text = f", {cpu:.0f} CPU-s" if math.isfinite(cpu) else ""
+    return f"{wall:.0f} s of run time{cpu_text} (summed over the runs; {jobs} worker(s) in this invocation)"
+
+
+def versions_line(df: pd.DataFrame | None = None) -> str:
+    """Versions of Python, the testbed, every number-changing dependency and the project commit."""
+    import json
+
+    from testbed.runner import provenance
+
+    v: dict[str, Any] = dict(provenance())
+    if df is not None and "versions" in df and len(df):
+        try:
+            v = json.loads(str(df["versions"].iloc[0]))
+        except (TypeError, ValueError):
+            pass
+    commit = str(v.pop("commit", "unknown"))[:12]
+    dirty = v.pop("dirty", None)
+    return ", ".join(f"{k} {val}" for k, val in v.items()) + f"; commit {commit}{' (dirty)' if dirty else ''}"
+
+
+# ---------------------------------------------------------------------------------------------- figures
+def figures(df: pd.DataFrame, cases: list[str], pipelines: list[str], out: Path) -> None:
+    """Error versus time per case (seed 0, eclipse shaded, anomaly window marked) and a heat map of the median
+    RMS error."""
+    import numpy as np
+
+    from studies.plotting import plt, shade_eclipse
+
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    seed0 = df["seed"].min()
+    for case in cases:
+        fig, ax = plt.subplots(figsize=(10, 4))
+        shaded = False
+        for p in pipelines:
+            sel = df[(df["case"] == case) & (df["pipeline"] == p) & (df["seed"] == seed0) & (df["status"] == "ok")]
+            if sel.empty:
+                continue
+            f = out / "series" / f"{sel['cell_key'].iloc[0]}__{p}.npz"
+            if not f.exists():
+                continue
+            d = np.load(f)
+            t = d["t_s"] / 60.0
+            if not shaded:
+                shade_eclipse(ax, t, d["eclipse"])
+                if d["active"].any():
+                    ax.fill_between(t, 1e-3, 1e3, where=d["active"], color="orange", alpha=0.25, lw=0,
+                                    label="anomaly active")
+                shaded = True
+            ax.semilogy(t, np.maximum(d["err_deg"], 1e-3), lw=0.8, label=p)
+        ax.set_ylim(1e-3, 1e3)
+        ax.set_xlabel("time (min); grey: eclipse")
+        ax.set_ylabel("attitude error (deg)")
+        ax.set_title(f"{case} (seed {seed0})")
+        ax.legend(fontsize=7, ncol=4, loc="upper right")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(fig_dir / f"error_{case}.png", dpi=100)
+        plt.close(fig)
+    # heat map of the median RMS
+    med = np.full((len(cases), len(pipelines)), np.nan)
+    for i, c in enumerate(cases):
+        for j, p in enumerate(pipelines):
+            sel = df[(df["case"] == c) & (df["pipeline"] == p) & (df["status"] == "ok")]
+            if not sel.empty:
+                med[i, j] = np.median(sel["rms_deg"].astype(float))
+    fig, ax = plt.subplots(figsize=(1.2 * len(pipelines) + 3, 0.45 * len(cases) + 2))
+    im = ax.imshow(np.log10(np.maximum(med, 1e-3)), cmap="viridis", aspect="auto")
+    for i in range(len(cases)):
+        for j in range(len(pipelines)):
+            if np.isfinite(med[i, j]):
+                ax.text(j, i, f"{med[i, j]:.2g}", ha="center", va="center", fontsize=7, color="w")
+    ax.set_xticks(range(len(pipelines)), pipelines, rotation=30, ha="right")
+    ax.set_yticks(range(len(cases)), cases)
+    fig.colorbar(im, ax=ax, label="log10 median RMS error (deg)")
+    ax.set_title("Attitude error RMS, median over seeds")
+    fig.tight_layout()
+    fig.savefig(fig_dir / "heatmap_rms.png", dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- command line
+class StudyUsageError(ValueError):
+    """A command-line value is wrong (the message names the option); ends in ``parser.error``."""
+
+
+def positive_int(text: str) -> int:
+    """``argparse`` type: an integer ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """``argparse`` type: a finite number > 0 (``inf``, ``nan``, 0 and negatives refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def finite_nonnegative_float(text: str) -> float:
+    """``argparse`` type: a finite number ≥ 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def existing_file(text: str) -> Path:
+    """``argparse`` type: a path to a file that exists."""
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return path
+
+
+def parse_list(text: str | None, known: Sequence[str], what: str) -> list[str]:
+    """A comma-separated selection from ``known`` (all of them when ``text`` is None).
+
+    Raises
+    ------
+    StudyUsageError
+        Naming ``--what`` for an empty list, an unknown name (listing the known ones) or a name given twice.
+    """
+    known = list(known)
+    if text is None:
+        return known
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise StudyUsageError(f"--{what}: empty list")
+    unknown = [x for x in items if x not in known]
+    if unknown:
+        raise StudyUsageError(f"--{what}: unknown {what} {unknown} (known: {', '.join(known)})")
+    dup = sorted({x for x in items if items.count(x) > 1})
+    if dup:
+        raise StudyUsageError(f"--{what}: named twice: {', '.join(dup)}")
+    return items
+
+
+def names_help(names: Sequence[str], plugins: bool = True) -> str:
+    """Help text listing valid names."""
+    return "one or more of: " + ", ".join(names) + (" (and any registered by --plugin or an installed entry point)"
+                                                    if plugins else "")
+
+
+def estimator_names() -> list[str]:
+    """The estimator names, cheaply (no estimator module imported): for ``--help``."""
+    import estimators
+
+    return estimators.names()
+
+
+def add_runner_args(ap: argparse.ArgumentParser, jobs: int = 2) -> None:
+    """The runner options every Monte-Carlo study shares."""
+    ap.add_argument("--jobs", type=positive_int, default=jobs, help=f"local worker processes (default {jobs})")
+    ap.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    ap.add_argument("--plugin", action="append", default=None, metavar="MODULE[,MODULE]",
+                    help="import these modules (which register estimators, anomalies, detectors …) here and in "
+                         "every worker; repeatable")
+    ap.add_argument("--reuse-stale", action="store_true",
+                    help="keep stored results computed with another configuration or code (default: recompute)")
+    ap.add_argument("--keep-failed", action="store_true", help="do not retry stored failed runs")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_size_args(ap: argparse.ArgumentParser, default_seeds: int, default_orbits: float) -> None:
+    """``--orbits``, ``--seeds`` and ``--full`` (thesis scale: 30 orbits, 20 seeds)."""
+    ap.add_argument("--orbits", type=positive_float, default=None,
+                    help=f"run length in orbits (finite, > 0; default {default_orbits:g}; --full: 30)")
+    ap.add_argument("--seeds", type=positive_int, default=None,
+                    help=f"Monte-Carlo seeds per cell (default {default_seeds}; --full: 20)")
+    ap.add_argument("--full", action="store_true", help="thesis scale: 30 orbits, 20 seeds")
+
+
+def sizes(args: argparse.Namespace, default_seeds: int, default_orbits: float) -> tuple[int, float]:
+    """(seeds, orbits) from the options and ``--full``."""
+    orbits = args.orbits if args.orbits is not None else (30.0 if args.full else default_orbits)
+    seeds = args.seeds if args.seeds is not None else (20 if args.full else default_seeds)
+    return seeds, orbits
+
+
+def load_plugins(ap: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, ...]:
+    """Import the ``--plugin`` modules (usage error naming the module if one fails); stores them in
+    ``args.plugins``."""
+    from testbed.plugins import PluginError, import_plugins, parse_plugins
+
+    try:
+        mods = parse_plugins(args.plugin)
+        import_plugins(mods)
+    except PluginError as exc:
+        ap.error(str(exc).splitlines()[0])
+    args.plugins = mods
+    return mods
+
+
+def check_out(ap: argparse.ArgumentParser, out: Path) -> None:
+    """``--out`` must be a folder or not exist yet."""
+    if out.exists() and not out.is_dir():
+        ap.error(f"--out: {out} exists and is not a directory")
+
+
+def runner_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of :func:`testbed.runner.run_study` from the runner options."""
+    return {"jobs": args.jobs, "scheduler": args.scheduler, "progress": not args.no_progress,
+            "plugins": getattr(args, "plugins", ()), "reuse_stale": args.reuse_stale,
+            "keep_failed": args.keep_failed, "code": CODE}
+
+
+def report_failures(df: pd.DataFrame) -> None:
+    """Print the summary of the failed runs (count and names) to stderr, if any failed."""
+    from testbed.runner import failure_summary
+
+    text = failure_summary(df)
+    if text is not None:
+        print(f"FAILED: {text}", file=sys.stderr)
+
+
+def exit_code(df: pd.DataFrame) -> int:
+    """The study's exit status: 1 when any run failed, else 0."""
+    return int(bool(len(df)) and bool((df["status"] != "ok").any()))
+
+
+def warm_up(cells: Sequence[Cell], pipelines: Sequence[PipelineSpec], simulate: Callable[[Cell], Any],
+            evaluate: Callable[[Cell, PipelineSpec, Any], Any], steps_after_burn_in: int = 30) -> Callable[[], None]:
+    """A warm-up for :func:`testbed.runner.run_study`: simulate a short copy of one cell per case and evaluate every
+    pipeline on the first, in this process, so numba's on-disk cache holds every kernel before the workers start.
+
+    The copies last the burn-in plus ``steps_after_burn_in`` steps (the evaluation's statistics need steps after
+    it). A warm-up error is ignored here: the real run records it.
+    """
+
+    def warm() -> None:
+        import warnings
+
+        from testbed.runner import Cell
+
+        seen: dict[str, Cell] = {}
+        for c in cells:
+            seen.setdefault(c.case, c)
+        tels = []
+        for c in seen.values():
+            sc = c.scenario
+            dur = BURN_IN_S + steps_after_burn_in * sc.time.dt_s
+            short = Cell(c.case, sc.replace(time=dataclasses.replace(sc.time, n_orbits=None, duration_s=dur)), c.seed)
+            try:
+                tels.append((short, simulate(short)))
+            except Exception:  # recorded by the real run
+                continue
+        if not tels:
+            return
+        cell, tel = tels[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for p in pipelines:
+                try:
+                    evaluate(cell, p, tel)
+                except Exception:  # recorded by the real run
+                    continue
+
+    return warm
