@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import math
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -457,12 +458,21 @@ def warm_up(cells: Sequence[Cell], pipelines: Sequence[PipelineSpec], simulate: 
         if not tels:
             return
         cell, tel = tels[0]
+        # the workers replay telemetry read back from the Parquet cache (read-only, possibly non-contiguous
+        # arrays: other numba signatures than freshly simulated arrays), so warm both forms
+        from testbed.telemetry import Telemetry
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "warm.parquet"
+            tel.to_parquet(path)
+            forms = [tel, Telemetry.from_parquet(path)]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for p in pipelines:
-                try:
-                    evaluate(cell, p, tel)
-                except Exception:  # recorded by the real run
-                    continue
+                for form in forms:
+                    try:
+                        evaluate(cell, p, form)
+                    except Exception:  # recorded by the real run
+                        break
 
     return warm

@@ -1,45 +1,44 @@
 """Contract checks run on every registered estimator (and on the docs' example estimator).
 
-The contract (DESIGN.md "Plug-in interfaces", docs/plugging-in.md): sklearn-style config (``get_params`` gives
-back what ``__init__`` got, ``clone`` makes an equal fresh copy), ``reset`` validates (a non-symmetric or
-singular ``P0`` is rejected naming ``P0``), ``step`` returns an Estimate with a unit quaternion, a (3,) rate and
-a symmetric positive definite 6×6 covariance, is deterministic, survives a step without any valid
-measurement, and — the bad-input policy of ``estimators._base`` — leaves out a measurement flagged valid but
-NaN/Inf, naming it in ``Estimate.extra["rejected"]``.
+The checks themselves live in :mod:`estimators.check` (one implementation: ``python -m estimators.check
+module:Class`` runs the same ones on a user's class). They run here on every entry of ``estimators.ESTIMATORS``:
+the built-ins, those installed packages register through the ``attitude_fdir_testbed.estimators`` entry points, and
+those of the modules named in the environment variable ``TESTBED_PLUGINS`` (comma-separated, imported before the
+registry is read: ``TESTBED_PLUGINS=my_module python -m pytest tests/test_common.py``).
 """
 
 import dataclasses
+import os
 import re
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from estimators import ESTIMATORS, clone, make, run
+from estimators import BUILTIN_NAMES, ESTIMATORS, check, make, run
 from estimators.examples.wahba_svd import SvdWahba
-from testbed.interfaces import DIRECTION_SENSORS, Estimate, Estimator
-from testbed.replay import initial_estimate
-from testbed.scenario import Scenario
-from testbed.simulator import simulate
+from testbed.interfaces import DIRECTION_SENSORS
+from testbed.plugins import import_plugins, parse_plugins
 
 ROOT = Path(__file__).resolve().parents[1]
-N_STEPS = 60  # steps of each contract run: enough to cross propagation and updates, cheap
-UNIT_TOL = 1e-12  # |q| − 1 after renormalisation (round-off)
-SYM_TOL = 1e-12  # relative asymmetry of a published covariance (round-off of symmetric products)
+N_STEPS = check.N_STEPS
 
+import_plugins(parse_plugins(os.environ.get("TESTBED_PLUGINS") or None))
 FACTORIES = {name: (lambda n=name: make(n)) for name in ESTIMATORS}
 FACTORIES["example-wahba-svd"] = SvdWahba
 
 
 @pytest.fixture(scope="module")
 def telemetry():
-    s = Scenario()
-    return simulate(s.replace(time=dataclasses.replace(s.time, duration_s=float(N_STEPS))))
+    return check.contract_telemetry(N_STEPS)
 
 
 @pytest.fixture(scope="module")
 def start(telemetry):
-    return initial_estimate(telemetry, np.random.default_rng(0), 5.0, 0.01)
+    return check.contract_start(telemetry)
 
 
 def _reset(est, telemetry, start):
@@ -47,72 +46,29 @@ def _reset(est, telemetry, start):
     est.reset(float(telemetry["t_s"][0]), q0, w0, P0)
 
 
-def _check_estimate(e, where):
-    assert isinstance(e, Estimate), where
-    assert e.q_bo.shape == (4,) and e.omega_bi_b.shape == (3,) and e.P.shape == (6, 6), where
-    assert abs(np.linalg.norm(e.q_bo) - 1.0) < UNIT_TOL, where
-    assert np.all(np.isfinite(e.q_bo)) and np.all(np.isfinite(e.omega_bi_b)) and np.all(np.isfinite(e.P)), where
-    assert np.abs(e.P - e.P.T).max() <= SYM_TOL * np.abs(e.P).max(), where
-    np.linalg.cholesky(e.P)  # positive definite
-    for name, nis in e.nis.items():
-        assert np.isfinite(nis) and nis >= 0.0, (where, name)
-        assert e.innovations[name].shape == (3,) and e.S[name].shape == (3, 3), (where, name)
-    for name, w in e.weights.items():
-        assert 0.0 <= w <= 1.0, (where, name)
-
-
 @pytest.mark.parametrize("name", sorted(FACTORIES))
 def test_protocol_and_params(name):
-    est = FACTORIES[name]()
-    assert isinstance(est, Estimator)
-    params = est.get_params()
-    twin = clone(est)
-    assert type(twin) is type(est) and twin is not est
-    assert repr(twin.get_params()) == repr(params)
-    assert not any(k.endswith("_") for k in vars(est)), "running state must not exist before reset"
+    check.check_protocol(FACTORIES[name])
 
 
 @pytest.mark.parametrize("name", sorted(FACTORIES))
 def test_steps_shapes_covariance_and_determinism(name, telemetry, start):
-    runs = []
-    for _ in range(2):
-        est = FACTORIES[name]()
-        _reset(est, telemetry, start)
-        out = [est.step(k, telemetry.measurements(k), telemetry.controls(k - 1) if k else telemetry.controls(0))
-               for k in range(N_STEPS)]
-        for k, e in enumerate(out):
-            _check_estimate(e, f"{name} step {k}")
-        runs.append(out)
-    for a, b in zip(*runs, strict=True):  # same inputs -> identical outputs
-        np.testing.assert_array_equal(a.q_bo, b.q_bo)
-        np.testing.assert_array_equal(a.omega_bi_b, b.omega_bi_b)
-        np.testing.assert_array_equal(a.P, b.P)
-        assert a.nis == b.nis and a.weights == b.weights
+    check.check_steps(FACTORIES[name], telemetry, start)
 
 
 @pytest.mark.parametrize("name", sorted(FACTORIES))
 def test_step_without_valid_measurement(name, telemetry, start):
-    est = FACTORIES[name]()
-    _reset(est, telemetry, start)
-    est.step(0, telemetry.measurements(0), telemetry.controls(0))
-    meas = telemetry.measurements(1)
-    meas.valid = {s: False for s in DIRECTION_SENSORS}
-    e = est.step(1, meas, telemetry.controls(0))
-    _check_estimate(e, f"{name} propagation only")
-    assert e.nis == {}
+    check.check_without_measurement(FACTORIES[name], telemetry, start)
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf])
 @pytest.mark.parametrize("name", sorted(FACTORIES))
-def test_non_finite_measurement_is_rejected_and_named(name, bad, telemetry, start):
-    est = FACTORIES[name]()
-    _reset(est, telemetry, start)
-    meas = telemetry.measurements(0)
-    meas.vectors_b = dict(meas.vectors_b)
-    meas.vectors_b["mag"] = np.array([bad, 0.0, 1.0])
-    e = est.step(0, meas, telemetry.controls(0))
-    _check_estimate(e, f"{name} with a bad magnetometer")
-    assert "mag" in e.extra["rejected"] and "mag" not in e.nis
+def test_non_finite_measurement_is_rejected_and_named(name, telemetry, start):
+    check.check_non_finite_measurement(FACTORIES[name], telemetry, start)
+
+
+@pytest.mark.parametrize("name", sorted(FACTORIES))
+def test_bad_P0_rejected_naming_the_field(name, telemetry, start):
+    check.check_bad_P0(FACTORIES[name], telemetry, start)
 
 
 @pytest.mark.parametrize("radius", [np.nan, np.inf, 0.0, -6.9e6])
@@ -123,22 +79,9 @@ def test_bad_orbit_radius_raises_naming_the_field(name, radius, telemetry, start
     est = FACTORIES[name]()
     _reset(est, telemetry, start)
     est.step(0, telemetry.measurements(0), telemetry.controls(0))
-    meas = telemetry.measurements(1)
-    meas.orbit_radius_m = radius
+    meas = dataclasses.replace(telemetry.measurements(1), orbit_radius_m=radius)
     with pytest.raises(ValueError, match="orbit_radius_m"):
         est.step(1, meas, telemetry.controls(0))
-
-
-@pytest.mark.parametrize("name", sorted(FACTORIES))
-def test_bad_P0_rejected_naming_the_field(name, telemetry, start):
-    q0, w0, P0 = start
-    non_symmetric = P0.copy()
-    non_symmetric[0, 1] = P0[0, 0]
-    singular = P0.copy()
-    singular[5, 5] = 0.0
-    for P in (non_symmetric, singular, P0[:5, :5]):
-        with pytest.raises(ValueError, match="P0"):
-            FACTORIES[name]().reset(0.0, q0, w0, P)
 
 
 def test_registry_names_and_unknown_name():
@@ -191,3 +134,106 @@ def test_docs_registration_snippet_runs(telemetry):
     finally:
         registry.clear()
         registry.update(before)
+
+
+# ------------------------------------------------------------------------------- plug-ins and entry points
+def test_builtin_names_are_the_builtin_entries():
+    """``estimators.BUILTIN_NAMES`` (what ``--help`` lists without importing any estimator) is the built-in set."""
+    from estimators import _builtins
+
+    assert tuple(_builtins()) == BUILTIN_NAMES
+
+
+PLUGIN = '''
+"""An out-of-tree estimator module: registers a configured copy of the docs' example."""
+import estimators
+from estimators.examples.wahba_svd import SvdWahba
+
+
+class PlugWahba(SvdWahba):
+    """The example estimator under another class name (a user's plug-in)."""
+
+
+def register():
+    estimators.register("ep-wahba", (PlugWahba, {"rate_sigma_rad_s": 2e-3}), replace=True)
+
+
+estimators.register("plug-wahba", (PlugWahba, {"rate_sigma_rad_s": 5e-4}), replace=True)
+'''
+
+
+def write_plugin(folder: Path, module: str = "my_plugin_est", entry_point: bool = False) -> Path:
+    """The plug-in module in ``folder`` and, with ``entry_point``, a ``*.dist-info`` that declares
+    ``my_plugin_est:register`` in the estimators' entry-point group (what ``pip install`` of a package would
+    write)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{module}.py").write_text(textwrap.dedent(PLUGIN))
+    if entry_point:
+        dist = folder / "my_plugin_est-1.0.dist-info"
+        dist.mkdir(exist_ok=True)
+        (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: my-plugin-est\nVersion: 1.0\n")
+        (dist / "entry_points.txt").write_text(f"[attitude_fdir_testbed.estimators]\nwahba = {module}:register\n")
+    return folder
+
+
+def test_plugin_module_estimator_passes_the_contract(tmp_path, monkeypatch, telemetry):
+    """A module named like ``--plugin`` registers an estimator; the same checks pass on it."""
+    monkeypatch.syspath_prepend(str(write_plugin(tmp_path, "my_plugin_est_a")))
+    before = dict(ESTIMATORS)
+    try:
+        import_plugins(["my_plugin_est_a"])
+        assert "plug-wahba" in ESTIMATORS and make("plug-wahba").rate_sigma_rad_s == 5e-4
+        results = check.run_checks(lambda: make("plug-wahba"), telemetry)
+        assert [r.check for r in results] == list(check.CHECKS) and all(r.passed for r in results), results
+    finally:
+        ESTIMATORS.clear()
+        ESTIMATORS.update(before)
+
+
+def _python(code_or_args, tmp_path, extra_path=(), env_extra=None):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([*map(str, extra_path), str(ROOT)]), **(env_extra or {})}
+    args = code_or_args if isinstance(code_or_args, list) else ["-c", code_or_args]
+    return subprocess.run([sys.executable, *args], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_entry_point_registers_on_first_use_and_contract_tests_cover_it(tmp_path):
+    """An installed distribution's entry point (a temporary ``*.dist-info`` on ``sys.path``) registers its estimator
+    when the registry is first read; this file's parametrisation then includes it (collected in a fresh process)."""
+    site = write_plugin(tmp_path / "site", entry_point=True)
+    out = _python("import estimators; print('ep-wahba' in estimators.names(), 'ep-wahba' in estimators.ESTIMATORS, "
+                  "estimators.make('ep-wahba').rate_sigma_rad_s)", tmp_path, [site])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True", "0.002"]  # not loaded before first use; then registered
+    col = _python(["-m", "pytest", str(ROOT / "tests" / "test_common.py"), "--collect-only", "-q", "-k",
+                   "protocol"], tmp_path, [site])
+    assert "test_protocol_and_params[ep-wahba]" in col.stdout, col.stdout[-2000:]
+
+
+def test_plugins_env_variable_reaches_the_parametrisation(tmp_path):
+    site = write_plugin(tmp_path / "site", "my_plugin_est_b")
+    col = _python(["-m", "pytest", str(ROOT / "tests" / "test_common.py"), "--collect-only", "-q", "-k",
+                   "protocol"], tmp_path, [site], {"TESTBED_PLUGINS": "my_plugin_est_b"})
+    assert "test_protocol_and_params[plug-wahba]" in col.stdout, col.stdout[-2000:]
+
+
+def test_check_cli_passes_a_good_estimator_and_fails_a_broken_one(tmp_path):
+    """``python -m estimators.check`` exits 0 on the docs' example, 1 on a class that breaks the contract (its
+    reset accepts any P0), 2 on a spec that does not import."""
+    good = _python(["-m", "estimators.check", "estimators.examples.wahba_svd:SvdWahba", "--param",
+                    "rate_sigma_rad_s=0.002"], tmp_path)
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert good.stdout.count("PASS") == len(check.CHECKS)
+    (tmp_path / "broken_est.py").write_text(textwrap.dedent('''
+        from estimators.examples.wahba_svd import SvdWahba
+
+        class NoP0Check(SvdWahba):
+            def reset(self, t_s, q_bo, omega_bi_b, P0):
+                import numpy as np
+                super().reset(t_s, q_bo, omega_bi_b, np.eye(6) * 1e-4)
+        '''))
+    bad = _python(["-m", "estimators.check", "broken_est:NoP0Check"], tmp_path, [tmp_path])
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    assert "FAIL  bad-P0" in bad.stdout and "reset accepted it" in bad.stdout
+    missing = _python(["-m", "estimators.check", "no_such_module_xyz:Thing"], tmp_path)
+    assert missing.returncode == 2 and "no_such_module_xyz" in missing.stderr
