@@ -262,10 +262,10 @@ def test_changed_parameter_recomputes_and_reuse_stale_reuses(tmp_path, monkeypat
         (path,) = (tmp_path / "out" / "runs").glob("*.json")
         return df, json.loads(path.read_text()), capsys.readouterr().err
 
-    df1, row1, _ = study(1e-16)
+    _, row1, _ = study(1e-16)
     assert json.loads(row1["params"])["torque_psd_Nm2s"] == 1e-16
     assert json.loads(row1["params"])["class"] == "estimators.mekf.MEKF"
-    df2, row2, err = study(1e-14)
+    _, row2, err = study(1e-14)
     assert "1 stored result(s) are stale" in err
     assert json.loads(row2["params"])["torque_psd_Nm2s"] == 1e-14 and row2["result_key"] != row1["result_key"]
     assert row2["rms_deg"] != row1["rms_deg"]  # a 100× torque PSD changes the estimate

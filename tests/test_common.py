@@ -20,7 +20,7 @@ import pytest
 
 from estimators import BUILTIN_NAMES, ESTIMATORS, check, make, run
 from estimators.examples.wahba_svd import SvdWahba
-from testbed.interfaces import DIRECTION_SENSORS
+from testbed.interfaces import DIRECTION_SENSORS, Estimator
 from testbed.plugins import import_plugins, parse_plugins
 
 ROOT = Path(__file__).resolve().parents[1]
