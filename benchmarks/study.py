@@ -1,11 +1,18 @@
-"""Benchmark the default estimator-versus-anomaly study: throughput, parallel efficiency, time shares, memory.
+"""Benchmark the estimator-versus-anomaly study: per-run costs, the ``--full`` projection, memory, efficiency.
 
-``python -m benchmarks.study [--orbits X] [--seeds N] [--anomalies a,b] [--estimators a,b]``
+``python -m benchmarks.study [--orbits 0.2] [--seeds 1] [--jobs 2] [--anomalies a,b] [--estimators a,b]
+[--cores 64] [--compare-jobs] [--write-docs]``
 
-Runs the study (defaults: those of ``studies.estimator_vs_anomaly``) from an empty output folder with 1 and
-with 2 workers and prints runs per minute, the parallel efficiency ``(T1/T2)/2``, the share of time spent in the
-truth simulation, in the replay and in telemetry I/O, and the peak resident memory (with the growth of the
-in-process run's memory from its first to its last quarter of runs, which must stay flat).
+Runs the study (cases and estimators: those of ``studies.estimator_vs_anomaly``; the size given here) from an empty
+output folder with ``--jobs`` workers, then prints
+
+* the measured CPU per run and per orbit of each estimator (the rows' ``cpu_s``: telemetry read + replay +
+  metrics, in the worker) and of the truth simulation (one cell, in this process);
+* the projection of the ``--full`` study (30 orbits × 20 seeds × 11 cases × the estimators) in CPU-hours, scaling
+  each measured cost linearly with the number of steps (every per-step loop is O(N)), and its wall time on an
+  N-core Dask cluster (``--cores``): CPU-hours / N at the parallel efficiency measured here (and at 1);
+* the peak resident memory of the worker processes (each row records its process's ``ru_maxrss``) and of this one;
+* with ``--compare-jobs``: the same study with 1 worker, runs per minute and the parallel efficiency (T1/T2)/2.
 """
 
 from __future__ import annotations
@@ -18,93 +25,132 @@ from pathlib import Path
 
 import numpy as np
 
+from studies import _common as sc
 from studies import estimator_vs_anomaly as study
 from testbed.runner import PipelineSpec, run_study
-from testbed.telemetry import Telemetry
 
-
-def _rss_bytes() -> int:
-    """Current resident set size of this process (Linux /proc)."""
-    pages = int(Path("/proc/self/statm").read_text().split()[1])
-    return pages * resource.getpagesize()
+FULL = {"orbits": 30.0, "seeds": 20, "cases": len(sc.CASES)}
 
 
 class _MemoryProbe:
-    """Evaluate wrapper: records the process RSS after each run (kept here for the in-process run) and puts the
-    worker's peak RSS into the row (so the worker processes report theirs too)."""
+    """Evaluate wrapper: puts the worker's peak RSS into each row (so the worker processes report theirs)."""
 
     def __init__(self, inner) -> None:
         self.inner = inner
-        self.rss: list[int] = []
 
     def __call__(self, cell, pipeline, tel):
         row = self.inner(cell, pipeline, tel)
-        self.rss.append(_rss_bytes())
         row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return row
 
 
-def main(argv: list[str] | None = None) -> None:
-    import estimators
+def _run(cells, pipelines, jobs: int) -> tuple[float, object]:
+    with tempfile.TemporaryDirectory() as tmp:
+        ev = _MemoryProbe(study._Evaluate(Path(tmp) / "series"))
+        warm = sc.warm_up(cells, pipelines, sc.simulate_cell, study.evaluate)
+        warm()  # compile outside the timed region (the study does the same before its workers start)
+        t0 = time.perf_counter()
+        df = run_study(cells, pipelines, sc.simulate_cell, ev, tmp, jobs=jobs, progress=False, code=sc.CODE)
+        wall = time.perf_counter() - t0
+    if not (df["status"] == "ok").all():
+        raise RuntimeError(f"failed runs: {df[df['status'] != 'ok'][['pipeline', 'error']]}")
+    return wall, df
 
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--orbits", type=float, default=1.0)
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--orbits", type=sc.positive_float, default=0.2)
+    ap.add_argument("--seeds", type=sc.positive_int, default=1)
+    ap.add_argument("--jobs", type=sc.positive_int, default=2)
+    ap.add_argument("--cores", type=sc.positive_int, default=64, help="cores of the projected Dask cluster")
     ap.add_argument("--anomalies", default=None)
     ap.add_argument("--estimators", default=None)
+    ap.add_argument("--compare-jobs", action="store_true", help="also run with 1 worker (parallel efficiency)")
+    ap.add_argument("--write-docs", action="store_true", help="write the section of docs/benchmarks.md")
     args = ap.parse_args(argv)
-    cases = study.parse_list(args.anomalies, list(study.CASES), "anomalies")
-    default_est = [e for e in study.DEFAULT_ESTIMATORS if e in estimators.ESTIMATORS]
-    pipes = study.parse_list(args.estimators, list(estimators.ESTIMATORS), "estimators") if args.estimators \
-        else default_est
-    cells = study.build_cells(cases, args.seeds, args.orbits)
-    pipelines = [PipelineSpec(p) for p in pipes]
+    import estimators
+
+    try:
+        cases = sc.parse_list(args.anomalies, list(sc.CASES), "anomalies")
+        default_est = [e for e in study.DEFAULT_ESTIMATORS if e in estimators.ESTIMATORS]
+        pipes = sc.parse_list(args.estimators, list(estimators.ESTIMATORS), "estimators") if args.estimators \
+            else default_est
+    except sc.StudyUsageError as exc:
+        ap.error(str(exc))
+    cells = sc.build_cells(cases, args.seeds, args.orbits)
+    pipelines = [PipelineSpec(p, sc.estimator_params(p)) for p in pipes]
     n_runs = len(cells) * len(pipelines)
-    print(f"study: {len(cases)} cases × {args.seeds} seeds × {len(pipes)} pipelines = {n_runs} runs, "
-          f"{args.orbits:g} orbit(s) each")
+    from testbed.environment import n_steps
 
-    # time shares, measured in this process on one cell
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        tel = study.simulate_cell(cells[0])
-        t_sim = time.perf_counter() - t0
-        path = Path(tmp) / "t.parquet"
-        t0 = time.perf_counter()
-        tel.to_parquet(path)
-        t_write = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        Telemetry.from_parquet(path)
-        t_read = time.perf_counter() - t0
+    steps = n_steps(cells[0].scenario)
+    print(f"study: {len(cases)} cases × {args.seeds} seeds × {len(pipes)} estimators = {n_runs} runs, "
+          f"{args.orbits:g} orbit(s) ({steps} steps) each, {args.jobs} worker(s)")
 
-    walls = {}
-    for jobs in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            ev = _MemoryProbe(study._Evaluate(Path(tmp) / "series"))
-            t0 = time.perf_counter()
-            df = run_study(cells, pipelines, study.simulate_cell, ev, tmp, jobs=jobs, progress=False)
-            walls[jobs] = time.perf_counter() - t0
-            peak_rows = float(df["peak_rss_mb"].max())
-            if jobs == 1:
-                replay_s = float(df["wall_s"].sum()) - n_runs * t_read
-                rss = np.asarray(ev.rss, dtype=float)
-                q = max(1, len(rss) // 4)
-                growth_mb = (np.median(rss[-q:]) - np.median(rss[:q])) / 2**20
-                if not (df["status"] == "ok").all():
-                    raise RuntimeError(f"failed runs: {df[df['status'] != 'ok'][['pipeline', 'error']]}")
-    sim_total = t_sim * len(cells)
-    io_total = (t_write + t_read) * len(cells) + t_read * n_runs
-    total = sim_total + replay_s + io_total
+    # truth simulation, CPU per orbit (one cell per case, in this process, after a warm-up run)
+    sim_cpu = []
+    sc.simulate_cell(cells[0])
+    for c in {c.case: c for c in cells}.values():
+        c0 = time.process_time()
+        sc.simulate_cell(c)
+        sim_cpu.append(time.process_time() - c0)
+    sim_cpu_per_orbit = float(np.median(sim_cpu)) / args.orbits
+
+    wall, df = _run(cells, pipelines, args.jobs)
+    per_orbit = (df.groupby("pipeline")["cpu_s"].median() / args.orbits).reindex(pipes)
+    run_cpu = float(df["cpu_s"].sum()) + sim_cpu_per_orbit * args.orbits * len(cells)
+    efficiency = run_cpu / (wall * args.jobs)
+    full_cells = FULL["cases"] * FULL["seeds"]
+    full_cpu_h = (full_cells * FULL["orbits"] * (sim_cpu_per_orbit + float(per_orbit.sum()))) / 3600.0
+    peak_workers = float(df["peak_rss_mb"].max())
     peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"{'workers':>8} {'wall s':>8} {'runs/min':>9}")
-    for jobs, w in walls.items():
-        print(f"{jobs:8d} {w:8.1f} {60 * n_runs / w:9.1f}")
-    print(f"parallel efficiency (T1/T2)/2: {walls[1] / walls[2] / 2:.2f}")
-    print(f"time shares (1 worker): simulation {100 * sim_total / total:.0f} %, replay {100 * replay_s / total:.0f} %, "
-          f"telemetry I/O {100 * io_total / total:.0f} %  (simulate {t_sim:.2f} s, write {t_write:.3f} s, "
-          f"read {t_read:.3f} s per cell)")
-    print(f"peak RSS: main process {peak_self:.0f} MB, largest worker of the 2-worker run {peak_rows:.0f} MB; "
-          f"in-process growth from first to last quarter of runs: {growth_mb:+.1f} MB")
 
+    lines = ["| estimator | CPU per run at this size [s] | CPU per orbit [s] | `--full` CPU-hours |",
+             "|---|---:|---:|---:|"]
+    for p in pipes:
+        lines.append(f"| {p} | {per_orbit[p] * args.orbits:.2f} | {per_orbit[p]:.2f} | "
+                     f"{full_cells * FULL['orbits'] * per_orbit[p] / 3600:.2f} |")
+    lines.append(f"| (truth simulation, per cell) | {sim_cpu_per_orbit * args.orbits:.2f} | {sim_cpu_per_orbit:.2f} | "
+                 f"{full_cells * FULL['orbits'] * sim_cpu_per_orbit / 3600:.2f} |")
+    table = "\n".join(lines)
+    print(table)
+    print(f"measured: {wall:.1f} s wall for {n_runs} runs on {args.jobs} worker(s) "
+          f"({60 * n_runs / wall:.1f} runs/min), {run_cpu:.1f} CPU-s; "
+          f"parallel efficiency CPU/(wall·workers) = {efficiency:.2f}")
+    print(f"--full projection ({FULL['orbits']:g} orbits × {FULL['seeds']} seeds × {FULL['cases']} cases × "
+          f"{len(pipes)} estimators): {full_cpu_h:.1f} CPU-hours (target ≤ 10 for the default set); on a "
+          f"{args.cores}-core Dask cluster {full_cpu_h / args.cores * 60:.0f} min at efficiency 1, "
+          f"{full_cpu_h / args.cores / max(efficiency, 1e-9) * 60:.0f} min at the {efficiency:.2f} measured here")
+    print(f"peak RSS: workers {peak_workers:.0f} MB (at {steps} steps per run), this process {peak_self:.0f} MB")
+    out = {"wall_s": wall, "cpu_s": run_cpu, "full_cpu_h": full_cpu_h, "peak_worker_mb": peak_workers,
+           "efficiency": efficiency}
+    t1 = None
+    if args.compare_jobs and args.jobs != 1:
+        t1, _ = _run(cells, pipelines, 1)
+        print(f"1 worker: {t1:.1f} s wall ({60 * n_runs / t1:.1f} runs/min); (T1/T{args.jobs})/{args.jobs} = "
+              f"{t1 / wall / args.jobs:.2f}")
+        out["wall_1_s"] = t1
+    if args.write_docs:
+        import os
+
+        from benchmarks.docs_section import write_section
+
+        load = os.getloadavg()[0]
+        body = (f"`python -m benchmarks.study --orbits {args.orbits:g} --seeds {args.seeds} --jobs {args.jobs}` — the "
+                f"estimator-versus-anomaly study ({len(cases)} cases × {args.seeds} seed(s) × {len(pipes)} estimators, "
+                f"{steps} steps per run), measured {time.strftime('%Y-%m-%d')} on this 2-core machine, 1-min load "
+                f"average {load:.1f} at the end (other jobs running: wall times are upper bounds, CPU times hold).\n\n"
+                f"{table}\n\n"
+                f"- Measured: {wall:.1f} s wall for {n_runs} runs on {args.jobs} worker(s), {run_cpu:.1f} CPU-s; "
+                f"parallel efficiency CPU/(wall·workers) = {efficiency:.2f}.\n"
+                f"- `--full` projection (30 orbits × 20 seeds × 11 cases × {len(pipes)} estimators, costs scaled "
+                f"linearly in steps): **{full_cpu_h:.1f} CPU-hours** (issue target ≤ 10 for the default set); on a "
+                f"{args.cores}-core Dask cluster ≈ {full_cpu_h / args.cores * 60:.0f} min at efficiency 1.\n"
+                f"- Peak resident memory of a worker: {peak_workers:.0f} MB at {steps} steps per run; this process "
+                f"{peak_self:.0f} MB.\n"
+                + (f"- 1 worker: {t1:.1f} s wall; (T1/T{args.jobs})/{args.jobs} = {t1 / wall / args.jobs:.2f}.\n"
+                   if t1 else ""))
+        write_section("## Study", body)
+    return out
 
 
 if __name__ == "__main__":
