@@ -2,7 +2,11 @@
 
 ``ESTIMATORS`` maps a name to a zero-argument factory or a ``(class, kwargs)`` pair; :func:`make` builds a
 fresh instance (sklearn style: ``__init__`` stores the configuration, ``reset`` validates it, running state
-ends in ``_``; ``get_params()`` / :func:`clone`). ``tests/test_common.py`` runs the contract checks on every
+ends in ``_``; ``get_params()`` / :func:`clone`). The registry fills on first use from the built-ins below and
+the ``attitude_fdir_testbed.estimators`` entry points of installed packages; modules named with a study's
+``--plugin`` call :func:`register`. ``import estimators`` imports no estimator module (the classes load on first
+attribute access), so :data:`BUILTIN_NAMES` / :func:`names` are cheap. ``tests/test_common.py`` (through
+:mod:`estimators.check`, also ``python -m estimators.check module:Class``) runs the contract checks on every
 entry; ``docs/plugging-in.md`` shows how to add one.
 
 ========================  ============================================================================
