@@ -26,7 +26,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -34,15 +34,14 @@ import pandas as pd
 from studies import _common as sc
 from studies._common import BURN_IN_S, save_series, sections, to_markdown, write_outputs  # noqa: F401 - re-exported
 from studies._common import window as _window
-from testbed import metrics
 from testbed.runner import Cell, PipelineSpec, StudyError
-from testbed.scenario import Scenario
-from testbed.telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from testbed.scenario import Scenario
+    from testbed.telemetry import Telemetry
 
 __all__ = [
     "DIRECTION_SENSORS",
-    "GENERIC",
-    "PRACTICAL",
     "ROBUST_THRESHOLD",
     "add_time_to_recover",
     "build_pipeline",
@@ -68,8 +67,13 @@ def _families() -> tuple[tuple[str, ...], tuple[str, ...]]:
     return prac, gen
 
 
-#: Practical (physical) and generic anomaly registry names.
-PRACTICAL, GENERIC = _families()
+def __getattr__(name: str) -> Any:
+    """``PRACTICAL`` and ``GENERIC``: the practical (physical) and generic anomaly registry names, read from the
+    registry on first use (after any ``--plugin`` module has registered its anomalies)."""
+    if name in ("PRACTICAL", "GENERIC"):
+        prac, gen = _families()
+        return prac if name == "PRACTICAL" else gen
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def family_of_case(cell_or_specs: Any) -> str:
@@ -78,11 +82,13 @@ def family_of_case(cell_or_specs: Any) -> str:
     names = [a.name for a in specs]
     if not names:
         return "nominal"
-    return "practical" if names[0] in PRACTICAL else "generic"
+    return "practical" if names[0] in _families()[0] else "generic"
 
 
 # ---------------------------------------------------------------------------------------------- models
 def _base_scenario(start_s: float) -> Scenario:
+    from testbed.scenario import Scenario
+
     base = Scenario()
     if start_s:
         from testbed.environment import start_time
@@ -319,6 +325,7 @@ def evaluate_run(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir:
     import estimators
     import fdir
     from fdir import metrics as fm
+    from testbed import metrics
 
     params = pipeline.params
     rng = np.random.default_rng([cell.seed, 0x5EED])
@@ -392,6 +399,8 @@ def add_time_to_recover(df: pd.DataFrame, out: Path) -> pd.DataFrame:
 
     NaN where the study has no nominal case or the run has no anomaly; ``inf`` where it never recovers.
     """
+    from testbed import metrics
+
     df = df.copy()
     df["time_to_recover_s"] = np.nan
     if "rms_deg" not in df.columns:
