@@ -30,11 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from estimators import make, run
-from testbed import metrics as M
-from testbed.environment import precompute
 from testbed.scenario import Scenario
-from testbed.simulator import simulate
 
 SCENARIOS = ("thesis", "matched")
 DEFAULT_ESTIMATORS = ("mekf", "mekf-gm")
@@ -65,6 +61,8 @@ def nees_table(nees: np.ndarray, mask: np.ndarray) -> list[dict]:
 
     ``nees`` (S, N) per seed and step; ``mask`` (N,) the steps judged. One dict per (M, group).
     """
+    from testbed import metrics as M
+
     rows = []
     n_seeds = nees.shape[0]
     for m in group_sizes(n_seeds):
@@ -99,6 +97,11 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         scenarios = sc.parse_list(a.scenarios, SCENARIOS, "scenarios")
     except sc.StudyUsageError as exc:
         p.error(str(exc))
+    from estimators import make, run
+    from testbed import metrics as M
+    from testbed.environment import precompute
+    from testbed.simulator import simulate
+
     a.out.mkdir(parents=True, exist_ok=True)
     csv = a.out / "nees_vs_seeds.csv"
     csv.unlink(missing_ok=True)
