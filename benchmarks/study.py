@@ -12,7 +12,10 @@ output folder with ``--jobs`` workers, then prints
   each measured cost linearly with the number of steps (every per-step loop is O(N)), and its wall time on an
   N-core Dask cluster (``--cores``): CPU-hours / N at the parallel efficiency measured here (and at 1);
 * the peak resident memory of the worker processes (each row records its process's ``ru_maxrss``) and of this one;
-* with ``--compare-jobs``: the same study with 1 worker, runs per minute and the parallel efficiency (T1/T2)/2.
+* with ``--compare-jobs``: the same study with 1 worker, runs per minute and the parallel efficiency (T1/T2)/2;
+* with ``--cold-warm``: the study's command line run twice from empty output folders, first after deleting numba's
+  on-disk cache (``*.nbi``, ``*.nbc`` under the repository: a fresh install), then again (warm), and the ratio
+  (issue target ≤ 1.5×).
 """
 
 from __future__ import annotations
@@ -57,6 +60,26 @@ def _run(cells, pipelines, jobs: int) -> tuple[float, object]:
     return wall, df
 
 
+def cold_warm(orbits: float, seeds: int, jobs: int, extra: list[str]) -> tuple[float, float]:
+    """Wall time of ``python -m studies.estimator_vs_anomaly`` after clearing numba's cache, then warm."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    for pattern in ("*.nbi", "*.nbc"):
+        for f in root.rglob(pattern):
+            f.unlink()
+    walls = []
+    for _ in range(2):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "studies.estimator_vs_anomaly", "--orbits", f"{orbits:g}", "--seeds",
+                            str(seeds), "--jobs", str(jobs), "--no-progress", "--out", tmp, *extra], cwd=root,
+                           check=True, capture_output=True)
+            walls.append(time.perf_counter() - t0)
+    return walls[0], walls[1]
+
+
 def main(argv: list[str] | None = None) -> dict[str, float]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--orbits", type=sc.positive_float, default=0.2)
@@ -66,6 +89,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--anomalies", default=None)
     ap.add_argument("--estimators", default=None)
     ap.add_argument("--compare-jobs", action="store_true", help="also run with 1 worker (parallel efficiency)")
+    ap.add_argument("--cold-warm", action="store_true",
+                    help="only measure the study's cold (numba cache cleared) and warm wall time")
     ap.add_argument("--write-docs", action="store_true", help="write the section of docs/benchmarks.md")
     args = ap.parse_args(argv)
     import estimators
@@ -77,6 +102,13 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             else default_est
     except sc.StudyUsageError as exc:
         ap.error(str(exc))
+    if args.cold_warm:
+        extra = [*(["--anomalies", args.anomalies] if args.anomalies else []),
+                 *(["--estimators", args.estimators] if args.estimators else [])]
+        cold, warm = cold_warm(args.orbits, args.seeds, args.jobs, extra)
+        print(f"study CLI ({args.orbits:g} orbits, {args.seeds} seeds, {args.jobs} workers): cold {cold:.1f} s "
+              f"(numba cache cleared), warm {warm:.1f} s, ratio {cold / warm:.2f} (target <= 1.5)")
+        return {"cold_s": cold, "warm_s": warm}
     cells = sc.build_cells(cases, args.seeds, args.orbits)
     pipelines = [PipelineSpec(p, sc.estimator_params(p)) for p in pipes]
     n_runs = len(cells) * len(pipelines)
