@@ -1,7 +1,8 @@
 """The estimator-versus-anomaly study: every estimator on identical telemetry of every anomaly.
 
 ``python -m studies.estimator_vs_anomaly [--orbits X] [--seeds N] [--jobs J] [--scheduler tcp://host:8786]
-[--estimators a,b,…] [--anomalies a,b,…] [--out DIR] [--full]``
+[--estimators a,b,…] [--anomalies a,b,…] [--plugin module,…] [--reuse-stale] [--keep-failed] [--out DIR] [--full]``
+(the runner options and their rules: ``studies/_common.py`` and docs/studies.md)
 
 Truth side: the thesis scenario, one telemetry per (anomaly case, seed), simulated in the reference loop
 (controller on the true state, so every estimator is judged on the same attitude history) and cached by
