@@ -9,7 +9,7 @@ CASES = ["nominal", "reflection", "bias_mag_0.05"]
 PIPES = ["mekf", "chi2w-ss.mekf", "ref-perfect.mekf", "mekf-huber", "fg-huber", "chi2w-ss.fg-huber"]
 ARGS = ["--orbits", "0.125", "--seeds", "2", "--start-s", "4700", "--anomalies", ",".join(CASES),
         "--pipelines", ",".join(PIPES), "--no-progress"]
-TIMING = {"cpu_us_per_step", "wall_us_per_step", "wall_s", "traceback"}
+TIMING = {"cpu_us_per_step", "wall_us_per_step", "wall_s", "cpu_s", "traceback"}
 
 
 @pytest.fixture(scope="module")

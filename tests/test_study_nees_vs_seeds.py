@@ -33,8 +33,9 @@ def test_study_runs_and_writes(tmp_path):
     assert csv["in_band"].between(0, 1).all() and (csv["anees"] > 0).all()
 
 
-def test_bad_arguments_are_named(tmp_path):
+def test_bad_arguments_are_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         study.main(["--scenarios", "nope", "--out", str(tmp_path)])
-    with pytest.raises(ValueError, match="nope"):
+    with pytest.raises(SystemExit) as exc:  # a usage error (exit 2), before any simulation
         study.main(["--estimators", "nope", "--seeds", "1", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "unknown estimators ['nope']" in capsys.readouterr().err
