@@ -34,9 +34,22 @@ import numpy as np
 
 from testbed.interfaces import DIRECTION_SENSORS, Estimate, Estimator
 
-__all__ = ["CHECKS", "N_STEPS", "ContractError", "CheckResult", "check_bad_P0", "check_non_finite_measurement",
-           "check_protocol", "check_steps", "check_without_measurement", "contract_start", "contract_telemetry",
-           "main", "run_checks"]
+__all__ = [
+    "CHECKS",
+    "N_STEPS",
+    "CheckResult",
+    "ContractError",
+    "check_bad_P0",
+    "check_estimate",
+    "check_non_finite_measurement",
+    "check_protocol",
+    "check_steps",
+    "check_without_measurement",
+    "contract_start",
+    "contract_telemetry",
+    "main",
+    "run_checks",
+]
 
 N_STEPS = 60  # steps of each contract run: enough to cross propagation and updates, cheap
 UNIT_TOL = 1e-12  # |q| − 1 after renormalisation (round-off)
