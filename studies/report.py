@@ -27,6 +27,8 @@ MAX_FIGURES = 6
 
 
 def _study_meta(d: Path) -> dict[str, str]:
+    from studies._common import versions_line
+
     meta = {"seeds": "?", "versions": "?", "runs": "?", "modified": ""}
     runs = d / "runs.csv"
     if runs.exists():
@@ -36,7 +38,8 @@ def _study_meta(d: Path) -> dict[str, str]:
         meta["runs"] = f"{len(df)} ({int((df.get('status') == 'ok').sum())} ok)"
         if "versions" in df and len(df):
             try:
-                meta["versions"] = ", ".join(f"{k} {v}" for k, v in json.loads(df["versions"].iloc[0]).items())
+                json.loads(df["versions"].iloc[0])
+                meta["versions"] = versions_line(df)  # every number-changing dependency and the commit
             except (TypeError, ValueError):
                 pass
     return meta
@@ -44,6 +47,7 @@ def _study_meta(d: Path) -> dict[str, str]:
 
 def build(root: Path, out: Path) -> Path:
     """Write ``out/report.md`` and ``out/report.html``; return the Markdown path."""
+    from studies._common import versions_line
     from testbed.scenario import Scenario, dumps
 
     out.mkdir(parents=True, exist_ok=True)
@@ -51,7 +55,8 @@ def build(root: Path, out: Path) -> Path:
     parts = ["# Attitude-estimation and FDIR testbed: study report", "",
              f"Scenario: the thesis preset (`testbed.scenario.Scenario()`), content hash `{sc.content_hash()}`; "
              "each study's header states its run length, start and seeds. Evaluation seeds count from 0, FDIR "
-             "training seeds from 10,000 (disjoint).", ""]
+             "training seeds from 10,000 (disjoint).", "",
+             f"Report built with: {versions_line()}.", ""]
     figs: list[tuple[str, Path]] = []
     found = 0
     for name in STUDIES:
