@@ -17,12 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-import anomalies as an
-from studies.plotting import plt, shade_eclipse
 from testbed.attitude import angle_between_attitudes_deg
-from testbed.environment import precompute
-from testbed.scenario import Scenario
-from testbed.simulator import simulate
 
 CASES = {
     "reflection": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame"),
@@ -37,6 +32,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def plot_case(name: str, tel, nominal, path: Path) -> dict[str, float]:
+    from studies.plotting import plt, shade_eclipse
+
     meas_key, true_key, title = CASES[name]
     t = tel["t_s"] / 60.0
     lab = tel[f"label_{name}"]
@@ -92,6 +89,11 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     sc.check_out(ap, args.out)
     sc.load_plugins(ap, args)
+    import anomalies as an
+    from testbed.environment import precompute
+    from testbed.scenario import Scenario
+    from testbed.simulator import simulate
+
     s = Scenario()
     s = s.replace(time=dataclasses.replace(s.time, n_orbits=args.orbits))
     env = precompute(s)

@@ -13,18 +13,16 @@ import argparse
 import dataclasses
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from testbed.attitude import angle_between_attitudes_deg, dcm_to_euler, quat_to_dcm
-from testbed.environment import precompute
-from testbed.scenario import Scenario, load
-from testbed.simulator import simulate
-from testbed.telemetry import Telemetry
+
+if TYPE_CHECKING:  # the heavy modules are imported after the command line is parsed (``--help`` at once)
+    import matplotlib.pyplot as plt
+
+    from testbed.telemetry import Telemetry
 
 
 def shade_eclipse(ax: plt.Axes, t_min: np.ndarray, eclipse: np.ndarray) -> None:
@@ -72,6 +70,8 @@ def summary(tel: Telemetry, wall_s: float) -> str:
 
 def figure(tel: Telemetry, path: Path) -> None:
     """Attitude, rates, wheel momenta and magnetic torque over the run, eclipse shaded."""
+    from studies.plotting import plt
+
     t = tel["t_s"] / 60.0
     ecl = tel["eclipse"]
     psi, phi, theta = dcm_to_euler(quat_to_dcm(tel["q_bo"]))
@@ -111,6 +111,10 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     sc.check_out(ap, args.out)
     sc.load_plugins(ap, args)
+    from testbed.environment import precompute
+    from testbed.scenario import Scenario, load
+    from testbed.simulator import simulate
+
     try:
         s = load(args.scenario) if args.scenario else Scenario()
     except (ValueError, OSError) as exc:  # a scenario that does not parse or validate: named, exit 2
