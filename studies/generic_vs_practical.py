@@ -35,7 +35,13 @@ GENERIC_CASES = ("bias_mag", "drift_sun_fine", "noise_x5_nadir", "stuck_mag", "d
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
     c: EVA_CASES[c] for c in ("nominal", *PRACTICAL_CASES, *GENERIC_CASES)}
 
-SUBSETS: dict[str, tuple[str, ...] | None] = {"generic": fc.GENERIC, "practical": fc.PRACTICAL, "both": None}
+#: training subsets of the anomaly registry (read in :func:`subset_names` after ``--plugin`` modules registered theirs)
+SUBSETS: tuple[str, ...] = ("generic", "practical", "both")
+
+
+def subset_names(subset: str) -> tuple[str, ...] | None:
+    """The anomaly registry names of a training subset (None: all)."""
+    return {"generic": fc.GENERIC, "practical": fc.PRACTICAL, "both": None}[subset]
 DETECTORS = ("rf", "dt-10")
 #: name -> (detector, training subset); every learned pipeline isolates with the rf isolator of its subset
 PIPELINES: dict[str, tuple[str | None, str | None]] = {
@@ -74,7 +80,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     t0 = time.perf_counter()
     used = sorted({PIPELINES[p][1] for p in pipes if PIPELINES[p][1]})
     dets = sorted({PIPELINES[p][0] for p in pipes if PIPELINES[p][1]})
-    paths = fc.train_models(args.models_dir or args.out / "models", {s: SUBSETS[s] for s in used}, dets, ["rf"],
+    paths = fc.train_models(args.models_dir or args.out / "models", {s: subset_names(s) for s in used}, dets, ["rf"],
                             seeds=range(train_seeds), n_orbits=t_orbits, duration_s=t_dur, start_s=args.start_s,
                             max_rows=args.train_rows, n_jobs=args.jobs) if used else {}
     t_train = time.perf_counter() - t0
