@@ -22,6 +22,7 @@ from anomalies.generic import (
 )
 from anomalies.physical import MoonOnHorizon, PanelDipole, Reflection
 from anomalies.wheels import WheelFailure, WheelOscillation, WheelRamp
+from testbed.plugins import GROUPS, Registry, load_entry_points
 from testbed.scenario import AnomalySpec, Scenario, ScenarioError, register_anomaly_validator
 
 __all__ = ["ANOMALIES", "check_params", "from_scenario", "from_spec", "make", "size_parameter", "validate_spec"]
@@ -34,6 +35,10 @@ ANOMALIES: dict[str, type[Anomaly]] = {
         InvertedPolarity,
     )
 }
+# installed packages add anomalies through entry points (testbed.plugins), loaded on the registry's first use:
+# ``ANOMALIES[cls.name] = cls`` in the module (or callable) an entry point of this group names
+ENTRY_POINT_GROUP = GROUPS["anomalies"]
+ANOMALIES = Registry(ANOMALIES, loader=lambda: load_entry_points(ENTRY_POINT_GROUP), group=ENTRY_POINT_GROUP)
 
 
 def _coerce(cls: type[Anomaly], key: str, value: Any) -> Any:

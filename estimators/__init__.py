@@ -2,7 +2,11 @@
 
 ``ESTIMATORS`` maps a name to a zero-argument factory or a ``(class, kwargs)`` pair; :func:`make` builds a
 fresh instance (sklearn style: ``__init__`` stores the configuration, ``reset`` validates it, running state
-ends in ``_``; ``get_params()`` / :func:`clone`). ``tests/test_common.py`` runs the contract checks on every
+ends in ``_``; ``get_params()`` / :func:`clone`). The registry fills on first use from the built-ins below and
+the ``attitude_fdir_testbed.estimators`` entry points of installed packages; modules named with a study's
+``--plugin`` call :func:`register`. ``import estimators`` imports no estimator module (the classes load on first
+attribute access), so :data:`BUILTIN_NAMES` / :func:`names` are cheap. ``tests/test_common.py`` (through
+:mod:`estimators.check`, also ``python -m estimators.check module:Class``) runs the contract checks on every
 entry; ``docs/plugging-in.md`` shows how to add one.
 
 ========================  ============================================================================
@@ -10,7 +14,7 @@ name                      what it is
 ========================  ============================================================================
 ``ekf-thesis``            the thesis's 7-state additive EKF on filterpy, thesis tuning (P0 = I, R = 0.5 I)
 ``ekf-matched``           the same filter with R from the sensors' σ and Q from the MEKF's noise model
-``ekf-author``            the same filter configured as the thesis author's code runs (``AUTHOR_OPTIONS``)
+``ekf-author``            the thesis EKF with its author's documented behaviour (reproduces the thesis's figures)
 ``mekf``                  multiplicative EKF, error state [δθ, δω] (dynamics form; gyro form with a gyro)
 ``mekf-gm``               the MEKF with a Gauss–Markov disturbance-torque state ([δθ, δω, δτ])
 ``mekf-huber``            the MEKF with Huber IRLS measurement updates (robust weights published)
@@ -28,17 +32,17 @@ name                      what it is
 
 from __future__ import annotations
 
+import importlib
+import sys
+import types
 from collections.abc import Callable
 from typing import Any
 
-from estimators._base import UPDATE_ORDER, EstimatorBase, clone, usable_directions
-from estimators._kernels import tangent_nis
-from estimators.mekf import MEKF
-from estimators.robust_mekf import RobustMEKF
-from estimators.run import EstimateHistory, run
-from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
+from testbed.plugins import GROUPS, Registry, load_entry_points
 
 __all__ = [
+    "BUILTIN_NAMES",
+    "ENTRY_POINT_GROUP",
     "ESTIMATORS",
     "MEKF",
     "UPDATE_ORDER",
@@ -48,6 +52,7 @@ __all__ = [
     "ThesisEKF",
     "clone",
     "make",
+    "names",
     "register",
     "run",
     "tangent_nis",
@@ -56,23 +61,59 @@ __all__ = [
 
 Factory = Callable[[], Any] | tuple[type, dict[str, Any]]
 
-ESTIMATORS: dict[str, Factory] = {
-    "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
-    "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
-    # the author's documented EKF behaviour (last-valid update, Φ with T³F³/3, Algorithm 4.2 as printed, prior
-    # published): reproduces the thesis's orbit-1 figures on the author's own telemetry (docs/results.md)
-    "ekf-author": (ThesisEKF, dict(AUTHOR_OPTIONS)),
-    "mekf": (MEKF, {}),
-    # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
-    # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)
-    "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
-    "mekf-huber": (RobustMEKF, {"loss": "huber"}),
-    "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+#: Entry-point group through which installed packages register estimators (``testbed.plugins``).
+ENTRY_POINT_GROUP = GROUPS["estimators"]
+
+#: The built-in names, known without importing any estimator module (numba, filterpy, gtsam): ``--help`` lists
+#: them. ``tests/test_common.py`` checks that they are exactly the built-in entries of :data:`ESTIMATORS`.
+BUILTIN_NAMES = ("ekf-thesis", "ekf-matched", "ekf-author", "mekf", "mekf-gm", "mekf-huber", "mekf-cauchy", "fg-l2",
+                 "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber")
+
+# The public classes and functions, imported on first use (so that ``import estimators`` stays cheap).
+_LAZY = {
+    "UPDATE_ORDER": "estimators._base", "EstimatorBase": "estimators._base", "clone": "estimators._base",
+    "usable_directions": "estimators._base", "tangent_nis": "estimators._kernels", "MEKF": "estimators.mekf",
+    "RobustMEKF": "estimators.robust_mekf", "EstimateHistory": "estimators.run", "run": "estimators.run",
+    "ThesisEKF": "estimators.thesis_ekf",
 }
 
-from estimators.factor_graph import FACTOR_GRAPH_CONFIGS  # noqa: E402 - after the filters it builds on
 
-ESTIMATORS.update(FACTOR_GRAPH_CONFIGS)
+def _builtins() -> dict[str, Factory]:
+    from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
+    from estimators.mekf import MEKF
+    from estimators.robust_mekf import RobustMEKF
+    from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
+
+    return {
+        "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
+        "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
+        # the author's documented EKF behaviour (last-valid update, Φ with T³F³/3, Algorithm 4.2 as printed, prior
+        # published): reproduces the thesis's orbit-1 figures on the author's own telemetry (docs/results.md)
+        "ekf-author": (ThesisEKF, dict(AUTHOR_OPTIONS)),
+        "mekf": (MEKF, {}),
+        # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
+        # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)
+        "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
+        "mekf-huber": (RobustMEKF, {"loss": "huber"}),
+        "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+        **FACTOR_GRAPH_CONFIGS,
+    }
+
+
+def _load() -> None:
+    """First use of the registry: the built-in entries (not replacing a plug-in's), then the entry points."""
+    for name, factory in _builtins().items():
+        dict.setdefault(ESTIMATORS, name, factory)
+    load_entry_points(ENTRY_POINT_GROUP)
+
+
+#: name -> factory (a zero-argument callable or a ``(class, kwargs)`` pair); filled on first use.
+ESTIMATORS: Registry = Registry(loader=_load, group=ENTRY_POINT_GROUP)
+
+
+def names() -> list[str]:
+    """The registered names without loading anything new: built-ins, then whatever is registered already."""
+    return [*BUILTIN_NAMES, *(n for n in ESTIMATORS.builtin_names() if n not in BUILTIN_NAMES)]
 
 
 def register(name: str, factory: Factory, replace: bool = False) -> None:
@@ -99,3 +140,27 @@ def make(name: str, **overrides: Any) -> Any:
     if overrides:
         est.set_params(**overrides)
     return est
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        setattr(sys.modules[__name__], name, value)
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
+
+
+class _Package(types.ModuleType):
+    """Keeps ``estimators.run`` the replay function when the submodule ``estimators.run`` gets imported."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "run" and isinstance(value, types.ModuleType):
+            value = value.run
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -139,6 +139,8 @@ def table_of_contents(md: str, max_level: int = 4) -> str:
 
 
 def _study_meta(d: Path) -> dict[str, str]:
+    from studies._common import versions_line
+
     meta = {"seeds": "?", "versions": "?", "runs": "?", "modified": ""}
     runs = d / "runs.csv"
     if runs.exists():
@@ -148,7 +150,8 @@ def _study_meta(d: Path) -> dict[str, str]:
         meta["runs"] = f"{len(df)} ({int((df.get('status') == 'ok').sum())} ok)"
         if "versions" in df and len(df):
             try:
-                meta["versions"] = ", ".join(f"{k} {v}" for k, v in json.loads(df["versions"].iloc[0]).items())
+                json.loads(df["versions"].iloc[0])
+                meta["versions"] = versions_line(df)  # every number-changing dependency and the commit
             except (TypeError, ValueError):
                 pass
     return meta
@@ -161,6 +164,7 @@ def build(root: Path, out: Path) -> Path:
     of each row in bold, then up to ``MAX_FIGURES`` figures by importance, :func:`figure_rank`), the scenario as
     TOML.
     """
+    from studies._common import versions_line
     from testbed.scenario import Scenario, dumps
 
     out.mkdir(parents=True, exist_ok=True)
@@ -169,7 +173,8 @@ def build(root: Path, out: Path) -> Path:
             f"Scenario: the thesis preset (`testbed.scenario.Scenario()`), content hash `{sc.content_hash()}` "
             "(TOML at the end); each study's header states its run length, start and seeds. Evaluation seeds "
             "count from 0, FDIR training seeds from 10,000 (disjoint). Cells: median [interquartile range] over "
-            "seeds; in each table the best cell of a row is bold, by the rule stated above it.", ""]
+            "seeds; in each table the best cell of a row is bold, by the rule stated above it.", "",
+            f"Report built with: {versions_line()}.", ""]
     parts: list[str] = []
     figs: list[tuple[str, Path]] = []
     found = 0
