@@ -59,10 +59,16 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
                 ) -> list[Cell]:
     """Truth cells: one per (case, seed); generic faults scheduled over the middle third of the run.
 
+    A ``base`` with a ``[dispersions]`` table (e.g. ``scenarios/dispersed.toml``) is drawn per seed in the
+    evaluation stream (:func:`testbed.dispersions.disperse`): every cell holds its concrete run scenario (its drawn
+    anomaly onset, duration and size replace the middle-third window) and ``Cell.extra`` the drawn values.
+
     ``start_s`` moves the start of the runs that many seconds after the TLE epoch (e.g. 4700 s puts the
     thesis orbit's sunrise, and with it the reflection, into a short run). ``table`` is the case table
     (default :data:`CASES`).
     """
+    from anomalies.registry import size_parameter
+    from testbed.dispersions import disperse
     from testbed.environment import n_steps, start_time
     from testbed.runner import Cell
     from testbed.scenario import AnomalySpec, Scenario
@@ -86,7 +92,15 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
                 spec.setdefault("duration_s", round(length_s / 3.0))
             tables.append(AnomalySpec.from_mapping(spec))
         sc = base.replace(anomalies=tuple(tables))
-        cells.extend(Cell(case, sc, SEED_OFFSET + s) for s in range(seeds))
+        for s in range(seeds):
+            seed = SEED_OFFSET + s
+            if sc.dispersions is not None and sc.dispersions.enabled:
+                # the run's draw (testbed.dispersions): the same geometry for every case of a seed, so cases and
+                # pipelines compare on paired runs; the drawn values travel with the cell into its result rows
+                concrete, record = disperse(sc.replace(seed=seed), size_parameter)
+                cells.append(Cell(case, concrete, seed, extra=tuple(sorted(record.items()))))
+            else:
+                cells.append(Cell(case, sc, seed))
     return cells
 
 
@@ -130,20 +144,24 @@ def save_series(series_dir: Path, cell: Cell, pipeline: PipelineSpec, t_s: np.nd
 
 # ---------------------------------------------------------------------------------------------- tables
 def fmt(x: pd.Series, digits: int) -> str:
-    """Median [interquartile range] of a sample (``–`` when empty; the value alone for one run)."""
-    import numpy as np
+    """Median [95 % CI of the median] of a sample (``–`` when empty; the value alone for one run).
+
+    The interval is the distribution-free order-statistic interval (:func:`testbed.statistics.median_ci`);
+    ``*`` marks an interval below 95 % coverage (fewer than 6 runs: the sample range).
+    """
+    from testbed.statistics import format_cell
 
     x = x.dropna()
     if x.empty:
         return "–"
-    q1, med, q3 = np.percentile(x, [25, 50, 75])
     if len(x) == 1:
-        return f"{med:.{digits}f}"
-    return f"{med:.{digits}f} [{q1:.{digits}f}–{q3:.{digits}f}]"
+        return f"{float(x.iloc[0]):.{digits}f}"
+    return format_cell(x.to_numpy(dtype=float), digits)
 
 
 def table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str], digits: int = 2) -> pd.DataFrame:
-    """Case × pipeline table of ``column``: median [IQR] over seeds (failed runs shown as 'error')."""
+    """Case × pipeline table of ``column``: median [95 % CI] over runs (failed runs shown as 'error'); the
+    last column ``n`` is the number of finished runs per cell (a range where cells differ)."""
     import pandas as pd
 
     out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
@@ -156,6 +174,12 @@ def table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str],
                 out.loc[case, p] = "error"
             else:
                 out.loc[case, p] = fmt(sel.loc[sel["status"] == "ok", column].astype(float), digits)
+    ns = []
+    for case in cases:
+        k = [int(((df["case"] == case) & (df["pipeline"] == p) & (df["status"] == "ok")
+                  & df[column].notna()).sum()) for p in pipelines] if column in df else [0]
+        ns.append(str(min(k)) if min(k) == max(k) else f"{min(k)}–{max(k)}")
+    out["n"] = ns
     return out
 
 
@@ -170,8 +194,8 @@ def to_markdown(df: pd.DataFrame, index: bool = True) -> str:
 
 
 def sections(df: pd.DataFrame, cases: list[str], pipes: list[str], spec: Sequence[tuple[str, str, int]]) -> str:
-    """Markdown sections, one case × pipeline table (median [IQR] over seeds) per metric present, then the
-    failed runs."""
+    """Markdown sections, one case × pipeline table (median [95 % CI] over runs, n per row) per metric present,
+    then the failed runs."""
     parts = []
     for col, title, digits in spec:
         if col not in df.columns or df[col].isna().all():
@@ -182,6 +206,33 @@ def sections(df: pd.DataFrame, cases: list[str], pipes: list[str], spec: Sequenc
         parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]],
                                                             index=False))
     return "\n".join(parts) + "\n"
+
+
+def paired_section(df: pd.DataFrame, column: str, cases: list[str], pairs: Sequence[tuple[str, str]],
+                   title: str, seed: int = 0) -> str:
+    """A Markdown table of paired verdicts "A lower than B (CI …, p = …)" per case and pipeline pair.
+
+    The two pipelines of a pair are matched on the seed (every pipeline of a case replays the same run of that
+    seed); the difference is ``A − B`` of ``column``; Holm's correction runs over every comparison of the table
+    (:func:`testbed.statistics.paired_verdicts`). Pairs with a pipeline absent from ``df`` are skipped.
+    """
+    import numpy as np
+
+    from testbed.statistics import paired_verdicts
+
+    ok = df[df["status"] == "ok"]
+    have = set(ok["pipeline"])
+    pairs = [(a, b) for a, b in pairs if a in have and b in have]
+    if not pairs or column not in ok:
+        return ""
+    v = paired_verdicts(ok, column, "case", "pipeline", "seed", pairs, np.random.default_rng(seed),
+                        row_order=cases)
+    if v.empty:
+        return ""
+    rows = [f"| {r.row} | {r.a} − {r.b} | {r.n} | {r.verdict} |" for r in v.itertuples()]
+    return (f"\n### {title}\n\nMedian paired difference with a 95 % bootstrap CI and the Wilcoxon signed-rank "
+            f"p-value, Holm-corrected over the {len(v)} comparisons of this table.\n\n"
+            "| case | pair | n | verdict |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 def write_outputs(df: pd.DataFrame, out: Path, text: str) -> None:

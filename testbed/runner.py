@@ -268,7 +268,9 @@ def _run_one(cell: Cell, pipeline: PipelineSpec, ctx: _Context) -> dict[str, Any
                            "cell_key": cell.key, "scenario_hash": cell.scenario.content_hash(),
                            "params": json.dumps(pipeline.params, sort_keys=True, default=str),
                            "config_hash": config_hash(pipeline), "code_fingerprint": ctx.fingerprint,
-                           "result_key": result_key(cell, pipeline, ctx.fingerprint), "versions": ctx.versions}
+                           "result_key": result_key(cell, pipeline, ctx.fingerprint), "versions": ctx.versions,
+                           # the cell's drawn dispersions (testbed.dispersions), a column per quantity
+                           **{f"disp_{k}": v for k, v in cell.extra}}
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         import_plugins(ctx.plugins, ctx.plugin_paths)
