@@ -31,7 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 from estimators._base import UPDATE_ORDER, EstimatorBase, clone, usable_directions
-from estimators._kernels import tangent_nis
+from estimators._kernels import direction_nis
 from estimators.mekf import MEKF
 from estimators.robust_mekf import RobustMEKF
 from estimators.run import EstimateHistory, run
@@ -46,10 +46,10 @@ __all__ = [
     "RobustMEKF",
     "ThesisEKF",
     "clone",
+    "direction_nis",
     "make",
     "register",
     "run",
-    "tangent_nis",
     "usable_directions",
 ]
 

@@ -310,20 +310,107 @@ def tangent_basis(b):
 
 
 @_jit
-def tangent_nis(y, S, b):
-    """Normalised innovation squared of a direction measurement, 2 degrees of freedom.
+def sphere_residual(z1, z2, c):
+    """Full-sphere direction residual (2,) from the tangent coordinates of the measured vector.
 
-    The innovation ``y = v_meas − b`` (3,) and its covariance ``S`` (3, 3) are projected on the plane
-    perpendicular to the predicted unit vector ``b`` (where a unit-vector error lies, DESIGN.md):
-    ``NIS = (Uᵀy)ᵀ (Uᵀ S U)⁻¹ (Uᵀ y)`` with ``U`` from :func:`tangent_basis`. This is the one NIS formula of
-    every estimator.
+    ``(z1, z2) = Uᵀ v`` are the coordinates of the measured unit vector ``v`` in the tangent plane of the
+    predicted unit vector ``b`` (``‖(z1, z2)‖ = sin θ``) and ``c = bᵀv = cos θ``. Returns
+    ``θ (z1, z2)/‖(z1, z2)‖`` with ``θ = atan2(sin θ, cos θ) ∈ [0, π]``: the tangent-plane residual rescaled
+    from the chord-like ``sin θ`` (which returns to zero at the antipode) to the angle θ itself, so its norm
+    grows monotonically up to 180°. It is the rotation-vector residual ``θ · unit(v × b)`` (the rotation that
+    turns ``v`` onto ``b``) in the tangent basis ``−[b×] U``; to first order it equals ``Uᵀ(v − b)``
+    (``θ/sin θ = 1 + θ²/6 + …``). At the exact antipode (``sin θ = 0``, ``c < 0``) the direction is
+    undefined and ``(π, 0)`` (along ``u₁``) is returned: a deterministic choice, the norm is what matters.
+    """
+    s = math.sqrt(z1 * z1 + z2 * z2)
+    th = math.atan2(s, c)
+    r = np.empty(2)
+    if s == 0.0:
+        r[0] = th
+        r[1] = 0.0
+        return r
+    k = th / s
+    r[0] = k * z1
+    r[1] = k * z2
+    return r
+
+
+@_jit
+def direction_residual(v, b, U):
+    """Full-sphere residual (2,) of the measured unit vector ``v`` (3,) against the predicted unit vector
+    ``b`` (3,), in the tangent basis ``U`` (3, 2) of :func:`tangent_basis` (``b``): :func:`sphere_residual`
+    of ``Uᵀv`` and ``bᵀv``. The linear model of the MEKF is ``r = Uᵀ[b×] δθ + noise`` (``R = σ² I₂``)."""
+    z1 = U[0, 0] * v[0] + U[1, 0] * v[1] + U[2, 0] * v[2]
+    z2 = U[0, 1] * v[0] + U[1, 1] * v[1] + U[2, 1] * v[2]
+    c = b[0] * v[0] + b[1] * v[1] + b[2] * v[2]
+    return sphere_residual(z1, z2, c)
+
+
+@_jit
+def direction_nis(v, S, b):
+    """Normalised innovation squared of a direction measurement, 2 degrees of freedom, full sphere.
+
+    ``v`` (3,) the measured unit vector, ``b`` (3,) the predicted unit vector, ``S`` (3, 3) the covariance of
+    the innovation ``v − b`` (``[b×] P_θθ [b×]ᵀ + R``). With the basis ``U`` of :func:`tangent_basis` and the
+    full-sphere residual ``r`` of :func:`direction_residual`: ``NIS = rᵀ (Uᵀ S U)⁻¹ r``. It equals the
+    tangent-plane NIS ``(Uᵀy)ᵀ(UᵀSU)⁻¹(Uᵀy)`` times ``(θ/sin θ)²``, so it is the same statistic to first
+    order, but grows as ``θ²`` up to 180° (the tangent form is blind at the antipode). This is the one NIS
+    formula of every estimator and gate.
     """
     U = tangent_basis(b)
+    r = direction_residual(v, b, U)
     Ut = U.T.copy()
-    y2 = _mv(Ut, y)
     S2 = _mm(_mm(Ut, S), U)
-    x = chol_solve(S2, y2.reshape((2, 1)))
-    return y2[0] * x[0, 0] + y2[1] * x[1, 0]
+    x = chol_solve(S2, r.reshape((2, 1)))
+    return r[0] * x[0, 0] + r[1] * x[1, 0]
+
+
+@_jit
+def direction_rotvec(b, v):
+    """Rotation-vector residual (3,) ``θ · unit(v × b)`` of the measured unit ``v`` against the predicted
+    unit ``b``: the rotation (rad, angle θ ∈ [0, π]) that turns ``v`` onto ``b``; perpendicular to ``b``.
+    For ``v = exp(−[δθ×]) b`` (the measurement model of the body-frame error ``δθ``) it is ``(I − bbᵀ) δθ``
+    to first order. ``θ = π`` exactly: ``π u₁`` of :func:`tangent_basis` (direction undefined)."""
+    c = _cross(v, b)
+    s = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    th = math.atan2(s, b[0] * v[0] + b[1] * v[1] + b[2] * v[2])
+    if s == 0.0:
+        U = tangent_basis(b)
+        for j in range(3):
+            c[j] = th * U[j, 0]
+        return c
+    k = th / s
+    for j in range(3):
+        c[j] *= k
+    return c
+
+
+@_jit
+def direction_rotvec_jacobian(b, v):
+    """Jacobian (3, 3) of :func:`direction_rotvec` ``(b(δθ), v)`` with respect to the body-frame right
+    perturbation of the predicted attitude, ``b(δθ) = exp(−[δθ×]) b`` (``q = δq(δθ) ⊗ q̂``), at ``δθ = 0``.
+
+    With ``c = v × b``, ``sin θ = ‖c‖``, ``cos θ = vᵀb``, ``f = θ/sin θ`` and
+    ``g = (sin θ − θ cos θ)/sin³ θ`` (→ 1/3 + 2θ²/15 as θ → 0): ``J = −g c cᵀ + f [v×][b×]``, which is
+    ``−(I − bbᵀ)`` at ``v = b``. Singular as θ → π (the residual's direction is undefined there); the filters
+    use the measurement-model Jacobian at the estimate, ``Uᵀ[b×]`` (module docs).
+    """
+    c = _cross(v, b)
+    s = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    cth = b[0] * v[0] + b[1] * v[1] + b[2] * v[2]
+    th = math.atan2(s, cth)
+    if s < 1e-4 and cth > 0.0:
+        f = 1.0 + th * th / 6.0
+        g = 1.0 / 3.0 + 2.0 * th * th / 15.0
+    else:
+        f = th / s
+        g = (s - th * cth) / (s * s * s)
+    M = _mm(skew(v), skew(b))
+    J = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            J[i, j] = f * M[i, j] - g * c[i] * c[j]
+    return J
 
 
 # --------------------------------------------------------------------------------- dynamics model
@@ -854,8 +941,10 @@ def direction_update(q, x2, P, v_b, v_o, sigma, loss, gamma, max_iter, innov, S3
 
     Prediction ``b = A(q̂) v_o``; the error of the measured unit vector lies in the plane perpendicular to b,
     so the 3-vector model ``v_b = b + [b×] δθ + noise`` (``H₃ = [[b×], 0]``, R = σ² I₃; sign from
-    ``A_true ≈ (I − [δθ×]) Â``) is projected on the basis U of :func:`tangent_basis`: ``y = Uᵀ v_b``,
-    ``H = Uᵀ [[b×], 0]``, ``R = σ² I₂`` — exactly the information the 3-D form carries, with a 2×2 S.
+    ``A_true ≈ (I − [δθ×]) Â``) is projected on the basis U of :func:`tangent_basis`: ``H = Uᵀ [[b×], 0]``,
+    ``R = σ² I₂`` — exactly the information the 3-D form carries, with a 2×2 S. The innovation is the
+    full-sphere residual ``y = θ · unit(Uᵀ v_b)`` of :func:`direction_residual` (equal to ``Uᵀ v_b`` to first
+    order, but of norm θ up to 180°), so NIS, gate and robust weight all see a reversed vector.
     Writes the innovation ``v_b − b`` to ``innov`` (3,) and ``S₃ = H₃ P H₃ᵀ + σ² I₃`` to ``S3`` (3, 3).
     Returns ``(q, x2, P, nis, weight, iterations)`` (NIS of the prior innovation, 2 dof).
     """
@@ -876,14 +965,13 @@ def direction_update(q, x2, P, v_b, v_o, sigma, loss, gamma, max_iter, innov, S3
             for k in range(3):
                 t += T[i, k] * Bx[j, k]
             S3[i, j] = t
-    nis = tangent_nis(innov, S3, b)
+    nis = direction_nis(v_b, S3, b)
     U = tangent_basis(b)
+    y = direction_residual(v_b, b, U)
     n = P.shape[0]
     H = np.zeros((2, n))
-    y = np.zeros(2)
     for i in range(2):
         for j in range(3):
-            y[i] += U[j, i] * innov[j]
             for k in range(3):
                 H[i, j] += U[k, i] * Bx[k, j]
     K, w, it = _irls_gain(P, H, y, s2, 2, loss, gamma, max_iter)

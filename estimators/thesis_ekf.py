@@ -18,7 +18,8 @@ Model update (SCENARIO.md "Thesis EKF", with the errata fixed):
 Measurement update: per valid direction sensor, sequentially in the thesis order mag, nadir, sun_fine,
 sun_coarse, ``h(x) = A(q) v_o`` (Eq 4.8), ``H = [∂(A(q) v_o)/∂q, 0]``, Joseph form (Eq 4.11). filterpy's own
 ``update`` forms ``inv(S)``; the subclass :class:`_JosephEKF` keeps its attributes but solves with S instead.
-NIS is the tangent-plane one with 2 dof (:func:`estimators._kernels.tangent_nis`).
+NIS is the full-sphere one with 2 dof (:func:`estimators._kernels.direction_nis`; the update itself keeps the
+thesis's additive ``e = v − A(q̂) v_o``).
 
 Tunings (``tuning``):
 
@@ -214,7 +215,7 @@ class ThesisEKF(EstimatorBase):
             kf.update(v_b, _const(H), _const(hx), R=R)
             innovations[name] = kf.y
             S[name] = kf.S
-            nis[name] = float(kern.tangent_nis(kf.y, kf.S, hx / math.sqrt(float(hx @ hx))))
+            nis[name] = float(kern.direction_nis(v_b, kf.S, hx / math.sqrt(float(hx @ hx))))
             kf.x[:4] = kf.x[:4] / math.sqrt(float(kf.x[:4] @ kf.x[:4]))  # renormalise after each update
             kf.x_post = kf.x.copy()
         if not math.isfinite(float(kf.x.sum()) + float(kf.P.trace())):

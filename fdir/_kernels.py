@@ -2,7 +2,9 @@
 
 One formula serves the batch form (N steps) and the online form (N = 1), so the batch features equal the
 online ones. ``prior_residuals_kernel.py_func`` is the same source run by the Python interpreter (used by the
-tests to check the compiled form).
+tests to check the compiled form). Direction residuals are the full-sphere ones of
+:func:`estimators._kernels.sphere_residual` (norm = the angle, monotonic up to 180°), so every NIS here sees
+a reversed vector.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from estimators._kernels import sphere_residual
 
 __all__ = ["prior_residuals_kernel", "subset_nis_kernel", "tangent_basis"]
 
@@ -106,8 +110,11 @@ def prior_residuals_kernel(A_prev, omega, alpha, omega_o, dt, P, vm, vr, sig, us
             innov[n, s, 1] = r1
             innov[n, s, 2] = r2
             u0, u1, u2, w0, w1, w2 = tangent_basis(b0, b1, b2)
-            z1 = u0 * r0 + u1 * r1 + u2 * r2
-            z2 = w0 * r0 + w1 * r1 + w2 * r2
+            # full-sphere residual (estimators._kernels.sphere_residual): Tᵀr = Tᵀv, b·v = 1 + b·r
+            fs = sphere_residual(u0 * r0 + u1 * r1 + u2 * r2, w0 * r0 + w1 * r1 + w2 * r2,
+                                 1.0 + b0 * r0 + b1 * r1 + b2 * r2)
+            z1 = fs[0]
+            z2 = fs[1]
             # H₂ = Tᵀ[b×] = [−t2; t1]: S₂ = H₂ P H₂ᵀ + σ² I
             h00, h01, h02 = -w0, -w1, -w2
             h10, h11, h12 = u0, u1, u2
@@ -149,8 +156,10 @@ def subset_nis_kernel(pred, innov, sig, used, Ptt, out):
             b0, b1, b2 = pred[n, s, 0], pred[n, s, 1], pred[n, s, 2]
             u0, u1, u2, w0, w1, w2 = tangent_basis(b0, b1, b2)
             r0, r1, r2 = innov[n, s, 0], innov[n, s, 1], innov[n, s, 2]
-            z[2 * m] = u0 * r0 + u1 * r1 + u2 * r2
-            z[2 * m + 1] = w0 * r0 + w1 * r1 + w2 * r2
+            fs = sphere_residual(u0 * r0 + u1 * r1 + u2 * r2, w0 * r0 + w1 * r1 + w2 * r2,
+                                 1.0 + b0 * r0 + b1 * r1 + b2 * r2)
+            z[2 * m] = fs[0]
+            z[2 * m + 1] = fs[1]
             H[2 * m, 0], H[2 * m, 1], H[2 * m, 2] = -w0, -w1, -w2
             H[2 * m + 1, 0], H[2 * m + 1, 1], H[2 * m + 1, 2] = u0, u1, u2
             var[2 * m] = sig[n, s] * sig[n, s]

@@ -31,7 +31,8 @@ Blocks
     fusion, so the detector can act on the step it sees and still sees a sensor the recovery excludes:
     innovation ``r = v_meas − A⁻ v_o`` (body), ``S₂ = H₂ P⁻_θθ H₂ᵀ + σ² I₂`` on the tangent plane of the
     prediction (``H = [b×]``, ``P⁻_θθ = P_θθ + dt (P_θω + P_ωθ) + dt² P_ωω``), ``NIS = r₂ᵀ S₂⁻¹ r₂``
-    (2 dof). ``source="estimator"``: the innovations and NIS the estimator itself published at the previous
+    (2 dof) with ``r₂`` the full-sphere residual (``estimators._kernels.sphere_residual``: the tangent
+    coordinates rescaled to the angle θ, so a reversed vector has NIS ≈ π²/σ², not 0). ``source="estimator"``: the innovations and NIS the estimator itself published at the previous
     step (``Estimate.innovations/nis``; one step late, and absent for an excluded sensor). Windowed sums of
     NIS and dof over each window in ``windows``, per sensor and in total; the predicted body direction, σ and
     ``P⁻_θθ`` (what the solution-separation isolator needs).
@@ -417,7 +418,8 @@ def prior_residuals(A_prev: np.ndarray, omega_bi_b: np.ndarray, alpha: np.ndarra
     ``A⁻ = exp(−[θ×]) A_prev`` with ``θ = (ω_bi + ½ α dt + ω_o A_prev[:, 1]) dt`` (the body rate relative to
     ORC, mean over the step), ``P⁻_θθ = P_θθ + dt (P_θω + P_ωθ) + dt² P_ωω``; per sensor ``b = A⁻ v_ref``,
     ``r = v_meas − b``, tangent basis ``(t₁, t₂, b)``, ``H₂ = Tᵀ[b×] = [−t₂; t₁]``,
-    ``S₂ = H₂ P⁻_θθ H₂ᵀ + σ² I₂``, ``NIS = (Tᵀr)ᵀ S₂⁻¹ (Tᵀr)`` (2 dof).
+    ``S₂ = H₂ P⁻_θθ H₂ᵀ + σ² I₂``, ``NIS = r₂ᵀ S₂⁻¹ r₂`` (2 dof) with the full-sphere residual
+    ``r₂ = θ Tᵀr/‖Tᵀr‖`` (``estimators._kernels.sphere_residual``, θ the angle between ``b`` and ``v_meas``).
 
     Parameters
     ----------

@@ -62,7 +62,8 @@ gravity_gradient = _K.gravity_gradient
 omega_dot = _K.omega_dot
 rk4_omega = _K.rk4_omega
 tangent_basis = _K.tangent_basis
-tangent_nis = _K.tangent_nis
+direction_nis = _K.direction_nis
+direction_residual = _K.direction_residual
 chol_solve = _K.chol_solve
 propagate_cov = _K.propagate_cov
 mekf_propagate_dynamics = _K.mekf_propagate_dynamics
@@ -497,9 +498,10 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
     """Innovations of ``n`` direction measurements against a prediction, before they are added.
 
     For each row ``i``: ``b = A v_o``, innovation ``v_b − b`` (3,), ``S₃ = [b×] P_θθ [b×]ᵀ + σ² I₃`` and the
-    tangent-plane NIS (2 dof, :func:`estimators._kernels.tangent_nis`) — the quantities the MEKF publishes
-    for its first update. Also the linearised tangent-plane model of the GNC solve, ``y = Uᵀ(v_b − b)`` (2,)
-    and ``H = Uᵀ [b×]`` (2, 3) (``v_b ≈ b + [b×] δθ``), written to rows ``2i, 2i+1`` of ``Y`` and ``H``.
+    full-sphere NIS (2 dof, :func:`estimators._kernels.direction_nis`) — the quantities the MEKF publishes
+    for its first update. Also the linearised model of the GNC solve, the full-sphere residual ``y`` (2,) of
+    :func:`estimators._kernels.direction_residual` and ``H = Uᵀ [b×]`` (2, 3) (``v_b ≈ b + [b×] δθ``), written
+    to rows ``2i, 2i+1`` of ``Y`` and ``H``.
 
     Parameters
     ----------
@@ -526,15 +528,15 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
         for r in range(3):
             for q in range(3):
                 S3[i, r, q] = S[r, q] + (s2 if r == q else 0.0)
-        nis[i] = tangent_nis(y, S3[i].copy(), b)
+        v = Vb[i].copy()
+        nis[i] = direction_nis(v, S3[i].copy(), b)
         U = tangent_basis(b)
         G = _mm(U.T.copy(), Bx)
+        r2 = direction_residual(v, b, U)
         for r in range(2):
-            s = 0.0
             for j in range(3):
-                s += U[j, r] * y[j]
                 H[2 * i + r, j] = G[r, j]
-            Y[2 * i + r] = s
+            Y[2 * i + r] = r2[r]
 
 
 @_jit
@@ -542,8 +544,8 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
     """Whitened residual norm ``‖ζ‖`` of the measurement factors in rows ``head … tail−1`` at the attitude of
     their state.
 
-    Direction factor (``dof`` 2): ``‖ζ‖ = sin∠(v_b, A v_o)/σ`` with ``A = Rᵀ`` — the norm of the error of
-    ``gtsam.AttitudeFactorRot3`` (tangent-plane coordinates of ``R v_b`` at ``v_o``, ``Unit3.error``) over σ.
+    Direction factor (``dof`` 2): ``‖ζ‖ = ‖A v_o − v_b‖/σ = 2 sin(θ/2)/σ`` with ``A = Rᵀ`` — the norm of the
+    chordal error of ``gtsam.MagFactor1`` (scale 1, bias 0) over σ; monotonic in the angle θ up to 180°.
     Star-tracker prior (``dof`` 3): ``‖Log(R_measᵀ R)‖/σ`` (``PriorFactorRot3``).
 
     Parameters
@@ -573,9 +575,9 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
             for r in range(3):
                 b[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
             v = vb[i]
-            x = v[1] * b[2] - v[2] * b[1]
-            y = v[2] * b[0] - v[0] * b[2]
-            z = v[0] * b[1] - v[1] * b[0]
+            x = b[0] - v[0]
+            y = b[1] - v[1]
+            z = b[2] - v[2]
             out[i] = math.sqrt(x * x + y * y + z * z) / sig[i]
         else:
             e = so3_log(_mm(Rm[i].T.copy(), R))

@@ -10,9 +10,11 @@ Graph (one step = one time ``t_k``; keys ``x k``, ``w k``/``b k`` built from the
   Jacobians, Gaussian noise ``Q_d`` — the MEKF's discretisation of the same continuous white-noise model
   (torque noise PSD on ``J ω̇`` plus tachometer noise; Farrenkopf's model in the gyro form), computed once
   when the factor is created (at the prediction);
-* one ``gtsam.AttitudeFactorRot3(x k, nRef = v_o, model, bMeasured = v_b)`` per valid direction sensor
-  (error: tangent-plane coordinates of ``R_ob v_b`` at ``v_o``, zero at the truth; 2 rows, σ from
-  ``meas.sigma``), and the star tracker as a ``PriorFactorRot3`` (``q_bo = q_bi ⊗ q_oi⁻¹``, 3 rows, σ_st);
+* one ``gtsam.MagFactor1(x k, measured = v_b, scale = 1, direction = v_o, bias = 0, model)`` per valid
+  direction sensor (error: the chordal residual ``R_obᵀ v_o − v_b = A_bo v_o − v_b``, zero at the truth and
+  growing monotonically up to 180°, unlike ``AttitudeFactorRot3``'s tangent error, which is zero at the
+  antipode; 3 rows, isotropic σ from ``meas.sigma``, the thesis's R = σ² I₃), and the star tracker as a
+  ``PriorFactorRot3`` (``q_bo = q_bi ⊗ q_oi⁻¹``, 3 rows, σ_st);
   robust noise models by name (:mod:`.robust`), or weights from the GNC loop.
 
 Sliding window: ``gtsam.IncrementalFixedLagSmoother`` (iSAM2; relinearisation threshold
@@ -57,7 +59,14 @@ from estimators._base import (
     usable_directions,
 )
 from estimators.factor_graph import _kernels as _fk
-from estimators.factor_graph.robust import DEFAULT_GNC_THRESHOLD, DEFAULT_THRESHOLD, LOSSES, m_estimator, noise_model
+from estimators.factor_graph.robust import (
+    DEFAULT_GNC_THRESHOLD,
+    DEFAULT_THRESHOLD,
+    LOSSES,
+    direction_noise_model,
+    m_estimator,
+    noise_model,
+)
 from estimators.mekf import TORQUE_PSD_NM2S
 from testbed import kernels as _tk
 from testbed.interfaces import Controls, Estimate, Measurements
@@ -72,6 +81,7 @@ W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
 # Smoother lag (s) while a step is added to the iSAM2 smoother (phase 1): long enough to marginalise nothing.
 _NO_MARGINALISATION_S = 1e12
+_ZERO3 = np.zeros(3)  # MagFactor1's bias: none
 
 
 def _symbol(c: str, k: int) -> int:
@@ -618,14 +628,24 @@ class FactorGraphEstimator(EstimatorBase):
 
     # ------------------------------------------------------------------------------------------ factors
     def _row_factor(self, i: int, kx: int) -> Any:
-        """The GTSAM factor of measurement row ``i`` on the attitude key ``kx``: ``AttitudeFactorRot3``
-        (``nRef = v_o``, ``bMeasured = v_b``) or the star tracker's ``PriorFactorRot3``; GNC rows with σ/√w."""
+        """The GTSAM factor of measurement row ``i`` on the attitude key ``kx``: a direction row as
+        ``MagFactor1`` (error ``R_obᵀ v_o − v_b``, the chordal residual, which grows up to 180° where
+        ``AttitudeFactorRot3``'s tangent error returns to zero), or the star tracker's ``PriorFactorRot3``;
+        GNC rows with σ/√w."""
         rows = self.rows_
         dof = int(rows.dof[i])
         s = float(rows.sig[i])
-        nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i])) if self.gnc_ else self._noise(s, dof)
         if dof == 2:
-            return gtsam.AttitudeFactorRot3(kx, gtsam.Unit3(rows.vo[i]), nm, gtsam.Unit3(rows.vb[i]))
+            # chordal error R_obᵀ v_o − v_b (3 rows, full sphere): docs/factor_graph.md "Direction factor"
+            if self.gnc_:
+                nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(rows.w[i]))
+            else:
+                nm = self.noise_.get((s, "direction"))
+                if nm is None:
+                    nm = direction_noise_model(s, self.mest_[2])
+                    self.noise_[(s, "direction")] = nm
+            return gtsam.MagFactor1(kx, rows.vb[i], 1.0, gtsam.Unit3(rows.vo[i]), _ZERO3, nm)
+        nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i])) if self.gnc_ else self._noise(s, dof)
         return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
 
     def _weights(self, first_row: int, R: np.ndarray) -> dict[str, float]:

@@ -4,6 +4,7 @@ Every threshold is given, as in the robust MEKF (:mod:`estimators.mekf`), on the
 degree of freedom**, ``γ`` with ``‖ζ‖/√m`` (``ζ = residual/σ``, ``m`` = 2 for a direction sensor, 3 for the
 star tracker). GTSAM's M-estimators act on the norm ``‖ζ‖`` of the whole whitened error (block reweighting),
 so the parameter handed to GTSAM is ``k = γ √m`` (and ``Φ = γ² m`` for DCS, whose threshold is on ``‖ζ‖²``).
+A direction factor has 3 rows (the chordal error, :func:`direction_noise_model`) but 2 dof: ``m = 2``.
 The weight of a factor is ``w = ρ'(‖ζ‖)/‖ζ‖``, 1 for an inlier (``‖ζ‖ → 0``) for every loss here.
 
 =================  ===========================  ========================  ================================
@@ -31,7 +32,7 @@ from typing import Any
 
 import gtsam
 
-__all__ = ["DEFAULT_GNC_THRESHOLD", "DEFAULT_THRESHOLD", "LOSSES", "m_estimator", "noise_model"]
+__all__ = ["DEFAULT_GNC_THRESHOLD", "DEFAULT_THRESHOLD", "LOSSES", "direction_noise_model", "m_estimator", "noise_model"]
 
 LOSSES: tuple[str, ...] = ("none", "huber", "cauchy", "tukey", "gm", "dcs", "gnc")
 DEFAULT_THRESHOLD: dict[str, float] = {"huber": 1.345, "cauchy": 2.3849, "tukey": 4.685, "gm": 3.787,
@@ -63,4 +64,16 @@ def m_estimator(loss: str, gamma: float, dof: int) -> Any:
 def noise_model(sigma: float, dof: int, estimator: Any = None) -> Any:
     """Isotropic noise of ``dof`` rows and σ ``sigma``, wrapped in ``noiseModel.Robust`` if ``estimator``."""
     base = gtsam.noiseModel.Isotropic.Sigma(dof, sigma)
+    return base if estimator is None else gtsam.noiseModel.Robust.Create(estimator, base)
+
+
+def direction_noise_model(sigma: float, estimator: Any = None) -> Any:
+    """Noise of a direction factor (``gtsam.MagFactor1``, 3 rows: the chordal error ``A v_o − v_b``).
+
+    Isotropic σ on the 3 rows (the thesis's ``R = σ² I₃``). The direction carries 2 degrees of freedom: the
+    chordal error's component along the prediction is ``cos θ − 1 = O(θ²)``, so near the solution the
+    whitened norm equals the tangent-plane one and the information is ``(I − bbᵀ)/σ²``, as with 2 rows.
+    ``estimator`` must therefore be the 2-dof M-estimator (threshold ``γ √2``, :func:`m_estimator` with
+    ``dof = 2``)."""
+    base = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
     return base if estimator is None else gtsam.noiseModel.Robust.Create(estimator, base)
