@@ -272,20 +272,24 @@ def test_mekf_one_step_prediction_matches_the_truth_integrator():
     assert err[K.KIN_INERTIAL_GG_MEAN][:, 3:].max() < 5e-8
 
 
-def test_tangent_nis_is_the_projected_two_dof_form():
+def test_direction_nis_is_the_projected_two_dof_form_to_first_order():
+    """For small residuals the full-sphere NIS is the projected 2-dof form (θ/sin θ − 1 ≈ θ²/6 ≤ 2e-4 here);
+    the full-sphere properties are in tests/test_estimators_direction.py."""
     rng = np.random.default_rng(1)
     for _ in range(10):
         b = rng.standard_normal(3)
         b /= np.linalg.norm(b)
         Lm = rng.standard_normal((3, 3)) * 1e-3
         S = Lm @ Lm.T + 1e-4 * np.eye(3)
-        y = rng.standard_normal(3) * 1e-2
+        v = b + rng.standard_normal(3) * 1e-2
+        v /= np.linalg.norm(v)
+        y = v - b
         Pi = np.eye(3) - np.outer(b, b)
         expected = (Pi @ y) @ np.linalg.pinv(Pi @ S @ Pi, rcond=1e-10) @ (Pi @ y)
-        assert K.tangent_nis(y, S, b) == pytest.approx(expected, rel=1e-9)
-    # white S = σ²I: NIS = |y⊥|²/σ²
-    y = np.array([0.01, 0.02, 0.5])
-    assert K.tangent_nis(y, 1e-4 * np.eye(3), np.array([0.0, 0.0, 1.0])) == pytest.approx(5.0, rel=1e-12)
+        assert K.direction_nis(v, S, b) == pytest.approx(expected, rel=2 * 0.04**2 / 6 + 1e-9)
+    # white S = σ²I: NIS = θ²/σ² (θ = 0.1 rad about x, σ = 0.01)
+    v = np.array([0.0, -np.sin(0.1), np.cos(0.1)])
+    assert K.direction_nis(v, 1e-4 * np.eye(3), np.array([0.0, 0.0, 1.0])) == pytest.approx(100.0, rel=1e-12)
 
 
 def test_joseph_update_matches_filterpy():

@@ -120,29 +120,19 @@ def test_marginal_covariance_is_in_the_common_convention():
     assert np.allclose(P, Sigma, rtol=1e-9, atol=1e-15)
 
 
-def test_attitude_factor_is_zero_at_the_truth():
-    """AttitudeFactorRot3(key, nRef = v_o, model, bMeasured = v_b) with R_ob: zero error at the truth; the other
-    assignment is not; the error norm/σ is the residual norm the robust weights use."""
-    rng = np.random.default_rng(3)
-    for _ in range(20):
-        q = quat_normalize(rng.standard_normal(4))
-        v_o = rng.standard_normal(3)
-        v_o /= np.linalg.norm(v_o)
-        v_b = quat_to_dcm(q) @ v_o
-        values = gtsam.Values()
-        values.insert(1, quat_to_rot3(q))
-        nm = gtsam.noiseModel.Isotropic.Sigma(2, 1e-3)
-        f = gtsam.AttitudeFactorRot3(1, gtsam.Unit3(v_o), nm, gtsam.Unit3(v_b))
-        assert np.abs(f.unwhitenedError(values)).max() < 1e-14
-        swapped = gtsam.AttitudeFactorRot3(1, gtsam.Unit3(v_b), nm, gtsam.Unit3(v_o))
-        assert np.abs(swapped.unwhitenedError(values)).max() > 1e-3 or np.allclose(v_b, v_o, atol=1e-3)
-        # a perturbed measurement: |error| = sin of the angle between v_b and A v_o
-        v_m = quat_to_dcm(quat_mul(rotvec_to_quat(rng.standard_normal(3) * 0.01), q)) @ v_o
-        e = gtsam.AttitudeFactorRot3(1, gtsam.Unit3(v_o), nm, gtsam.Unit3(v_m)).unwhitenedError(values)
-        r = np.zeros(1)
-        fk.residual_norms(quat_to_rot3(q).matrix()[None], np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
-                          np.full(1, 2), v_m[None], v_o[None], np.zeros((1, 3, 3)), np.full(1, 1e-3), 0, 1, r)
-        assert r[0] == pytest.approx(np.linalg.norm(e) / 1e-3, rel=1e-9)
+def test_direction_factor_is_the_estimators():
+    """The estimator's direction factor is gtsam.MagFactor1 on R_ob (error A v_o − v_b, 3 rows, full sphere;
+    its formula, Jacobian and antipode are checked in tests/test_estimators_direction.py)."""
+    est = FactorGraphEstimator()
+    est.reset(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
+    rows = est.rows_
+    j = rows.append(0, "mag", 2, 1e-3, 1.0, vb=np.array([0.0, 0.0, 1.0]), vo=np.array([0.0, 0.0, -1.0]))
+    f = est._row_factor(j, 1)
+    assert isinstance(f, gtsam.MagFactor1)
+    values = gtsam.Values()
+    values.insert(1, gtsam.Rot3())
+    # identity attitude, measured = −reference: the antipode, error −2 e_z (tangent factor: 0)
+    np.testing.assert_allclose(f.unwhitenedError(values), [0.0, 0.0, -2.0], atol=1e-15)
 
 
 # ----------------------------------------------------------------------------------- process factors
@@ -277,12 +267,13 @@ def test_gnc_solve_matches_gtsam_gnc(surrogate):
     w, d, _ = fk.gnc_solve(np.linalg.inv(P), Y, H, np.repeat(np.arange(n), 2), np.full(n, sigma**2), cbar2,
                            2 * n, n, fge.GNC_SURROGATES[surrogate], 1.4, 100, 1e-5)
     q_ours = quat_mul(rotvec_to_quat(d), q_prior)
-    # GTSAM: prior factor (known inlier) + AttitudeFactorRot3; its thresholds are on ½‖ζ‖²
+    # GTSAM: prior factor (known inlier) + the estimator's direction factor (MagFactor1, chordal, 3 rows);
+    # its thresholds are on ½‖ζ‖²
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorRot3(0, quat_to_rot3(q_prior), gtsam.noiseModel.Gaussian.Covariance(P)))
     for i in range(n):
-        graph.add(gtsam.AttitudeFactorRot3(0, gtsam.Unit3(Vo[i]), gtsam.noiseModel.Isotropic.Sigma(2, sigma),
-                                           gtsam.Unit3(Vb[i])))
+        graph.add(gtsam.MagFactor1(0, Vb[i], 1.0, gtsam.Unit3(Vo[i]), np.zeros(3),
+                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
     init = gtsam.Values()
     init.insert(0, quat_to_rot3(q_prior))
     params = gtsam.GncLMParams()
