@@ -21,6 +21,9 @@ name                      what it is
 ``fg-batch-huber``        the factor graph on GTSAM's batch fixed-lag smoother (LM, full reweighting), Huber
 ========================  ============================================================================
 
+The robust ones (``MONITORED``) run inside :class:`~estimators.monitor.Monitored` (lock-out / divergence
+monitor with Wahba-snapshot re-initialisation).
+
 ``run(telemetry, estimator)`` (:mod:`estimators.run`) replays telemetry through one and returns an
 :class:`EstimateHistory`. The GTSAM ``Rot3`` conversion lives in :mod:`estimators.rot3` (not imported here).
 """
@@ -40,6 +43,8 @@ from estimators.thesis_ekf import ThesisEKF
 __all__ = [
     "ESTIMATORS",
     "MEKF",
+    "MONITORED",
+    "Monitored",
     "UPDATE_ORDER",
     "EstimateHistory",
     "EstimatorBase",
@@ -69,6 +74,25 @@ ESTIMATORS: dict[str, Factory] = {
 from estimators.factor_graph import FACTOR_GRAPH_CONFIGS  # noqa: E402 - after the filters it builds on
 
 ESTIMATORS.update(FACTOR_GRAPH_CONFIGS)
+
+from estimators.monitor import Monitored  # noqa: E402 - wraps the estimators above
+
+# The robust estimators run inside the lock-out / divergence monitor by default (docs/estimators.md,
+# "Monitor"): a robust cost that has diverged rejects every correct measurement, and only a snapshot
+# re-initialisation brings it back. ``make(name).estimator`` is the unmonitored estimator.
+MONITORED: tuple[str, ...] = ("mekf-huber", "mekf-cauchy", "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber")
+
+
+def _monitored(factory: Factory) -> Callable[[], Monitored]:
+    def make_monitored() -> Monitored:
+        if isinstance(factory, tuple):
+            return Monitored(factory[0](**factory[1]))
+        return Monitored(factory())
+    return make_monitored
+
+
+for _name in MONITORED:
+    ESTIMATORS[_name] = _monitored(ESTIMATORS[_name])
 
 
 def register(name: str, factory: Factory, replace: bool = False) -> None:

@@ -63,6 +63,7 @@ class EstimateHistory:
     S: dict[str, np.ndarray] = field(default_factory=dict)
     rejected: dict[str, np.ndarray] = field(default_factory=dict)
     cpu_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    reinit: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     params: dict[str, Any] = field(default_factory=dict)
     name: str = ""
 
@@ -106,8 +107,10 @@ class EstimateHistory:
                 S[nm][i] = v
             for nm in e.extra.get("rejected", ()):
                 rej[nm][i] = True
+        # re-initialisations by a monitor (estimators.monitor: extra["monitor"]["reinit"])
+        reinit = np.array([bool(e.extra.get("monitor", {}).get("reinit", False)) for e in estimates], dtype=bool)
         return cls(np.asarray(ks), np.asarray(t_s, dtype=float), q, w, P, nis, wts, inn, S, rej,
-                   np.asarray(cpu_s, dtype=float), dict(params or {}), name)
+                   np.asarray(cpu_s, dtype=float), reinit, dict(params or {}), name)
 
     def to_dataframe(self) -> pd.DataFrame:
         """One row per step: ``k, t_s, q_bo_0..3, omega_bi_b_0..2, P_i_j``, per sensor ``nis_<s>``,

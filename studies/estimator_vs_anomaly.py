@@ -105,6 +105,9 @@ def _window(cell: Cell) -> tuple[float, float] | None:
     return None
 
 
+LOCKOUT_WEIGHT = 0.1  # the lock-out floor of estimators.monitor.Monitored (weight_floor)
+
+
 def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Path | None = None) -> dict[str, Any]:
     """Replay one estimator on one telemetry and summarise its errors (one result row)."""
     import estimators
@@ -129,6 +132,15 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     row["diverged"] = bool(metrics.diverged(err, tel.dt_s, hist.q_bo, hist.omega_bi_b))
     row["cpu_us_per_step"] = float(np.median(hist.cpu_s) * 1e6)
     row["cpu_us_p99"] = float(np.percentile(hist.cpu_s, 99) * 1e6)
+    # lock-out (issue 14): steps with every used direction sensor's robust weight below the monitor's floor
+    if hist.weights:
+        W = np.column_stack([hist.weights[s] for s in hist.weights])
+        seen = np.isfinite(W)
+        locked = seen.any(axis=1) & np.all(np.where(seen, W, 0.0) < LOCKOUT_WEIGHT, axis=1)
+        row["locked_out_s"] = float(locked[after_burn].sum() * tel.dt_s)
+    else:
+        row["locked_out_s"] = 0.0
+    row["reinit_per_run"] = int(hist.reinit.sum())
     win = _window(cell)
     if win is not None:
         after = after_burn & (t >= win[1])
@@ -192,6 +204,8 @@ TABLES = [
     ("after_rms_deg", "Attitude error RMS after a windowed anomaly ends (deg)", 2),
     ("anees", "ANEES (1 = consistent; 6-dof NEES / 6)", 2),
     ("estimation_metric_mean_deg", "Thesis estimation metric, mean over the run (deg)", 2),
+    ("reinit_per_run", "Re-initialisations per run (lock-out / divergence monitor)", 0),
+    ("locked_out_s", "Time locked out [s] (every robust weight below 0.1 while measurements are valid)", 0),
     ("cpu_us_per_step", "CPU per step, median (µs)", 0),
 ]
 
