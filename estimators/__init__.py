@@ -14,6 +14,7 @@ name                      what it is
 ``mekf-gm``               the MEKF with a Gauss–Markov disturbance-torque state ([δθ, δω, δτ])
 ``mekf-huber``            the MEKF with Huber IRLS measurement updates (robust weights published)
 ``mekf-cauchy``           the MEKF with Cauchy IRLS measurement updates
+``mekf-adaptive``         the MEKF with an adaptive torque-noise PSD (innovation covariance matching)
 ``fg-l2``                 GTSAM sliding-window factor graph (iSAM2, lag 20 s), L2 measurement factors
 ``fg-huber``              the factor graph with Huber measurement factors
 ``fg-cauchy``             the factor graph with Cauchy measurement factors
@@ -35,12 +36,14 @@ from typing import Any
 
 from estimators._base import UPDATE_ORDER, EstimatorBase, clone, usable_directions
 from estimators._kernels import direction_nis
+from estimators.adaptive_mekf import AdaptiveMEKF
 from estimators.mekf import MEKF
 from estimators.robust_mekf import RobustMEKF
 from estimators.run import EstimateHistory, run
 from estimators.thesis_ekf import ThesisEKF
 
 __all__ = [
+    "AdaptiveMEKF",
     "ESTIMATORS",
     "MEKF",
     "MONITORED",
@@ -69,6 +72,8 @@ ESTIMATORS: dict[str, Factory] = {
     "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
     "mekf-huber": (RobustMEKF, {"loss": "huber"}),
     "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+    # innovation-based covariance matching of the torque-noise PSD (Mehra 1970; Sage–Husa forgetting factor)
+    "mekf-adaptive": (AdaptiveMEKF, {}),
 }
 
 from estimators.factor_graph import FACTOR_GRAPH_CONFIGS  # noqa: E402 - after the filters it builds on

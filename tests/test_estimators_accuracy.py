@@ -237,3 +237,22 @@ def test_pure_python_backend_gives_identical_results(name, overrides, gyro_star_
     np.testing.assert_array_equal(hn.P, hp.P)
     for s in hn.nis:
         np.testing.assert_array_equal(hn.nis[s], hp.nis[s])
+
+
+def test_adaptive_mekf_consistency_when_the_model_matches(matched_runs):
+    """mekf-adaptive (innovation covariance matching, estimators/adaptive_mekf.py) on the model-matched runs.
+
+    What the method guarantees: the NIS per dof it drives to 1, so each sensor's NIS meets DESIGN.md's
+    criterion (≥ 90 % of steps in the two-sided 95 % χ²(2) band), and the adapted Q never makes the filter
+    over-confident (seed-averaged NEES above its band in ≤ 5 % of steps, the MEKF tests' bound). It cannot
+    bring Q down to the truth's 0 here: with σ² ≫ H P Hᵀ the innovations hardly depend on Q, so the NEES stays
+    conservative (measured 4 seeds: ANEES 0.50, 0.39 in band, none above) — stated, not asserted."""
+    hs = [run(tel, make("mekf-adaptive"), rng=np.random.default_rng(100 + i)) for i, tel in enumerate(matched_runs)]
+    nees = np.array([M.nees(t["q_bo"], t["omega_bi_b"], h.q_bo, h.omega_bi_b, h.P)
+                     for t, h in zip(matched_runs, hs, strict=True)])
+    mask = _after(matched_runs[0], CONSISTENCY_FROM_S)
+    band = M.nees_band_fraction(nees, mask=mask)
+    assert band["above"] <= 0.05, band
+    for sensor in ("mag", "nadir", "sun_fine", "sun_coarse"):
+        r = M.nis_band_fraction(np.array([h.nis[sensor] for h in hs]), dof=2, mask=mask)
+        assert r["fraction"] >= 0.90, (sensor, r)
