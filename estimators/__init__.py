@@ -43,14 +43,14 @@ from estimators.run import EstimateHistory, run
 from estimators.thesis_ekf import ThesisEKF
 
 __all__ = [
-    "AdaptiveMEKF",
     "ESTIMATORS",
     "MEKF",
     "MONITORED",
-    "Monitored",
     "UPDATE_ORDER",
+    "AdaptiveMEKF",
     "EstimateHistory",
     "EstimatorBase",
+    "Monitored",
     "RobustMEKF",
     "ThesisEKF",
     "clone",

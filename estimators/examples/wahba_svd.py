@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from estimators import EstimatorBase, usable_directions
+from estimators.wahba import solve_wahba
 from testbed.attitude import (
-    dcm_to_quat,
     quat_conj,
     quat_mul,
     quat_normalize,
@@ -60,13 +60,11 @@ class SvdWahba(EstimatorBase):
             Phi[:3, 3:] = dt * np.eye(3)
             self.P_ = Phi @ self.P_ @ Phi.T
         used, rejected = usable_directions(meas)
+        sol = None
         if len(used) >= 2:
-            B = sum(np.outer(v_b, v_o) / s**2 for _, v_b, v_o, s in used)
-            U, _, Vt = np.linalg.svd(B)
-            A = U @ np.diag([1.0, 1.0, np.linalg.det(U) * np.linalg.det(Vt)]) @ Vt
-            q = dcm_to_quat(A)
-            info = sum((np.eye(3) - np.outer(v_b, v_b)) / s**2 for _, v_b, _, s in used)
-            P_tt = np.linalg.solve(info, np.eye(3))
+            sol = solve_wahba([u[1] for u in used], [u[2] for u in used], [u[3] for u in used])
+        if sol is not None:
+            q, P_tt = sol.q, sol.P_tt
             P = np.zeros((6, 6))
             P[:3, :3] = P_tt
             if self.last_solution_ is not None and dt > 0.0:  # ω from two solutions

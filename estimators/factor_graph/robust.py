@@ -32,7 +32,14 @@ from typing import Any
 
 import gtsam
 
-__all__ = ["DEFAULT_GNC_THRESHOLD", "DEFAULT_THRESHOLD", "LOSSES", "direction_noise_model", "m_estimator", "noise_model"]
+__all__ = [
+    "DEFAULT_GNC_THRESHOLD",
+    "DEFAULT_THRESHOLD",
+    "LOSSES",
+    "direction_noise_model",
+    "m_estimator",
+    "noise_model",
+]
 
 LOSSES: tuple[str, ...] = ("none", "huber", "cauchy", "tukey", "gm", "dcs", "gnc")
 DEFAULT_THRESHOLD: dict[str, float] = {"huber": 1.345, "cauchy": 2.3849, "tukey": 4.685, "gm": 3.787,
