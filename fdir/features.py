@@ -33,7 +33,8 @@ Blocks
     prediction (``H = [b×]``, ``P⁻_θθ = P_θθ + dt (P_θω + P_ωθ) + dt² P_ωω``), ``NIS = r₂ᵀ S₂⁻¹ r₂``
     (2 dof) with ``r₂`` the full-sphere residual (``estimators._kernels.sphere_residual``: the tangent
     coordinates rescaled to the angle θ, so a reversed vector has NIS ≈ π²/σ², not 0).
-    ``source="estimator"``: the innovations and NIS the estimator itself published at the previous step (``Estimate.innovations/nis``; one step late, and absent for an excluded sensor). Windowed sums of
+    ``source="estimator"``: the innovations and NIS the estimator itself published at the previous step
+    (``Estimate.innovations/nis``; one step late, and absent for an excluded sensor). Windowed sums of
     NIS and dof over each window in ``windows``, per sensor and in total; the predicted body direction, σ and
     ``P⁻_θθ`` (what the solution-separation isolator needs).
 ``LOFScore`` (thesis §6.1.1: the local outlier factor appended as a feature)
