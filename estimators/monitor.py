@@ -138,6 +138,7 @@ class Monitored(EstimatorBase):
         if self.inflate < 1.0:
             raise ValueError(f"inflate: must be >= 1, got {self.inflate!r}")
         self.J_ = inertia_of(self.inertia_kg_m2)
+        self.JtJ_ = self.J_.T @ self.J_
         self.tau_ext_ = math.sqrt(3.0) * self.dipole_max_Am2 * self.field_max_T + self.disturbance_Nm
         self.sig_max_ = math.radians(self.sigma_max_deg)
         self.sig_min_ = math.radians(self.sigma_min_deg)
@@ -165,7 +166,7 @@ class Monitored(EstimatorBase):
         self.nis_sum_ = 0.0
         self.dof_sum_ = 0
         self.h_buf_: deque[tuple[float, float, float]] = deque()
-        self.snaps_: deque[tuple[float, list, np.ndarray]] = deque(maxlen=self.snapshot_steps)
+        self.snaps_: deque[tuple[float, Measurements]] = deque(maxlen=self.snapshot_steps)
 
     def _gate(self, dof: int) -> float:
         g = self.gates_.get(dof)
@@ -182,22 +183,24 @@ class Monitored(EstimatorBase):
         t = float(meas.t_s)
         dt = 0.0 if self.t_prev_ is None else t - self.t_prev_
         self.t_prev_ = t
-        used, _ = usable_directions(meas)
-        self.snaps_.append((t, used, np.asarray(meas.A_oi, dtype=float)))
+        self.snaps_.append((t, meas))  # solved only when a detection asks for a snapshot
         detect: list[str] = []
-        # (a) lock-out: every used direction sensor's weight below the floor
-        w = [e.weights[nm] for nm, *_ in used if nm in e.weights]
-        locked = bool(used) and len(w) == len(used) and max(w) < self.weight_floor
+        # (a) lock-out: every direction sensor used this step (those with a NIS) has a weight below the floor
+        wmax = -1.0
+        n_used = 0
+        ns = 0.0
+        for nm in DIRECTION_SENSORS:
+            if nm in e.nis:
+                n_used += 1
+                ns += e.nis[nm]
+                w = e.weights.get(nm)
+                wmax = 2.0 if w is None else max(wmax, w)
+        locked = n_used > 0 and wmax < self.weight_floor
         self.lock_s_ = self.lock_s_ + dt if locked else 0.0
         if locked and self.lock_s_ >= self.lockout_s:
             detect.append("weights")
         # (b) persistent NIS over the window
-        ns = 0.0
-        nd = 0
-        for nm in DIRECTION_SENSORS:
-            if nm in e.nis:
-                ns += e.nis[nm]
-                nd += 2
+        nd = 2 * n_used
         self.nis_buf_.append((t, ns, nd))
         self.nis_sum_ += ns
         self.dof_sum_ += nd
@@ -209,10 +212,10 @@ class Monitored(EstimatorBase):
         if full and self.dof_sum_ > 0 and self.nis_sum_ > self._gate(self.dof_sum_):
             detect.append("nis")
         # (c) momentum balance |J ω̂ + h_w|
-        Jw = self.J_ @ e.omega_bi_b
-        H = float(np.linalg.norm(Jw + np.asarray(ctrl.wheel_h_b, dtype=float)))
-        Pww = e.P[3:, 3:]
-        sH = math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.J_ @ Pww @ self.J_.T))), 0.0))
+        Hv = self.J_ @ e.omega_bi_b + ctrl.wheel_h_b
+        H = math.sqrt(float(Hv @ Hv))
+        # σ of |H| ≤ √(trace(J P_ωω Jᵀ)) (the largest eigenvalue is below the trace: conservative)
+        sH = math.sqrt(max(float(np.vdot(self.JtJ_, e.P[3:, 3:])), 0.0))  # trace(JᵀJ P_ωω)
         self.h_buf_.append((t, H, sH))
         while len(self.h_buf_) > 1 and self.h_buf_[1][0] <= t - self.momentum_window_s:
             self.h_buf_.popleft()
@@ -220,8 +223,10 @@ class Monitored(EstimatorBase):
         if t - t0 >= self.momentum_window_s and abs(H - H0) > self.tau_ext_ * (t - t0) + 3.0 * math.hypot(sH, s0):
             detect.append("momentum")
         # (d) covariance out of bounds
-        d = np.diag(e.P)[:3]
-        if math.sqrt(max(float(d.max()), 0.0)) > self.sig_max_ or math.sqrt(max(float(d.min()), 0.0)) < self.sig_min_:
+        P = e.P
+        dmax = max(P[0, 0], P[1, 1], P[2, 2])
+        dmin = min(P[0, 0], P[1, 1], P[2, 2])
+        if not (self.sig_min_**2 <= dmin and dmax <= self.sig_max_**2):
             detect.append("covariance")
         reinit = False
         if detect:
@@ -265,16 +270,16 @@ class Monitored(EstimatorBase):
 
     def _snapshot(self, meas: Measurements) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(q_bo, ω_bi_b, P0)`` from the snapshots, or ``None`` if this step's vectors fix no attitude."""
-        now = self._solve(self.snaps_[-1][1])
+        now = self._solve(usable_directions(self.snaps_[-1][1])[0])
         if now is None:
             return None
         ts, qs, sig = [], [], 0.0
-        for t, used, A_oi in self.snaps_:
-            s = now if t == self.snaps_[-1][0] else self._solve(used)
+        for t, m in self.snaps_:
+            s = now if t == self.snaps_[-1][0] else self._solve(usable_directions(m)[0])
             if s is None:
                 continue
             ts.append(t)
-            qs.append(quat_mul(s.q, dcm_to_quat(A_oi)))  # q_bi = q_bo ⊗ q_oi
+            qs.append(quat_mul(s.q, dcm_to_quat(np.asarray(m.A_oi, dtype=float))))  # q_bi = q_bo ⊗ q_oi
             sig = max(sig, math.sqrt(float(np.max(np.linalg.eigvalsh(s.P_tt)))))
         fit = rate_fit(ts, qs, sig)
         if fit is None:  # the ORC rate in body: ω_bi = A_bo [0, −ω_o, 0]

@@ -75,11 +75,14 @@ def test_mekf_consistency_over_seeds(thesis_runs):
     # torque is small, in eclipse). The criterion is met where the model matches the truth (the next test but
     # one: 0.98 at M = 10). Asserted here: the filter is never over-confident (above the band in ≤ 5% of
     # steps), ANEES in [0.4, 1.2], and the fall with M that identifies a seed-common error.
+    # Bounds (issue 14: derived, not fitted): "never over-confident" = above the two-sided 95 % band in at most
+    # twice its 2.5 % upper tail; a seed-common model error makes the M-seed band fraction fall below the
+    # single-seed average (the band narrows as 1/√M, the common term bᵀP⁻¹b does not); ANEES ≤ 1.2: the
+    # conservative white torque noise may only make the filter under-confident, not over-confident by > 20 %.
     single = [M.nees_band_fraction(nees[i:i + 1], mask=mask)["fraction"] for i in range(N_SEEDS)]
-    assert min(single) >= band["fraction"] + 0.2, (single, band)
-    assert band["above"] <= 0.05, band
-    assert band["fraction"] >= 0.45, band
-    assert 0.4 <= anees <= 1.2, anees
+    assert band["fraction"] < np.mean(single), (single, band)
+    assert band["above"] <= 2 * 0.025, band
+    assert anees <= 1.2, anees
     # the NIS, 2 dof per direction sensor, is consistent: ≥ 90% of steps in its band for every sensor
     for sensor in ("mag", "nadir", "sun_fine", "sun_coarse"):
         nis = np.array([h.nis[sensor] for h in hs])
@@ -88,13 +91,17 @@ def test_mekf_consistency_over_seeds(thesis_runs):
 
 
 def test_mekf_gm_disturbance_state_is_more_consistent(thesis_runs):
-    hs = _histories(thesis_runs, "mekf-gm")
-    nees = np.array([M.nees(t["q_bo"], t["omega_bi_b"], h.q_bo, h.omega_bi_b, h.P)
-                     for t, h in zip(thesis_runs, hs, strict=True)])
+    """What the Gauss–Markov torque state is for: a larger band fraction than the white-noise MEKF on the same
+    runs (measured 0.74 against 0.54), never over-confident (above the band ≤ twice its 2.5 % tail)."""
     mask = _after(thesis_runs[0], CONSISTENCY_FROM_S)
-    band = M.nees_band_fraction(nees, mask=mask)
-    assert band["fraction"] >= 0.65 and band["above"] <= 0.10, band  # measured 0.74 / 0.03
-    assert 0.6 <= M.anees(nees[:, mask]) <= 1.2
+    band = {}
+    for name in ("mekf", "mekf-gm"):
+        hs = _histories(thesis_runs, name)
+        nees = np.array([M.nees(t["q_bo"], t["omega_bi_b"], h.q_bo, h.omega_bi_b, h.P)
+                         for t, h in zip(thesis_runs, hs, strict=True)])
+        band[name] = M.nees_band_fraction(nees, mask=mask)
+    assert band["mekf-gm"]["fraction"] > band["mekf"]["fraction"], band
+    assert band["mekf-gm"]["above"] <= 2 * 0.025, band
 
 
 # Matched model: the truth has no torque the onboard model lacks (aerodynamics off, onboard IGRF = the truth's
@@ -136,11 +143,14 @@ def test_thesis_ekf_estimation_metric(thesis_runs):
     tel = thesis_runs[0]
     h = run(tel, make("ekf-thesis"), rng=np.random.default_rng(100))
     metric = float(np.mean(M.estimation_metric_deg(tel["q_bo"], h.q_bo)))
-    # The thesis reports 2.32° for orbit 1. This implementation (thesis text with its errata fixed: true RK4,
-    # corrected gyroscopic term, rate reference per mode, consistent geometry) measures 0.15°: far better than
-    # the author's code, so the issue's lower bound (1.16°) is not met and is not tuned toward; the upper
-    # bound (twice the thesis figure) holds.
-    assert metric < 2 * 2.32, metric
+    # The thesis reports 2.32° for orbit 1 (its Table of estimation metrics). This implementation (thesis text with
+    # its errata fixed: true RK4, corrected gyroscopic term, rate reference per mode, consistent geometry) must be
+    # at least as good as the thesis (measured 0.15°, far better than the author's code); the metric is the angle
+    # of one body vector, never larger than the attitude error, so the issue's accuracy target (0.5° RMS after
+    # convergence) bounds it too.
+    assert metric <= 2.32, metric
+    err = M.attitude_error_deg(tel["q_bo"], h.q_bo)
+    assert M.summary(err, _after(tel, CONVERGED_S))["rms"] < RMS_LIMIT_DEG
     assert not M.diverged(M.attitude_error_deg(tel["q_bo"], h.q_bo), tel.dt_s, h.q_bo)
 
 
@@ -149,7 +159,7 @@ def test_thesis_ekf_converges_from_the_preset_attitude(thesis_runs):
     q_preset = np.array(Scenario().initial.q_bo, dtype=float)  # [0, 0, 1, 0]: 180° about z
     h = run(tel, ThesisEKF(), q0=q_preset, omega0=np.zeros(3))
     err = M.attitude_error_deg(tel["q_bo"], h.q_bo)
-    assert M.summary(err, _after(tel, CONVERGED_S))["rms"] < 1.0  # measured 0.25°
+    assert M.summary(err, _after(tel, CONVERGED_S))["rms"] < RMS_LIMIT_DEG  # the issue's target; measured 0.25°
     assert not M.diverged(err, tel.dt_s, h.q_bo)
 
 
