@@ -23,7 +23,8 @@ name                      what it is
 ========================  ============================================================================
 
 The robust ones (``MONITORED``) run inside :class:`~estimators.monitor.Monitored` (lock-out / divergence
-monitor with Wahba-snapshot re-initialisation).
+monitor with Wahba-snapshot re-initialisation); ``<name>+mon`` is the monitored twin of each L2 estimator
+(``MONITORED_TWINS``).
 
 ``run(telemetry, estimator)`` (:mod:`estimators.run`) replays telemetry through one and returns an
 :class:`EstimateHistory`. The GTSAM ``Rot3`` conversion lives in :mod:`estimators.rot3` (not imported here).
@@ -46,6 +47,7 @@ __all__ = [
     "ESTIMATORS",
     "MEKF",
     "MONITORED",
+    "MONITORED_TWINS",
     "UPDATE_ORDER",
     "AdaptiveMEKF",
     "EstimateHistory",
@@ -98,6 +100,12 @@ def _monitored(factory: Factory) -> Callable[[], Monitored]:
 
 for _name in MONITORED:
     ESTIMATORS[_name] = _monitored(ESTIMATORS[_name])
+
+# Monitored twins of the L2 estimators (``<name>+mon``); the bare names stay the unmonitored references (the
+# thesis reproduction, the FDIR feature estimator ``mekf``).
+MONITORED_TWINS: tuple[str, ...] = ("ekf-thesis", "ekf-matched", "mekf", "mekf-gm", "mekf-adaptive", "fg-l2")
+for _name in MONITORED_TWINS:
+    ESTIMATORS[_name + "+mon"] = _monitored(ESTIMATORS[_name])
 
 
 def register(name: str, factory: Factory, replace: bool = False) -> None:
