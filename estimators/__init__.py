@@ -84,10 +84,12 @@ ESTIMATORS.update(FACTOR_GRAPH_CONFIGS)
 
 from estimators.monitor import Monitored  # noqa: E402 - wraps the estimators above
 
-# The robust estimators run inside the lock-out / divergence monitor by default (docs/estimators.md,
-# "Monitor"): a robust cost that has diverged rejects every correct measurement, and only a snapshot
-# re-initialisation brings it back. ``make(name).estimator`` is the unmonitored estimator.
-MONITORED: tuple[str, ...] = ("mekf-huber", "mekf-cauchy", "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber")
+# The robust estimators and every factor graph run inside the lock-out / divergence monitor by default
+# (docs/estimators.md, "Monitor"): a robust cost that has diverged rejects every correct measurement, and an L2
+# sliding window caught in the wrong basin spins up until GTSAM fails; only a snapshot re-initialisation brings
+# them back. ``make(name).estimator`` is the unmonitored estimator.
+MONITORED: tuple[str, ...] = ("mekf-huber", "mekf-cauchy", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc",
+                              "fg-batch-huber")
 
 
 def _monitored(factory: Factory) -> Callable[[], Monitored]:
@@ -103,7 +105,7 @@ for _name in MONITORED:
 
 # Monitored twins of the L2 estimators (``<name>+mon``); the bare names stay the unmonitored references (the
 # thesis reproduction, the FDIR feature estimator ``mekf``).
-MONITORED_TWINS: tuple[str, ...] = ("ekf-thesis", "ekf-matched", "mekf", "mekf-gm", "mekf-adaptive", "fg-l2")
+MONITORED_TWINS: tuple[str, ...] = ("ekf-thesis", "ekf-matched", "mekf", "mekf-gm", "mekf-adaptive")
 for _name in MONITORED_TWINS:
     ESTIMATORS[_name + "+mon"] = _monitored(ESTIMATORS[_name])
 

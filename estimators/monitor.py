@@ -20,6 +20,10 @@
 ``"covariance"`` (d) covariance out of bounds
     a published attitude σ (square root of a diagonal entry of ``P_θθ``) above ``sigma_max_deg`` (growth) or
     below ``sigma_min_deg`` (collapse).
+``"failure"``
+    the estimator raised ``RuntimeError`` / ``FloatingPointError`` (a non-finite state, GTSAM's indeterminate
+    system after a divergence): re-initialised from the snapshot at once (re-raised if there is none).
+    ``ValueError`` (bad input) always propagates.
 
 Recovery (at most once every ``holdoff_s``): the snapshot attitude of the step's valid vectors (Markley's
 SVD solution, :mod:`estimators.wahba`; with ≥ 3 vectors the largest consistent subset, the χ² of the
@@ -179,8 +183,18 @@ class Monitored(EstimatorBase):
         """Step the wrapped estimator, run the detections, re-initialise if needed (module docstring)."""
         if not hasattr(self, "inner_"):
             raise RuntimeError("Monitored.step: call reset() first")
-        e = self.inner_.step(k, meas, ctrl)
         t = float(meas.t_s)
+        try:
+            e = self.inner_.step(k, meas, ctrl)
+        except (RuntimeError, FloatingPointError):
+            # a numerical failure of the estimator (non-finite state, GTSAM's indeterminate system after a
+            # divergence): re-initialise from this step's snapshot, or give up if there is none
+            self.snaps_.append((t, meas))
+            snap = self._snapshot(meas)
+            if snap is None:
+                raise
+            return self._reinit(t, snap, None, ("failure",), False)
+
         dt = 0.0 if self.t_prev_ is None else t - self.t_prev_
         self.t_prev_ = t
         self.snaps_.append((t, meas))  # solved only when a detection asks for a snapshot
@@ -234,14 +248,8 @@ class Monitored(EstimatorBase):
             if t - self.t_reinit_ >= self.holdoff_s:
                 snap = self._snapshot(meas)
                 if snap is not None and self._disagrees(e, *snap):
-                    q_s, w_s, P_s = snap
-                    self.inner_.reset(t, q_s, w_s, P_s)
-                    self.n_reinit_ += 1
-                    self.t_reinit_ = t
-                    self._clear()
-                    reinit = True
-                    e = Estimate(q_s.copy(), w_s.copy(), P_s.copy(), e.innovations, e.S, e.nis, e.weights,
-                                 dict(e.extra))
+                    self.n_detect_ -= 1  # counted again in _reinit
+                    return self._reinit(t, snap, e, tuple(detect), locked)
         extra = dict(e.extra)
         extra["monitor"] = {"detect": tuple(detect), "reinit": reinit, "locked_out": locked,
                             "n_detect": self.n_detect_, "n_reinit": self.n_reinit_}
@@ -249,6 +257,24 @@ class Monitored(EstimatorBase):
         return e
 
     # ------------------------------------------------------------------------------------------ recovery
+    def _reinit(self, t: float, snap: tuple[np.ndarray, np.ndarray, np.ndarray], e: Estimate | None,
+                detect: tuple[str, ...], locked: bool) -> Estimate:
+        """Reset the estimator to the snapshot at ``t`` and publish the snapshot state (``e``: the estimate it
+        replaces, whose innovations and NIS are kept; ``None`` after a failure)."""
+        q_s, w_s, P_s = snap
+        self.inner_.reset(t, q_s, w_s, P_s)
+        self.n_detect_ += 1
+        self.n_reinit_ += 1
+        self.t_reinit_ = t
+        self._clear()
+        self.t_prev_ = t
+        extra = {} if e is None else dict(e.extra)
+        extra["monitor"] = {"detect": detect, "reinit": True, "locked_out": locked, "n_detect": self.n_detect_,
+                            "n_reinit": self.n_reinit_}
+        if e is None:
+            return Estimate(q_s.copy(), w_s.copy(), P_s.copy(), extra=extra)
+        return Estimate(q_s.copy(), w_s.copy(), P_s.copy(), e.innovations, e.S, e.nis, e.weights, extra)
+
     @staticmethod
     def _solve(used: list) -> Any:
         """Wahba solution of the largest consistent subset of ``used`` (all of them first; with ≥ 3 vectors

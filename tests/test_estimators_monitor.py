@@ -99,7 +99,34 @@ def test_momentum_bound_and_params():
     assert mon.tau_ext_ == pytest.approx(np.sqrt(3) * 0.2 * 6e-5 + 1e-6)
     m = make("mekf-huber", gamma=2.0, lockout_s=10.0)
     assert m.lockout_s == 10.0 and m.estimator.gamma == 2.0
-    assert set(MONITORED) <= {"mekf-huber", "mekf-cauchy", "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber"}
+    assert {"mekf-huber", "mekf-cauchy", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc"} <= set(MONITORED)
     with pytest.raises(ValueError, match="snapshot_steps"):
         Monitored(make("mekf").__class__(), snapshot_steps=1).reset(0.0, [0, 0, 0, 1], np.zeros(3), np.eye(6))
     assert float(stats.chi2.ppf(0.999, 3)) == pytest.approx(16.27, abs=0.01)
+
+
+class _Failing:
+    """An estimator that raises a numerical failure at step 4 (as GTSAM does after a divergence)."""
+
+    def __init__(self):
+        self.inner = make("mekf")
+
+    def get_params(self, deep=True):
+        return {}
+
+    def reset(self, t_s, q_bo, omega_bi_b, P0):
+        self.inner.reset(t_s, q_bo, omega_bi_b, P0)
+
+    def step(self, k, meas, ctrl):
+        if k == 4:
+            raise RuntimeError("Indeterminate linear system")
+        return self.inner.step(k, meas, ctrl)
+
+
+def test_monitor_reinitialises_after_a_numerical_failure(short_tel):
+    """A RuntimeError of the estimator is a detection ("failure"): re-initialised from the snapshot at once."""
+    mon = Monitored(_Failing())
+    h = run(short_tel, mon, rng=np.random.default_rng(0), stop=40)
+    assert np.flatnonzero(h.reinit).tolist() == [4]
+    # the snapshot of sun + mag (+ nadir) is within a few σ of the truth (σ ≈ 0.1–0.6°): 3° is the issue's target
+    assert M.attitude_error_deg(short_tel["q_bo"][:40], h.q_bo)[4:].max() < 3.0
