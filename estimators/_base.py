@@ -74,7 +74,7 @@ class EstimatorBase:
 def clone(estimator: Any) -> Any:
     """A fresh, unreset copy with the same configuration (sklearn's ``clone``)."""
     if hasattr(estimator, "get_params"):
-        return type(estimator)(**copy.deepcopy(estimator.get_params()))
+        return type(estimator)(**copy.deepcopy(estimator.get_params(deep=False)))
     return copy.deepcopy(estimator)
 
 

@@ -7,8 +7,9 @@
     every direction sensor used this step has a robust weight below ``weight_floor`` for ``lockout_s``
     seconds in a row (measurements valid, all treated as outliers: a robust estimator that has diverged).
 ``"nis"`` (b) persistent NIS
-    the sum of the published direction NIS over the last ``nis_window_s`` exceeds the ``1 − nis_alpha``
-    quantile of χ² with the summed dof (2 per sensor and step).
+    for every direction sensor seen in the last ``nis_window_s`` (at least two), the sum of its published NIS
+    exceeds the ``1 − nis_alpha`` quantile of χ² with its summed dof (2 per step): a wrong estimate offends
+    every sensor, a single faulty sensor (the robust cost's or FDIR's business) does not.
 ``"momentum"`` (c) implausible rate
     the magnitude of the system angular momentum ``|J ω̂ + h_w|`` (``h_w`` the measured wheel momentum) changes
     over ``momentum_window_s`` by more than the external torques allow, ``τ_ext · Δt`` + 3σ of the estimate
@@ -31,7 +32,8 @@ snapshot's own residual below its 99.9 % quantile), its rate from the last ``sna
 (:func:`estimators.wahba.rate_fit`; the ORC rate if fewer than three exist). The estimator is re-initialised
 (``reset`` at this step's time) with the snapshot and the covariance inflated by ``inflate²`` only if the
 snapshot and the estimate disagree (attitude or rate outside the 99.9 % χ²₃ gate of their summed
-covariances): a detection caused by a sensor fault while the estimate is right changes nothing.
+covariances) and more than half of the buffered snapshots disagree in attitude too: a detection caused by a
+sensor fault while the estimate is right, or an intermittent fault (spikes) in one snapshot, changes nothing.
 
 Published each step in ``Estimate.extra["monitor"]``: ``detect`` (tuple of names), ``reinit`` (bool),
 ``locked_out`` (bool: all weights below the floor this step, measurements valid), ``n_detect`` and
@@ -116,6 +118,18 @@ class Monitored(EstimatorBase):
         self.rate_sigma_rad_s = rate_sigma_rad_s
 
     # ------------------------------------------------------------------------------------------ config
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """The monitor's configuration; with ``deep`` also the wrapped estimator's (its names, where they do not
+        clash with the monitor's — what a results table records, e.g. ``loss``)."""
+        own = super().get_params(deep=False)
+        if not deep or not hasattr(self.estimator, "get_params"):
+            return own
+        return {**self.estimator.get_params(), **own}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params(deep=False).items())
+        return f"{type(self).__name__}({args})"
+
     def set_params(self, **params: Any) -> Monitored:
         own = set(self._param_names())
         inner = {k: v for k, v in params.items() if k not in own}
@@ -166,9 +180,9 @@ class Monitored(EstimatorBase):
 
     def _clear(self) -> None:
         self.lock_s_ = 0.0
-        self.nis_buf_: deque[tuple[float, float, int]] = deque()
-        self.nis_sum_ = 0.0
-        self.dof_sum_ = 0
+        self.nis_buf_: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        self.nis_sum_ = np.zeros(len(DIRECTION_SENSORS))
+        self.dof_sum_ = np.zeros(len(DIRECTION_SENSORS), dtype=np.int64)
         self.h_buf_: deque[tuple[float, float, float]] = deque()
         self.snaps_: deque[tuple[float, Measurements]] = deque(maxlen=self.snapshot_steps)
 
@@ -202,29 +216,35 @@ class Monitored(EstimatorBase):
         # (a) lock-out: every direction sensor used this step (those with a NIS) has a weight below the floor
         wmax = -1.0
         n_used = 0
-        ns = 0.0
-        for nm in DIRECTION_SENSORS:
+        nis_now = np.zeros(len(DIRECTION_SENSORS))
+        for i, nm in enumerate(DIRECTION_SENSORS):
             if nm in e.nis:
                 n_used += 1
-                ns += e.nis[nm]
+                nis_now[i] = e.nis[nm]
                 w = e.weights.get(nm)
                 wmax = 2.0 if w is None else max(wmax, w)
         locked = n_used > 0 and wmax < self.weight_floor
         self.lock_s_ = self.lock_s_ + dt if locked else 0.0
         if locked and self.lock_s_ >= self.lockout_s:
             detect.append("weights")
-        # (b) persistent NIS over the window
-        nd = 2 * n_used
-        self.nis_buf_.append((t, ns, nd))
-        self.nis_sum_ += ns
-        self.dof_sum_ += nd
+        # (b) persistent NIS over the window, per sensor: every sensor seen in the window above its gate (a wrong
+        # estimate offends every sensor; one faulty sensor, which FDIR or the robust cost handles, does not)
+        dof_now = np.where(nis_now > 0.0, 2, 0)
+        for i, nm in enumerate(DIRECTION_SENSORS):
+            if nm in e.nis and e.nis[nm] == 0.0:
+                dof_now[i] = 2
+        self.nis_buf_.append((t, nis_now, dof_now))
+        self.nis_sum_ = self.nis_sum_ + nis_now
+        self.dof_sum_ = self.dof_sum_ + dof_now
         while self.nis_buf_ and self.nis_buf_[0][0] <= t - self.nis_window_s:
             _, a, b = self.nis_buf_.popleft()
-            self.nis_sum_ -= a
-            self.dof_sum_ -= b
+            self.nis_sum_ = self.nis_sum_ - a
+            self.dof_sum_ = self.dof_sum_ - b
         full = self.nis_buf_[0][0] <= t - self.nis_window_s + 1.5 * max(dt, 1e-9) if self.nis_buf_ else False
-        if full and self.dof_sum_ > 0 and self.nis_sum_ > self._gate(self.dof_sum_):
-            detect.append("nis")
+        if full:
+            seen = [i for i in range(len(DIRECTION_SENSORS)) if self.dof_sum_[i] > 0]
+            if len(seen) >= 2 and all(self.nis_sum_[i] > self._gate(int(self.dof_sum_[i])) for i in seen):
+                detect.append("nis")
         # (c) momentum balance |J ω̂ + h_w|
         Hv = self.J_ @ e.omega_bi_b + ctrl.wheel_h_b
         H = math.sqrt(float(Hv @ Hv))
@@ -247,7 +267,7 @@ class Monitored(EstimatorBase):
             self.n_detect_ += 1
             if t - self.t_reinit_ >= self.holdoff_s:
                 snap = self._snapshot(meas)
-                if snap is not None and self._disagrees(e, *snap):
+                if snap is not None and self._disagrees(e, *snap) and self._most_disagree(e):
                     self.n_detect_ -= 1  # counted again in _reinit
                     return self._reinit(t, snap, e, tuple(detect), locked)
         extra = dict(e.extra)
@@ -318,6 +338,22 @@ class Monitored(EstimatorBase):
         P[:3, :3] = self.inflate**2 * now.P_tt
         P[3:, 3:] = self.inflate**2 * var_w * np.eye(3)
         return now.q, np.asarray(omega, dtype=float), P
+
+    def _most_disagree(self, e: Estimate) -> bool:
+        """More than half of the buffered snapshots disagree in attitude with the estimate (propagated back
+        by neither: over ``snapshot_steps`` s the attitude moves < 0.01 rad at the rates that matter, far less
+        than a disagreement): an intermittent fault (spikes) cannot trigger a re-initialisation."""
+        n = 0
+        bad = 0
+        for _, m in self.snaps_:
+            s = self._solve(usable_directions(m)[0])
+            if s is None:
+                continue
+            n += 1
+            d = attitude_error(s.q, e.q_bo)
+            if float(d @ np.linalg.solve(e.P[:3, :3] + self.inflate**2 * s.P_tt, d)) > _GATE3:
+                bad += 1
+        return n > 0 and 2 * bad > n
 
     @staticmethod
     def _disagrees(e: Estimate, q_s: np.ndarray, w_s: np.ndarray, P_s: np.ndarray) -> bool:
