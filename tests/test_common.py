@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimators import ESTIMATORS, clone, make, run
+from estimators import ESTIMATORS, MONITORED, clone, make, run
 from estimators.examples.wahba_svd import SvdWahba
 from testbed.interfaces import DIRECTION_SENSORS, Estimate, Estimator
 from testbed.replay import initial_estimate
@@ -191,3 +191,30 @@ def test_docs_registration_snippet_runs(telemetry):
     finally:
         registry.clear()
         registry.update(before)
+
+
+# ------------------------------------------------------------------------------- issue 14: new estimators
+@pytest.mark.parametrize("name", sorted(n for n in ESTIMATORS if n in MONITORED or n.endswith("+mon")))
+def test_monitored_estimators_publish_their_monitor_state(name, telemetry, start):
+    """Every monitored registry entry publishes ``extra["monitor"]`` each step (detections, re-initialisation,
+    counts); a clone owns its own copy of the wrapped estimator."""
+    est = FACTORIES[name]()
+    twin = clone(est)
+    assert twin.estimator is not est.estimator
+    _reset(est, telemetry, start)
+    for k in range(5):
+        e = est.step(k, telemetry.measurements(k), telemetry.controls(k - 1) if k else telemetry.controls(0))
+        mon = e.extra["monitor"]
+        assert isinstance(mon["detect"], tuple) and isinstance(mon["reinit"], bool)
+        assert mon["n_reinit"] <= mon["n_detect"] <= k + 1
+    assert not hasattr(est.estimator, "q_") and not hasattr(est.estimator, "smoother_")  # the configured one
+
+
+def test_adaptive_mekf_publishes_its_psd(telemetry, start):
+    """mekf-adaptive publishes the adapted torque PSD, within its bounds (α ∈ [1e-2, 1e4] × the default)."""
+    est = make("mekf-adaptive")
+    _reset(est, telemetry, start)
+    for k in range(N_STEPS):
+        e = est.step(k, telemetry.measurements(k), telemetry.controls(k - 1) if k else telemetry.controls(0))
+    q0 = est.torque_psd_Nm2s
+    assert 1e-2 * q0 <= e.extra["torque_psd_Nm2s"] <= 1e4 * q0
