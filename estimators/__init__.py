@@ -19,12 +19,18 @@ name                      what it is
 ``mekf-gm``               the MEKF with a Gauss–Markov disturbance-torque state ([δθ, δω, δτ])
 ``mekf-huber``            the MEKF with Huber IRLS measurement updates (robust weights published)
 ``mekf-cauchy``           the MEKF with Cauchy IRLS measurement updates
+``mekf-adaptive``         the MEKF with innovation-based covariance matching of the torque noise (Mehra; Sage–Husa)
+``<name>+mon``            a monitored twin (:class:`estimators.monitor.Monitored`) of ekf-thesis, ekf-matched, mekf,
+                          mekf-gm and mekf-adaptive
 ``fg-l2``                 GTSAM sliding-window factor graph (iSAM2, lag 20 s), L2 measurement factors
 ``fg-huber``              the factor graph with Huber measurement factors
 ``fg-cauchy``             the factor graph with Cauchy measurement factors
 ``fg-gnc``                the factor graph with graduated non-convexity (TLS surrogate) on the window
 ``fg-batch-huber``        the factor graph on GTSAM's batch fixed-lag smoother (LM, full reweighting), Huber
 ========================  ============================================================================
+
+The robust estimators and every factor graph (:data:`MONITORED`) run inside the lock-out / divergence monitor
+by default (docs/estimators.md, "Monitor"); ``make(name).estimator`` is the unmonitored estimator.
 
 ``run(telemetry, estimator)`` (:mod:`estimators.run`) replays telemetry through one and returns an
 :class:`EstimateHistory`. The GTSAM ``Rot3`` conversion lives in :mod:`estimators.rot3` (not imported here).
@@ -45,17 +51,21 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "ESTIMATORS",
     "MEKF",
+    "MONITORED",
+    "MONITORED_TWINS",
     "UPDATE_ORDER",
+    "AdaptiveMEKF",
     "EstimateHistory",
     "EstimatorBase",
+    "Monitored",
     "RobustMEKF",
     "ThesisEKF",
     "clone",
+    "direction_nis",
     "make",
     "names",
     "register",
     "run",
-    "tangent_nis",
     "usable_directions",
 ]
 
@@ -66,25 +76,47 @@ ENTRY_POINT_GROUP = GROUPS["estimators"]
 
 #: The built-in names, known without importing any estimator module (numba, filterpy, gtsam): ``--help`` lists
 #: them. ``tests/test_common.py`` checks that they are exactly the built-in entries of :data:`ESTIMATORS`.
-BUILTIN_NAMES = ("ekf-thesis", "ekf-matched", "ekf-author", "mekf", "mekf-gm", "mekf-huber", "mekf-cauchy", "fg-l2",
-                 "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber")
+BUILTIN_NAMES = ("ekf-thesis", "ekf-matched", "ekf-author", "mekf", "mekf-gm", "mekf-huber", "mekf-cauchy",
+                 "mekf-adaptive", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc", "fg-batch-huber", "ekf-thesis+mon",
+                 "ekf-matched+mon", "mekf+mon", "mekf-gm+mon", "mekf-adaptive+mon")
+
+#: Run inside the lock-out / divergence monitor by default (docs/estimators.md, "Monitor"): a robust cost that has
+#: diverged rejects every correct measurement, and an L2 sliding window caught in the wrong basin spins up until
+#: GTSAM fails; only a snapshot re-initialisation brings them back.
+MONITORED: tuple[str, ...] = ("mekf-huber", "mekf-cauchy", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc",
+                              "fg-batch-huber")
+#: Monitored twins ``<name>+mon`` of the L2 estimators; the bare names stay the unmonitored references (the thesis
+#: reproduction, the FDIR feature estimator ``mekf``).
+MONITORED_TWINS: tuple[str, ...] = ("ekf-thesis", "ekf-matched", "mekf", "mekf-gm", "mekf-adaptive")
 
 # The public classes and functions, imported on first use (so that ``import estimators`` stays cheap).
 _LAZY = {
     "UPDATE_ORDER": "estimators._base", "EstimatorBase": "estimators._base", "clone": "estimators._base",
-    "usable_directions": "estimators._base", "tangent_nis": "estimators._kernels", "MEKF": "estimators.mekf",
+    "usable_directions": "estimators._base", "direction_nis": "estimators._kernels", "MEKF": "estimators.mekf",
     "RobustMEKF": "estimators.robust_mekf", "EstimateHistory": "estimators.run", "run": "estimators.run",
-    "ThesisEKF": "estimators.thesis_ekf",
+    "ThesisEKF": "estimators.thesis_ekf", "AdaptiveMEKF": "estimators.adaptive_mekf",
+    "Monitored": "estimators.monitor",
 }
 
 
+def _monitored(factory: Factory) -> Callable[[], Any]:
+    def make_monitored() -> Any:
+        from estimators.monitor import Monitored
+
+        if isinstance(factory, tuple):
+            return Monitored(factory[0](**factory[1]))
+        return Monitored(factory())
+    return make_monitored
+
+
 def _builtins() -> dict[str, Factory]:
+    from estimators.adaptive_mekf import AdaptiveMEKF
     from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
     from estimators.mekf import MEKF
     from estimators.robust_mekf import RobustMEKF
     from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
 
-    return {
+    out: dict[str, Factory] = {
         "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
         "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
         # the author's documented EKF behaviour (last-valid update, Φ with T³F³/3, Algorithm 4.2 as printed, prior
@@ -96,8 +128,15 @@ def _builtins() -> dict[str, Factory]:
         "mekf-gm": (MEKF, {"disturbance_tau_s": 500.0, "disturbance_sigma_Nm": 2e-7, "torque_psd_Nm2s": 1e-17}),
         "mekf-huber": (RobustMEKF, {"loss": "huber"}),
         "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
+        # innovation-based covariance matching of the torque-noise PSD (Mehra 1970; Sage–Husa forgetting factor)
+        "mekf-adaptive": (AdaptiveMEKF, {}),
         **FACTOR_GRAPH_CONFIGS,
     }
+    for name in MONITORED:
+        out[name] = _monitored(out[name])
+    for name in MONITORED_TWINS:
+        out[name + "+mon"] = _monitored(out[name])
+    return out
 
 
 def _load() -> None:

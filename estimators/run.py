@@ -54,6 +54,9 @@ class EstimateHistory:
         policy of :mod:`estimators._base`); :attr:`n_rejected` counts them per sensor.
     cpu_s : ndarray (N,)
         Process CPU time of each ``step`` call (s).
+    reinit : ndarray (N,) of bool
+        Steps at which a monitor re-initialised the estimator (:mod:`estimators.monitor`,
+        ``extra["monitor"]["reinit"]``).
     params : dict
         The estimator's ``get_params()`` (empty if it has none); ``name`` its class name.
     """
@@ -69,6 +72,7 @@ class EstimateHistory:
     S: dict[str, np.ndarray] = field(default_factory=dict)
     rejected: dict[str, np.ndarray] = field(default_factory=dict)
     cpu_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    reinit: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     params: dict[str, Any] = field(default_factory=dict)
     name: str = ""
 
@@ -128,8 +132,8 @@ class HistoryRecorder:
 
     CHUNK = 1024
 
-    __slots__ = ("P", "S", "_P", "_i0", "_q", "_rej", "_sens", "_w", "chunk", "inn", "n", "nis", "q", "rej", "w",
-                 "wts")
+    __slots__ = ("P", "S", "_P", "_i0", "_q", "_rej", "_sens", "_w", "chunk", "inn", "n", "nis", "q", "reinit",
+                 "rej", "w", "wts")
 
     def __init__(self, n: int, chunk: int = CHUNK) -> None:
         self.n = n
@@ -142,6 +146,7 @@ class HistoryRecorder:
         self.inn: dict[str, np.ndarray] = {}
         self.S: dict[str, np.ndarray] = {}
         self.rej: dict[str, np.ndarray] = {}
+        self.reinit = np.zeros(n, dtype=bool)
         self._i0 = 0
         self._q: list[Any] = []
         self._w: list[Any] = []
@@ -181,7 +186,12 @@ class HistoryRecorder:
                     c = self._sensor(nm)
                 c[4].append(i)
                 c[5].append(v)
-        rejected = e.extra.get("rejected")
+        extra = e.extra
+        if extra:
+            mon = extra.get("monitor")
+            if mon and mon.get("reinit", False):
+                self.reinit[i] = True
+        rejected = extra.get("rejected") if extra else None
         if rejected:
             rej = self._rej
             for nm in rejected:
@@ -226,7 +236,7 @@ class HistoryRecorder:
         self.flush()
         rej = {s: self.rej[s] for s in sorted(self.rej)}
         return EstimateHistory(np.asarray(ks), np.asarray(t_s, dtype=float), self.q, self.w, self.P, self.nis,
-                               self.wts, self.inn, self.S, rej, np.asarray(cpu_s, dtype=float),
+                               self.wts, self.inn, self.S, rej, np.asarray(cpu_s, dtype=float), self.reinit,
                                dict(params or {}), name)
 
 

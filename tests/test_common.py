@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimators import BUILTIN_NAMES, ESTIMATORS, check, make, run
+from estimators import BUILTIN_NAMES, ESTIMATORS, MONITORED, check, clone, make, run
 from estimators.examples.wahba_svd import SvdWahba
 from testbed.interfaces import DIRECTION_SENSORS, Estimator
 from testbed.plugins import import_plugins, parse_plugins
@@ -237,3 +237,30 @@ def test_check_cli_passes_a_good_estimator_and_fails_a_broken_one(tmp_path):
     assert "FAIL  bad-P0" in bad.stdout and "reset accepted it" in bad.stdout
     missing = _python(["-m", "estimators.check", "no_such_module_xyz:Thing"], tmp_path)
     assert missing.returncode == 2 and "no_such_module_xyz" in missing.stderr
+
+
+# ------------------------------------------------------------------------------- issue 14: new estimators
+@pytest.mark.parametrize("name", sorted(n for n in ESTIMATORS if n in MONITORED or n.endswith("+mon")))
+def test_monitored_estimators_publish_their_monitor_state(name, telemetry, start):
+    """Every monitored registry entry publishes ``extra["monitor"]`` each step (detections, re-initialisation,
+    counts); a clone owns its own copy of the wrapped estimator."""
+    est = FACTORIES[name]()
+    twin = clone(est)
+    assert twin.estimator is not est.estimator
+    _reset(est, telemetry, start)
+    for k in range(5):
+        e = est.step(k, telemetry.measurements(k), telemetry.controls(k - 1) if k else telemetry.controls(0))
+        mon = e.extra["monitor"]
+        assert isinstance(mon["detect"], tuple) and isinstance(mon["reinit"], bool)
+        assert mon["n_reinit"] <= mon["n_detect"] <= k + 1
+    assert not hasattr(est.estimator, "q_") and not hasattr(est.estimator, "smoother_")  # the configured one
+
+
+def test_adaptive_mekf_publishes_its_psd(telemetry, start):
+    """mekf-adaptive publishes the adapted torque PSD, within its bounds (α ∈ [1e-2, 1e4] × the default)."""
+    est = make("mekf-adaptive")
+    _reset(est, telemetry, start)
+    for k in range(N_STEPS):
+        e = est.step(k, telemetry.measurements(k), telemetry.controls(k - 1) if k else telemetry.controls(0))
+    q0 = est.torque_psd_Nm2s
+    assert 1e-2 * q0 <= e.extra["torque_psd_Nm2s"] <= 1e4 * q0
