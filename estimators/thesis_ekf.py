@@ -113,6 +113,14 @@ class _JosephEKF(ExtendedKalmanFilter):
         self.P_post = self.P.copy()
 
 
+
+def _nis(kern: Any, v_b: np.ndarray, S: np.ndarray, hx: np.ndarray) -> float:
+    """The full-sphere NIS (:func:`estimators._kernels.direction_nis`) of a measured vector ``v_b`` (normalised
+    here: the author's path keeps raw vectors in its update) against the prediction ``hx``."""
+    v = np.asarray(v_b, dtype=float)
+    return float(kern.direction_nis(v / math.sqrt(float(v @ v)), S, hx / math.sqrt(float(hx @ hx))))
+
+
 class ThesisEKF(EstimatorBase):
     """The thesis's 7-state additive EKF (see the module docstring).
 
@@ -359,7 +367,7 @@ class ThesisEKF(EstimatorBase):
                 R = self._r(sigma)
                 x, P, y, S_s, hx = self._update(x_prior, P_prior, v_b, v_o, R)
                 innovations[name], S[name] = y, S_s
-                nis[name] = float(kern.tangent_nis(y, S_s, hx / math.sqrt(float(hx @ hx))))
+                nis[name] = _nis(kern, v_b, S_s, hx)
         else:
             if dt > 0.0:
                 x_prior, P_prior = self._propagate(x, P, dt, ctrl)
@@ -371,7 +379,7 @@ class ThesisEKF(EstimatorBase):
                 base_x, base_P = (x_prior, P_prior) if self.updates == "last-valid" else (x, P)
                 x, P, y, S_s, hx = self._update(base_x, base_P, v_b, v_o, R)
                 innovations[name], S[name] = y, S_s
-                nis[name] = float(kern.tangent_nis(y, S_s, hx / math.sqrt(float(hx @ hx))))
+                nis[name] = _nis(kern, v_b, S_s, hx)
         if not math.isfinite(float(x.sum()) + float(P.trace())):
             raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
         kf.x, kf.P = x, P

@@ -419,6 +419,38 @@ def sizes(args: argparse.Namespace, default_seeds: int, default_orbits: float) -
     return seeds, orbits
 
 
+PRESETS = ("thesis", "dispersed")
+
+
+def add_scenario_arg(ap: argparse.ArgumentParser, default: str) -> None:
+    """``--scenario``: a preset name (``thesis``: the thesis scenario, dispersions off; ``dispersed``: with the
+    ``[dispersions]`` of ``scenarios/dispersed.toml``) or a scenario TOML file."""
+    ap.add_argument("--scenario", default=default,
+                    help=f"preset ({', '.join(PRESETS)}) or a scenario TOML file (default {default}); a "
+                         "[dispersions] table makes every seed a different run (docs/dispersions.md)")
+
+
+def load_scenario(ap: argparse.ArgumentParser, args: argparse.Namespace) -> Scenario:
+    """The ``--scenario`` as a validated :class:`~testbed.scenario.Scenario` (usage error naming the field)."""
+    import anomalies  # noqa: F401 - installs the validator of [[anomalies]] entries
+    from testbed.scenario import Scenario, ScenarioError, load
+
+    if args.scenario == "thesis":
+        return Scenario()
+    if args.scenario == "dispersed":
+        from testbed.dispersions import dispersed
+
+        return dispersed()
+    path = Path(args.scenario)
+    if not path.is_file():
+        ap.error(f"--scenario: not a preset ({', '.join(PRESETS)}) and no such file: {args.scenario}")
+    try:
+        return load(path)
+    except (ScenarioError, ValueError) as exc:
+        ap.error(f"--scenario: {path}: {str(exc).splitlines()[0]}")
+    raise AssertionError  # pragma: no cover - ap.error exits
+
+
 def load_plugins(ap: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, ...]:
     """Import the ``--plugin`` modules (usage error naming the module if one fails); stores them in
     ``args.plugins``."""

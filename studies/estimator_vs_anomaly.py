@@ -1,6 +1,7 @@
 """The estimator-versus-anomaly study: every estimator on identical telemetry of every anomaly.
 
-``python -m studies.estimator_vs_anomaly [--orbits X] [--seeds N] [--jobs J] [--scheduler tcp://host:8786]
+``python -m studies.estimator_vs_anomaly [--scenario dispersed|thesis|FILE] [--orbits X] [--seeds N] [--jobs J]
+[--scheduler tcp://host:8786]
 [--estimators a,b,…] [--anomalies a,b,…] [--plugin module,…] [--reuse-stale] [--keep-failed] [--out DIR] [--full]``
 (the runner options and their rules: ``studies/_common.py`` and docs/studies.md)
 
@@ -11,8 +12,11 @@ initial error (5°, 0.01°/s; SCENARIO.md). Physical anomalies act from the firs
 labels follow their physical condition); generic faults and the wheel failure act during the middle third of the
 run, so that "during" and "after" (time to recover) mean something.
 
-Cells are medians [IQR] over seeds. Written to ``--out``: ``tables.md`` (also printed), ``runs.csv`` and
-``runs.parquet`` (one row per run, with the configuration, scenario hash, seed and versions), ``series/`` (the
+Cells are medians with a 95 % CI of the median over the n runs, with paired verdicts (docs/studies.md).
+``--scenario dispersed`` (the default) draws each seed's run from ``scenarios/dispersed.toml``; ``--scenario
+thesis`` reproduces the thesis preset with dispersions off. Written to ``--out``: ``tables.md`` (also printed),
+``runs.csv`` and ``runs.parquet`` (one row per run, with the configuration, scenario hash, seed, versions and the
+drawn dispersions as ``disp_*`` columns), ``series/`` (the
 error history of each run), ``figures/`` (error versus time per anomaly, eclipse shaded; a heat map of the main
 table). An interrupted study resumes where it stopped (``runs/`` holds one file per finished run).
 """
@@ -48,6 +52,12 @@ if TYPE_CHECKING:
     from testbed.telemetry import Telemetry
 
 DEFAULT_ESTIMATORS = ("ekf-thesis", "ekf-matched", "mekf", "mekf-huber", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc")
+#: The default size: the dispersed preset, 10 runs per cell (the paired tests need n >= 6 to reach p < 0.05 at
+#: all; 10 gives them power, tests/test_statistics.py), half an orbit each (what fits the README's 10 minutes on
+#: 2 cores: docs/studies.md). ``--seeds 50`` is the publication setting.
+DEFAULT_SCENARIO = "dispersed"
+DEFAULT_SEEDS = 10
+DEFAULT_ORBITS = 0.5
 
 
 LOCKOUT_WEIGHT = 0.1  # the lock-out floor of estimators.monitor.Monitored (weight_floor)
@@ -72,6 +82,16 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
         s = metrics.summary(err, mask)
         row[f"{key}rms_deg"], row[f"{key}p95_deg"], row[f"{key}max_deg"] = s["rms"], s["p95"], s["max"]
     row["active_fraction"] = float(active.mean())
+    # the reviewer's metrics (issue 13 item 5): sunlit and eclipse separately, per event of an intermittent
+    # anomaly, and the share of steps where fewer than two independent directions were measured
+    ph = metrics.phase_rms_deg(err, tel["eclipse"], after_burn)
+    row["sunlit_rms_deg"], row["eclipse_rms_deg"] = ph["sunlit_rms"], ph["eclipse_rms"]
+    ev = metrics.per_event_rms_deg(err, active, after_burn)
+    row["n_events"] = int(ev.size)
+    row["event_rms_median_deg"] = float(np.median(ev)) if ev.size else float("nan")
+    n_dir = metrics.independent_directions({s: tel[f"valid_{s}"] for s in ("sun_fine", "sun_coarse", "nadir", "mag")},
+                                           tel["star_valid"] if "star_valid" in tel.arrays else None)
+    row["under_two_vectors_fraction"] = float(np.mean(n_dir[after_burn] < 2))
     nees = metrics.nees(tel["q_bo"], tel["omega_bi_b"], hist.q_bo, hist.omega_bi_b, hist.P)
     row["anees"] = metrics.anees(nees[after_burn])
     row["estimation_metric_mean_deg"] = float(np.mean(est_metric))
@@ -111,7 +131,10 @@ class _Evaluate:
 # ---------------------------------------------------------------------------------------------- tables
 TABLES = [
     ("rms_deg", "Attitude error RMS (deg), after the 300 s burn-in", 2),
+    ("sunlit_rms_deg", "Attitude error RMS in sunlight (deg), after the burn-in", 2),
+    ("eclipse_rms_deg", "Attitude error RMS in eclipse (deg), after the burn-in", 2),
     ("during_rms_deg", "Attitude error RMS while the anomaly is active (deg)", 2),
+    ("event_rms_median_deg", "Attitude error RMS per anomaly event, median over the run's events (deg)", 2),
     ("p95_deg", "Attitude error p95 (deg)", 2),
     ("max_deg", "Attitude error max (deg)", 1),
     ("after_rms_deg", "Attitude error RMS after a windowed anomaly ends (deg)", 2),
@@ -122,6 +145,35 @@ TABLES = [
     ("cpu_us_per_step", "CPU per step, median (µs)", 0),
 ]
 
+#: Paired comparisons of the verdict table: a robust or adaptive form against its own base estimator (the same
+#: filter with the L2 cost), and the factor graph against the MEKF (difference of the first minus the second).
+PAIRS = (("mekf-huber", "mekf"), ("mekf-cauchy", "mekf"), ("mekf-adaptive", "mekf"), ("fg-huber", "fg-l2"),
+         ("fg-cauchy", "fg-l2"), ("fg-gnc", "fg-l2"), ("fg-l2", "mekf"), ("ekf-matched", "ekf-thesis"))
+NOT_RECOVERED_FACTOR = 3.0  # a run is not recovered when its error after the anomaly stays above 3× nominal
+
+
+def recovery_table(df: pd.DataFrame, cases: list[str], pipelines: list[str]) -> pd.DataFrame:
+    """Share of runs not recovered after a windowed anomaly: RMS after it above ``NOT_RECOVERED_FACTOR`` × the
+    same pipeline's median nominal RMS (DESIGN.md "Metrics", divergence and lock-out rates), ``k/n``."""
+    import pandas as pd
+
+    ok = df[df["status"] == "ok"]
+    out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
+    if "rms_deg" not in ok or ok.empty:
+        return out.iloc[:0]
+    for p in pipelines:
+        nom = ok[(ok["case"] == "nominal") & (ok["pipeline"] == p)]["rms_deg"].astype(float)
+        ref = float(np.median(nom)) if len(nom) else float("nan")
+        for c in cases:
+            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
+            after = sel["after_rms_deg"].astype(float) if "after_rms_deg" in sel else pd.Series(dtype=float)
+            after = after.dropna()
+            if after.empty or not np.isfinite(ref):
+                out.loc[c, p] = "–"
+            else:
+                out.loc[c, p] = f"{int((after > NOT_RECOVERED_FACTOR * ref).sum())}/{len(after)}"
+    return out.loc[[c for c in cases if (out.loc[c] != "–").any()]]
+
 
 def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], header: str) -> str:
     parts = [header]
@@ -129,6 +181,11 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
         if col not in df.columns:
             continue
         parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, pipelines, digits)))
+    rec = recovery_table(df, cases, pipelines)
+    if not rec.empty:
+        parts.append(f"\n### Runs not recovered after the anomaly (RMS after it > {NOT_RECOVERED_FACTOR:g}× the "
+                     "pipeline's median nominal RMS), k/n\n\n" + to_markdown(rec))
+    parts.append(sc.paired_section(df, "rms_deg", cases, PAIRS, "Paired verdicts on the RMS error after the burn-in"))
     errors = df[df["status"] != "ok"]
     if not errors.empty:
         parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]], index=False))
@@ -139,7 +196,8 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
 def parser() -> argparse.ArgumentParser:
     """The command line (built without importing any estimator module, so ``--help`` is immediate)."""
     ap = argparse.ArgumentParser(description="Estimator × anomaly tables on identical telemetry.")
-    sc.add_size_args(ap, 2, 1.0)
+    sc.add_size_args(ap, DEFAULT_SEEDS, DEFAULT_ORBITS)
+    sc.add_scenario_arg(ap, DEFAULT_SCENARIO)
     sc.add_runner_args(ap)
     ap.add_argument("--estimators", default=None,
                     help="comma-separated registry names (default: " + ",".join(DEFAULT_ESTIMATORS) + "); "
@@ -155,8 +213,9 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> pd.DataFrame:
     ap = parser()
     args = ap.parse_args(argv)
-    seeds, orbits = sc.sizes(args, 2, 1.0)
+    seeds, orbits = sc.sizes(args, DEFAULT_SEEDS, DEFAULT_ORBITS)
     sc.check_out(ap, args.out)
+    base = sc.load_scenario(ap, args)
     sc.load_plugins(ap, args)  # before the names are checked: plug-ins add names
     import estimators
 
@@ -170,18 +229,24 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         ap.error(str(exc))
     from testbed.runner import PipelineSpec, run_study
 
-    cells = build_cells(cases, seeds, orbits, start_s=args.start_s)
+    cells = build_cells(cases, seeds, orbits, base=base, start_s=args.start_s)
     pipelines = [PipelineSpec(p, sc.estimator_params(p)) for p in pipes]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     df = run_study(cells, pipelines, simulate_cell, _Evaluate(args.out / "series"), args.out,
                    warm=sc.warm_up(cells, pipelines, simulate_cell, evaluate), **sc.runner_kwargs(args))
     wall = time.perf_counter() - t0
-    header = (f"## Estimator × anomaly, thesis scenario: {orbits:g} orbit(s), {seeds} seed(s), "
-              f"{len(df)} runs, {sc.run_time(df, args.jobs)}; this invocation {wall:.0f} s wall\n\n"
+    dispersed = base.dispersions is not None and base.dispersions.enabled
+    what = ("dispersed runs (a seed draws the orbit, epoch, initial state, inertia, aerodynamics, sensor and actuator "
+            "errors and the anomaly's onset, duration and size: docs/dispersions.md)" if dispersed
+            else "dispersions off (a seed draws the sensor noise and the initial estimation error only)")
+    header = (f"## Estimator × anomaly, scenario `{base.name}`: {orbits:g} orbit(s), n = {seeds} run(s) per cell, "
+              f"{what}; {len(df)} replays, {sc.run_time(df, args.jobs)}; this invocation {wall:.0f} s wall\n\n"
               f"Versions: {sc.versions_line(df)}.\n\n"
-              "Cells: median [interquartile range] over seeds. Rows: anomaly cases (`CASES` in "
-              "`studies/_common.py`); columns: estimator configurations (`estimators.ESTIMATORS`).")
+              "Cells: median [95 % CI of the median] over the n runs (distribution-free order-statistic interval; "
+              "* = fewer than 6 runs, the range). Every cell of a row replays the same n runs; verdicts are paired. "
+              "Rows: anomaly cases (`CASES` in `studies/_common.py`); columns: estimator configurations "
+              "(`estimators.ESTIMATORS`).")
     text = markdown_tables(df, cases, pipes, header)
     sc.write_outputs(df, args.out, text)
     figures(df, cases, pipes, args.out)

@@ -45,11 +45,11 @@ __all__ = [
 ]
 
 
-def _clean(x: np.ndarray | Sequence[float], name: str) -> np.ndarray:
+def _clean(x: np.ndarray | Sequence[float], name: str, allow_inf: bool = False) -> np.ndarray:
     a = np.asarray(x, dtype=float).ravel()
     if a.size == 0:
         raise ValueError(f"{name}: no values")
-    if not np.all(np.isfinite(a)):
+    if not np.all(~np.isnan(a) if allow_inf else np.isfinite(a)):
         raise ValueError(f"{name}: {int(np.sum(~np.isfinite(a)))} non-finite value(s); a failed run must be "
                          "counted as failed, not averaged")
     return a
@@ -77,7 +77,8 @@ def median_ci(x: np.ndarray | Sequence[float], confidence: float = 0.95) -> Medi
     Parameters
     ----------
     x : array_like of shape (n,)
-        Finite values (one per run).
+        Values (one per run); ±inf is allowed (e.g. a time to recover of a run that never recovers: order
+        statistics stay defined), NaN is refused.
     confidence : float
         Nominal coverage in (0, 1).
 
@@ -87,7 +88,7 @@ def median_ci(x: np.ndarray | Sequence[float], confidence: float = 0.95) -> Medi
     """
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence: must lie in (0, 1), got {confidence!r}")
-    a = np.sort(_clean(x, "median_ci.x"))
+    a = np.sort(_clean(x, "median_ci.x", allow_inf=True))
     n = a.size
     med = float(np.median(a))
     if n == 1:

@@ -273,7 +273,7 @@ def test_every_estimator_runs_on_noise_free_telemetry(noise_free_tel, name):
 
 
 # ------------------------------------------------------------------------------------------ studies
-def test_orbit_summary_validates_and_honours_the_scenarios_anomalies(tmp_path):
+def test_orbit_summary_validates_and_honours_the_scenarios_anomalies(tmp_path, capsys):
     """``studies.orbit_summary --scenario`` validates ``[[anomalies]]`` at load (field named) and injects
     them (it ignored them before issue 17): a nadir dropout from t = 30 s leaves the nadir sensor invalid."""
     from studies import orbit_summary
@@ -287,8 +287,11 @@ def test_orbit_summary_validates_and_honours_the_scenarios_anomalies(tmp_path):
     assert "anomaly `dropout` (dropout on nadir): active fraction" in text
     bad = tmp_path / "bad.toml"
     bad.write_text("[[anomalies]]\nname = 'dropout'\ntarget = 'nadir'\nonset_s = -30.0\n")
-    with pytest.raises(sc.ScenarioError, match=re.escape("anomalies[0]: dropout.onset_s: must be >= 0")):
+    # a command-line study turns the named scenario error into a one-line usage error, exit status 2
+    with pytest.raises(SystemExit) as exc:
         orbit_summary.main(["--scenario", str(bad), "--orbits", "0.01", "--out", str(out)])
+    assert exc.value.code == 2
+    assert "anomalies[0]: dropout.onset_s: must be >= 0" in capsys.readouterr().err
 
 
 def test_orbit_summary_telemetry_shows_the_dropout():
