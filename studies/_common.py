@@ -230,8 +230,9 @@ def paired_section(df: pd.DataFrame, column: str, cases: list[str], pairs: Seque
     if v.empty:
         return ""
     rows = [f"| {r.row} | {r.a} − {r.b} | {r.n} | {r.verdict} |" for r in v.itertuples()]
-    return (f"\n### {title}\n\nMedian paired difference with a 95 % bootstrap CI and the Wilcoxon signed-rank "
-            f"p-value, Holm-corrected over the {len(v)} comparisons of this table.\n\n"
+    return (f"\n### {title}\n\nMedian paired difference with a 95 % bootstrap CI and the two-sided Wilcoxon "
+            f"signed-rank p-value, Holm-corrected over the {len(v)} comparisons of this table; a verdict needs both "
+            "the corrected p < 0.05 and a CI that excludes 0.\n\n"
             "| case | pair | n | verdict |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 

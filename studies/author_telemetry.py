@@ -318,7 +318,7 @@ def eqf_comparison(estimators: tuple[str, ...] = ("mekf", "mekf-huber", "mekf-ca
 
 def _md(df: pd.DataFrame, digits: int = 3) -> str:
     """Markdown table, floats to ``digits`` decimals (small ones in scientific notation)."""
-    from studies.estimator_vs_anomaly import to_markdown
+    from studies._common import to_markdown
 
     def fmt(v: Any) -> Any:
         if isinstance(v, float):

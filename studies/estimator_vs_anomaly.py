@@ -53,11 +53,11 @@ if TYPE_CHECKING:
 
 DEFAULT_ESTIMATORS = ("ekf-thesis", "ekf-matched", "mekf", "mekf-huber", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc")
 #: The default size: the dispersed preset, 10 runs per cell (the paired tests need n >= 6 to reach p < 0.05 at
-#: all; 10 gives them power, tests/test_statistics.py), half an orbit each (what fits the README's 10 minutes on
+#: all; 10 gives them power, tests/test_statistics.py), 0.4 orbit each (what fits the README's 10 minutes on
 #: 2 cores: docs/studies.md). ``--seeds 50`` is the publication setting.
 DEFAULT_SCENARIO = "dispersed"
 DEFAULT_SEEDS = 10
-DEFAULT_ORBITS = 0.5
+DEFAULT_ORBITS = 0.4
 
 
 LOCKOUT_WEIGHT = 0.1  # the lock-out floor of estimators.monitor.Monitored (weight_floor)
@@ -145,10 +145,12 @@ TABLES = [
     ("cpu_us_per_step", "CPU per step, median (µs)", 0),
 ]
 
-#: Paired comparisons of the verdict table: a robust or adaptive form against its own base estimator (the same
-#: filter with the L2 cost), and the factor graph against the MEKF (difference of the first minus the second).
-PAIRS = (("mekf-huber", "mekf"), ("mekf-cauchy", "mekf"), ("mekf-adaptive", "mekf"), ("fg-huber", "fg-l2"),
-         ("fg-cauchy", "fg-l2"), ("fg-gnc", "fg-l2"), ("fg-l2", "mekf"), ("ekf-matched", "ekf-thesis"))
+#: Paired comparisons (``--pairs`` declares others): each robust form against its own base estimator with the L2
+#: cost, and the factor graph against the MEKF (difference of the first minus the second). One verdict table per
+#: pair, Holm-corrected over its cells (the anomaly cases): at n = 10 runs the exact Wilcoxon test's smallest p is
+#: 2/2¹⁰ ≈ 0.002, so a family of m cells can reach p < 0.05 only if m ≤ 25 (11 cases: yes, when (nearly) every run
+#: agrees); ``--seeds 50`` is the publication setting.
+PAIRS = (("mekf-huber", "mekf"), ("fg-huber", "fg-l2"), ("fg-gnc", "fg-l2"), ("fg-l2", "mekf"))
 NOT_RECOVERED_FACTOR = 3.0  # a run is not recovered when its error after the anomaly stays above 3× nominal
 
 
@@ -175,7 +177,8 @@ def recovery_table(df: pd.DataFrame, cases: list[str], pipelines: list[str]) -> 
     return out.loc[[c for c in cases if (out.loc[c] != "–").any()]]
 
 
-def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], header: str) -> str:
+def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], header: str,
+                    pairs: tuple[tuple[str, str], ...] = PAIRS) -> str:
     parts = [header]
     for col, title, digits in TABLES:
         if col not in df.columns:
@@ -185,7 +188,9 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
     if not rec.empty:
         parts.append(f"\n### Runs not recovered after the anomaly (RMS after it > {NOT_RECOVERED_FACTOR:g}× the "
                      "pipeline's median nominal RMS), k/n\n\n" + to_markdown(rec))
-    parts.append(sc.paired_section(df, "rms_deg", cases, PAIRS, "Paired verdicts on the RMS error after the burn-in"))
+    for a, b in pairs:
+        parts.append(sc.paired_section(df, "rms_deg", cases, [(a, b)],
+                                       f"Paired verdicts, RMS error after the burn-in: {a} − {b}"))
     errors = df[df["status"] != "ok"]
     if not errors.empty:
         parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]], index=False))
@@ -204,6 +209,9 @@ def parser() -> argparse.ArgumentParser:
                     + sc.names_help(sc.estimator_names()))
     ap.add_argument("--anomalies", default=None,
                     help="comma-separated case names (default: all); " + sc.names_help(list(CASES), plugins=False))
+    ap.add_argument("--pairs", default=None, metavar="A:B[,C:D]",
+                    help="paired comparisons A − B, one verdict table each, Holm-corrected over its cases (default: "
+                         + ",".join(f"{a}:{b}" for a, b in PAIRS) + ")")
     ap.add_argument("--start-s", type=sc.finite_nonnegative_float, default=0.0,
                     help="start of the runs after the TLE epoch (s)")
     ap.add_argument("--out", type=Path, default=Path("out/estimator_vs_anomaly"))
@@ -225,6 +233,15 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
         default_est = [e for e in DEFAULT_ESTIMATORS if e in estimators.ESTIMATORS]
         pipes = sc.parse_list(args.estimators, known_est, "estimators") if args.estimators else default_est
         cases = sc.parse_list(args.anomalies, list(CASES), "anomalies")
+        pairs = PAIRS
+        if args.pairs is not None:
+            items = [x.strip() for x in args.pairs.split(",") if x.strip()]
+            if not items or any(x.count(":") != 1 for x in items):
+                raise sc.StudyUsageError(f"--pairs: expected A:B[,C:D], got {args.pairs!r}")
+            pairs = tuple(tuple(x.split(":")) for x in items)
+            bad = sorted({n for pr in pairs for n in pr if n not in pipes})
+            if bad:
+                raise sc.StudyUsageError(f"--pairs: {bad} not among the study's estimators ({', '.join(pipes)})")
     except sc.StudyUsageError as exc:
         ap.error(str(exc))
     from testbed.runner import PipelineSpec, run_study
@@ -247,7 +264,7 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
               "* = fewer than 6 runs, the range). Every cell of a row replays the same n runs; verdicts are paired. "
               "Rows: anomaly cases (`CASES` in `studies/_common.py`); columns: estimator configurations "
               "(`estimators.ESTIMATORS`).")
-    text = markdown_tables(df, cases, pipes, header)
+    text = markdown_tables(df, cases, pipes, header, pairs)
     sc.write_outputs(df, args.out, text)
     figures(df, cases, pipes, args.out)
     print(text)

@@ -93,7 +93,7 @@ ABLATION: list[tuple[str, str, str]] = [
 
 def ablation_markdown() -> str:
     """:data:`ABLATION` as a Markdown table (what explains the thesis's 2.32°)."""
-    from studies.estimator_vs_anomaly import to_markdown
+    from studies._common import to_markdown
 
     return to_markdown(pd.DataFrame(ABLATION, columns=["difference (author / ours)",
                                                        "ekf-thesis on the author's telemetry",
