@@ -1,4 +1,5 @@
-"""The main study end to end on a short run that contains the reflection (sunrise of the thesis orbit)."""
+"""The main study end to end: on the thesis preset, a short run that contains the reflection (sunrise of the
+thesis orbit); on the dispersed preset (the default), paired runs with their drawn values recorded."""
 
 import json
 
@@ -7,7 +8,8 @@ import pytest
 
 from studies import estimator_vs_anomaly as study
 
-ARGS = ["--orbits", "0.125", "--seeds", "2", "--start-s", "4700", "--estimators", "mekf,mekf-huber,fg-l2,fg-huber",
+ARGS = ["--scenario", "thesis", "--orbits", "0.125", "--seeds", "2", "--start-s", "4700",
+        "--estimators", "mekf,mekf-huber,fg-l2,fg-huber",
         "--anomalies", "nominal,reflection,spikes_sun_fine", "--jobs", "1", "--no-progress"]
 
 
@@ -67,3 +69,24 @@ def test_bad_arguments_named(tmp_path, capsys, args, message):
     with pytest.raises(SystemExit):
         study.main([*args, "--out", str(tmp_path)])
     assert message in capsys.readouterr().err
+
+
+def test_dispersed_runs_are_paired_recorded_and_judged(tmp_path):
+    """The default preset: a seed is one drawn run, the same for every case and pipeline (paired), its draws are
+    columns of runs.csv, the cells carry a CI and n, and the verdict tables exist."""
+    out = tmp_path / "disp"
+    df = study.main(["--orbits", "0.1", "--seeds", "6", "--estimators", "mekf,mekf-huber", "--anomalies",
+                     "nominal,spikes_sun_fine", "--pairs", "mekf-huber:mekf", "--jobs", "1", "--no-progress",
+                     "--out", str(out)])
+    assert (df["status"] == "ok").all() and len(df) == 2 * 6 * 2
+    runs = pd.read_csv(out / "runs.csv")
+    disp = [c for c in runs.columns if c.startswith("disp_")]
+    assert {"disp_epoch_shift_days", "disp_raan_deg", "disp_mag_residual_x_nT", "disp_inertia_00_kg_m2"} <= set(disp)
+    # six seeds, six different geometries; within a seed every case and pipeline flies the same one
+    per_seed = runs.groupby("seed")["disp_raan_deg"].nunique()
+    assert (per_seed == 1).all() and runs["disp_raan_deg"].nunique() == 6
+    assert runs.groupby(["seed", "pipeline"])["disp_epoch_shift_days"].nunique().eq(1).all()
+    text = (out / "tables.md").read_text()
+    assert "n = 6 run(s) per cell" in text and "95 % CI of the median" in text
+    assert "### Paired verdicts, RMS error after the burn-in: mekf-huber − mekf" in text
+    assert "| nominal | mekf-huber − mekf | 6 |" in text
