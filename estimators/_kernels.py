@@ -91,13 +91,7 @@ def _mv(A, x):
     return y
 
 
-@_jit
-def _cross(a, b):
-    out = np.empty(3)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
+_cross = _tk.cross.py_func if _PURE else _tk.cross
 
 
 @_jit

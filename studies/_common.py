@@ -325,26 +325,25 @@ def positive_int(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """``argparse`` type: a finite number > 0 (``inf``, ``nan``, 0 and negatives refused)."""
+def _finite_float(text: str, strict: bool) -> float:
+    word = "> 0" if strict else ">= 0"
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a finite number {word}, got {text!r}") from None
+    if not (math.isfinite(value) and (value > 0.0 if strict else value >= 0.0)):
+        raise argparse.ArgumentTypeError(f"must be a finite number {word}, got {text!r}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """``argparse`` type: a finite number > 0 (``inf``, ``nan``, 0 and negatives refused)."""
+    return _finite_float(text, strict=True)
 
 
 def finite_nonnegative_float(text: str) -> float:
     """``argparse`` type: a finite number ≥ 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
+    return _finite_float(text, strict=False)
 
 
 def existing_file(text: str) -> Path:

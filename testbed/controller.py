@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from testbed.kernels import dcm_from_quat, quat_from_dcm, quat_product
+from testbed.kernels import cross, dcm_from_quat, quat_from_dcm, quat_product
 from testbed.scenario import ControllerConfig
 
 __all__ = ["MODE_NADIR", "MODE_OFF", "MODE_SUN", "ControlOutput", "Controller", "control_law", "sun_following_dcm"]
@@ -42,21 +42,12 @@ MODE_OFF = -1  # the controller switched off (``simulate(..., control=False)``):
 
 
 @njit(cache=True)
-def _cross(a, b):
-    out = np.empty(3)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
-
-
-@njit(cache=True)
 def _triad(a1, a2):
     """Orthonormal triad (rows) from a primary and a secondary direction (3,)."""
     t1 = a1 / math.sqrt(a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2])
-    t2 = _cross(t1, a2)
+    t2 = cross(t1, a2)
     t2 = t2 / math.sqrt(t2[0] * t2[0] + t2[1] * t2[1] + t2[2] * t2[2])
-    t3 = _cross(t1, t2)
+    t3 = cross(t1, t2)
     T = np.empty((3, 3))
     for j in range(3):
         T[0, j] = t1[j]
@@ -68,7 +59,7 @@ def _triad(a1, a2):
 @njit(cache=True)
 def _sun_following_dcm(sun_o, body_triad):
     y_o = np.array([0.0, 1.0, 0.0])
-    c = _cross(sun_o, y_o)
+    c = cross(sun_o, y_o)
     if math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) < 1e-6:
         y_o = np.array([1.0, 0.0, 0.0])
     T_o = _triad(sun_o, y_o)  # rows: triad in ORC
@@ -165,7 +156,7 @@ def control_law(k, q_bo, omega_bi_b, h_w_b, eclipse, sun_o, omega_o_rad_s, mag_o
     H = np.empty(3)
     for i in range(3):
         H[i] = J[i, 0] * omega_bi_b[0] + J[i, 1] * omega_bi_b[1] + J[i, 2] * omega_bi_b[2] + h_w_b[i]
-    gyro = _cross(omega_bi_b, H)
+    gyro = cross(omega_bi_b, H)
     for i in range(3):
         n_w_out[i] = (kp * (J[i, 0] * e[0] + J[i, 1] * e[1] + J[i, 2] * e[2])
                       + kd * (J[i, 0] * dw[0] + J[i, 1] * dw[1] + J[i, 2] * dw[2]) - gyro[i])
@@ -177,7 +168,7 @@ def control_law(k, q_bo, omega_bi_b, h_w_b, eclipse, sun_o, omega_o_rad_s, mag_o
         b2 = B_b[0] * B_b[0] + B_b[1] * B_b[1] + B_b[2] * B_b[2]
         if b2 > 0.0:
             err = -k_w * (h_w_b - h_ref)
-            m = _cross(B_b, err)
+            m = cross(B_b, err)
             for i in range(3):
                 dipole_out[i] = m[i] / b2
     for j in range(4):

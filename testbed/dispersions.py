@@ -128,6 +128,14 @@ def _replace(obj: Any, where: str, **changes: Any) -> Any:
     return dataclasses.replace(obj, **changes)
 
 
+def _axis_misalignments(g: np.random.Generator, sigma_deg: float, n: int, what: str,
+                        rec: dict[str, float]) -> tuple[tuple[float, float, float], ...]:
+    """``n`` axis rotation vectors N(0, σ²) per component; their angles recorded as ``<what><i>_misalignment_deg``."""
+    mis = [_small_rotation(g, sigma_deg) for _ in range(n)]
+    rec.update({f"{what}{i}_misalignment_deg": math.degrees(float(np.linalg.norm(m))) for i, m in enumerate(mis)})
+    return tuple(_tuple3(m) for m in mis)
+
+
 def _tuple3(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -275,20 +283,16 @@ def disperse(scenario: Scenario, size_parameter: SizeParameter | None = None,
         wch["torque_scale"] = tuple(float(c) for c in sc)
         rec.update({f"wheel{i}_torque_scale": float(c) for i, c in enumerate(sc)})
     if d.wheel_misalignment_deg > 0:
-        g = rng("wheels.misalignment")
-        mis = [_small_rotation(g, d.wheel_misalignment_deg) for _ in wh.axes_b]
-        wch["axis_misalignment_rad"] = tuple(_tuple3(m) for m in mis)
-        rec.update({f"wheel{i}_misalignment_deg": math.degrees(float(np.linalg.norm(m))) for i, m in enumerate(mis)})
+        wch["axis_misalignment_rad"] = _axis_misalignments(rng("wheels.misalignment"), d.wheel_misalignment_deg,
+                                                           len(wh.axes_b), "wheel", rec)
     cch: dict[str, Any] = {}
     if d.coil_dipole_scale > 0:
         sc = 1.0 + rng("coils.dipole_scale").standard_normal(3) * d.coil_dipole_scale
         cch["dipole_scale"] = _tuple3(sc)
         rec.update({f"coil{i}_dipole_scale": float(c) for i, c in enumerate(sc)})
     if d.coil_misalignment_deg > 0:
-        g = rng("coils.misalignment")
-        mis = [_small_rotation(g, d.coil_misalignment_deg) for _ in mt.axes_b]
-        cch["axis_misalignment_rad"] = tuple(_tuple3(m) for m in mis)
-        rec.update({f"coil{i}_misalignment_deg": math.degrees(float(np.linalg.norm(m))) for i, m in enumerate(mis)})
+        cch["axis_misalignment_rad"] = _axis_misalignments(rng("coils.misalignment"), d.coil_misalignment_deg,
+                                                           len(mt.axes_b), "coil", rec)
     if wch or cch:
         s = s.replace(actuators=dataclasses.replace(
             s.actuators,

@@ -120,6 +120,16 @@ def hermite_position(r0, v0, r1, v1, dt, tau, out):
 
 
 @njit(cache=True)
+def cross(a, b):
+    """Cross product ``a × b`` of two 3-vectors, shape (3,) (``np.cross`` costs ~20 µs a call on 3-vectors)."""
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@njit(cache=True)
 def skew(v):
     """``[v×]`` with ``[v×] u = v × u``, shape (3, 3) (see ``attitude.skew``)."""
     S = np.zeros((3, 3))

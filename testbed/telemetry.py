@@ -49,6 +49,7 @@ label_<anomaly>        (N,)         ground-truth label of each injected anomaly
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,20 @@ FORMAT = 2
 
 
 REF_OF = {"sun_fine": "ref_sun_o", "sun_coarse": "ref_sun_o", "nadir": "ref_nadir_o", "mag": "ref_mag_o"}
+
+
+def flatten_columns(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """One column per array component: ``name`` for (N,) arrays, ``name_i_j…`` for (N, …) arrays (row-major)."""
+    cols: dict[str, np.ndarray] = {}
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        if arr.ndim == 1:
+            cols[name] = arr
+        else:
+            flat = arr.reshape(arr.shape[0], -1)
+            for j, idx in enumerate(np.ndindex(*arr.shape[1:])):
+                cols[name + "_" + "_".join(map(str, idx))] = flat[:, j]
+    return cols
 
 
 @dataclass
@@ -126,17 +141,8 @@ class Telemetry:
     # ------------------------------------------------------------------------------------------ I/O
     def to_dataframe(self) -> pd.DataFrame:
         """One row per step, one column per array component; ``attrs["testbed"]`` holds the metadata."""
-        cols: dict[str, np.ndarray] = {}
-        shapes: dict[str, list[int]] = {}
-        for name, arr in self.arrays.items():
-            shapes[name] = list(arr.shape[1:])
-            if arr.ndim == 1:
-                cols[name] = arr
-            else:
-                flat = arr.reshape(arr.shape[0], -1)
-                for j, idx in enumerate(np.ndindex(*arr.shape[1:])):
-                    cols[name + "_" + "_".join(map(str, idx))] = flat[:, j]
-        df = pd.DataFrame(cols)
+        shapes = {name: list(arr.shape[1:]) for name, arr in self.arrays.items()}
+        df = pd.DataFrame(flatten_columns(self.arrays))
         df.attrs["testbed"] = {**self.meta, "shapes": shapes}
         return df
 

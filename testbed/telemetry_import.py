@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from testbed.interfaces import DIRECTION_SENSORS
-from testbed.telemetry import FORMAT, REF_OF, Telemetry
+from testbed.telemetry import FORMAT, REF_OF, Telemetry, flatten_columns
 
 __all__ = ["EXTERNAL_FORMAT", "OPTIONAL", "REQUIRED", "from_arrays", "from_author", "from_eqf_csv",
            "initial_state", "read", "read_csv", "read_npz", "read_parquet", "write_csv", "write_npz",
@@ -278,16 +278,7 @@ def _group_columns(df: pd.DataFrame) -> dict[str, np.ndarray]:
 
 
 def _flatten(arrays: Mapping[str, np.ndarray]) -> pd.DataFrame:
-    cols: dict[str, np.ndarray] = {}
-    for name, arr in arrays.items():
-        arr = np.asarray(arr)
-        if arr.ndim == 1:
-            cols[name] = arr
-        else:
-            flat = arr.reshape(arr.shape[0], -1)
-            for j, idx in enumerate(np.ndindex(*arr.shape[1:])):
-                cols[name + "_" + "_".join(map(str, idx))] = flat[:, j]
-    return pd.DataFrame(cols)
+    return pd.DataFrame(flatten_columns(arrays))
 
 
 def _json_default(o: Any) -> Any:

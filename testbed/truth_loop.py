@@ -39,9 +39,9 @@ import numpy as np
 from numba import njit
 
 from testbed.actuators import coil_dipole, saturate_wheel_torques
-from testbed.controller import MODE_OFF, _cross, control_law
+from testbed.controller import MODE_OFF, control_law
 from testbed.dynamics import rk4_step
-from testbed.kernels import aero_torque, dcm_from_quat, quat_product
+from testbed.kernels import aero_torque, cross, dcm_from_quat, quat_product
 from testbed.sensors import direction_measurement, sees
 
 __all__ = ["actuate", "decide", "integrate", "run", "saturate", "sense", "true_vectors"]
@@ -145,7 +145,7 @@ def actuate(dipole_b, extra_dipole_b, extra_torque_b, mag_b_T, A_bi, v_rel_i, de
     aerodynamic (thesis Eq 3.20, flow ``A_bi v_rel_i``) into ``n_aero``; returns their sum with ``extra_torque_b``."""
     _, _, _, _, _, _, _, _, _, _, aero_on, area, normal, centre, sigma_t, sigma_n, s_ratio = act
     m = dipole_b + extra_dipole_b
-    nm = _cross(m, mag_b_T)
+    nm = cross(m, mag_b_T)
     n_ext = np.empty(3)
     for j in range(3):
         n_mag[j] = nm[j]
