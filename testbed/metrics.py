@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats
 
 from testbed.attitude import angle_between_attitudes_deg, attitude_error, quat_to_dcm
 
@@ -126,6 +125,8 @@ def anees(nees_values: ArrayLike, dof: int = 6) -> float:
 def chi2_band(n_runs: ArrayLike, dof: int, alpha: float = 0.05) -> tuple[FloatArray, FloatArray]:
     """Two-sided ``(1 − α)`` band of the mean of ``n_runs`` χ²(dof) variables: ``χ²_{n·dof}(α/2, 1−α/2)/n``."""
     n = np.asarray(n_runs, dtype=float)
+    from scipy import stats  # here, not at import: scipy.stats costs ~0.5 s (a study's --help imports this)
+
     lo = stats.chi2.ppf(alpha / 2.0, n * dof) / n
     hi = stats.chi2.ppf(1.0 - alpha / 2.0, n * dof) / n
     return lo, hi
