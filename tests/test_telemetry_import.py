@@ -144,3 +144,34 @@ def test_initial_state_from_the_source(author_short):
     t0, q0, w0 = initial_state(author_short)
     assert t0 == 0.0 and np.array_equal(q0, [0.0, 0.0, 1.0, 0.0])
     assert math.isclose(w0[1], 0.0011079568257816503, rel_tol=0, abs_tol=0)
+
+
+def test_fdir_pipeline_replays_imported_telemetry():
+    """An FDIR pipeline runs on outside telemetry like on our own: the perfect oracle (detector + isolator, the
+    author's reflection label; the reflected sensor is the sun sensor valid at those steps) with ``ignore`` in
+    front of the MEKF, on the author's Reflection run. It excludes exactly the labelled steps, and the MEKF's
+    estimation metric drops from the reflection's to within a factor of two of its nominal (None) run's: the
+    exclusion removes ~5 % of one sensor's steps, which cannot double the nominal error."""
+    import fdir
+    from estimators import make
+    from fdir.detectors import PerfectDetector
+    from fdir.isolators import PerfectIsolator
+    from fdir.recovery import Ignore
+    from studies.author_telemetry import load
+    from testbed import metrics as M
+
+    tel = load("Reflection")
+    lab = tel["label_Reflection"].astype(bool)
+    tgt = np.where(lab, np.where(tel["valid_sun_fine"], "sun_fine", "sun_coarse"), "").astype(object)
+    pipe = fdir.Pipeline(PerfectDetector(lab), PerfectIsolator(tgt), Ignore(), make("mekf"), reference=True)
+    pipe.prepare(tel)
+    h = replay_external(tel, pipe)
+    fh = pipe.history()
+    excluded = fh.excluded_mask("sun_fine") | fh.excluded_mask("sun_coarse")
+    np.testing.assert_array_equal(excluded, lab)
+    with_fdir = float(np.mean(M.estimation_metric_deg(tel["q_bo"], h.q_bo)))
+    without = float(np.mean(M.estimation_metric_deg(tel["q_bo"], replay_external(tel, make("mekf")).q_bo)))
+    nominal_tel = load("None")
+    nominal = float(np.mean(M.estimation_metric_deg(nominal_tel["q_bo"],
+                                                    replay_external(nominal_tel, make("mekf")).q_bo)))
+    assert with_fdir < without and with_fdir < 2.0 * nominal, (with_fdir, without, nominal)
