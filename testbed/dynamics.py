@@ -39,7 +39,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from testbed.environment.orbit_source import MU_EARTH_M3_S2, Orbit, as_orbit
-from testbed.kernels import dcm_from_quat, hermite_position
+from testbed.kernels import dcm_from_quat, gravity_gradient_xyz, hermite_position
 
 __all__ = ["MU_EARTH_M3_S2", "Propagation", "WheelImbalance", "propagate", "rk4_step", "wheel_radial_axes"]
 
@@ -74,14 +74,11 @@ def _omega_dot(w0, w1, w2, q, h_w, J, Jinv, axes, torque_w, n_ext, r, mu, gg_on,
     tx = n_ext[0] + n_imb[0]
     ty = n_ext[1] + n_imb[1]
     tz = n_ext[2] + n_imb[2]
-    if gg_on:
-        k = 3.0 * mu / (rn * rn * rn)
-        jx = J[0, 0] * nx + J[0, 1] * ny + J[0, 2] * nz
-        jy = J[1, 0] * nx + J[1, 1] * ny + J[1, 2] * nz
-        jz = J[2, 0] * nx + J[2, 1] * ny + J[2, 2] * nz
-        tx += k * (ny * jz - nz * jy)
-        ty += k * (nz * jx - nx * jz)
-        tz += k * (nx * jy - ny * jx)
+    if gg_on:  # thesis Eq 3.18–3.19 with 3μ/r³ at the stage's orbit position (the one kernel: testbed.kernels)
+        gx, gy, gz = gravity_gradient_xyz(nx, ny, nz, J, 3.0 * mu / (rn * rn * rn))
+        tx += gx
+        ty += gy
+        tz += gz
     # wheel momentum and reaction torque in body
     hx = 0.0
     hy = 0.0

@@ -203,6 +203,20 @@ def quat_normalize(q):
 
 
 @njit(cache=True)
+def gravity_gradient_xyz(nx, ny, nz, J, k):
+    """Components (N·m, body) of the gravity-gradient torque ``k (n̂ × J n̂)``, ``k = 3μ/r³ = 3 n_gg²``.
+
+    Scalars in and out (no allocation): the form the RK4 stages evaluate 40 times a step
+    (:mod:`testbed.dynamics`); :func:`gravity_gradient` is the array form. ``n̂ = (nx, ny, nz)`` the unit nadir
+    (or zenith: the term is quadratic) in body, ``J`` (3, 3) the inertia.
+    """
+    jx = J[0, 0] * nx + J[0, 1] * ny + J[0, 2] * nz
+    jy = J[1, 0] * nx + J[1, 1] * ny + J[1, 2] * nz
+    jz = J[2, 0] * nx + J[2, 1] * ny + J[2, 2] * nz
+    return k * (ny * jz - nz * jy), k * (nz * jx - nx * jz), k * (nx * jy - ny * jx)
+
+
+@njit(cache=True)
 def gravity_gradient(n, J, n_gg):
     """Gravity-gradient torque ``3 n_gg² (n̂ × J n̂)`` (N·m, body), shape (3,).
 
@@ -210,14 +224,6 @@ def gravity_gradient(n, J, n_gg):
     ``n_gg = sqrt(μ/r³)`` (rad/s, ``disturbances.gravity_gradient_rate``; the thesis writes ``ω_o``). ``n`` is
     the unit nadir (or zenith: the term is quadratic) in body, ``J`` (3, 3) the inertia.
     """
-    jx = J[0, 0] * n[0] + J[0, 1] * n[1] + J[0, 2] * n[2]
-    jy = J[1, 0] * n[0] + J[1, 1] * n[1] + J[1, 2] * n[2]
-    jz = J[2, 0] * n[0] + J[2, 1] * n[1] + J[2, 2] * n[2]
     t = np.empty(3)
-    t[0] = n[1] * jz - n[2] * jy
-    t[1] = n[2] * jx - n[0] * jz
-    t[2] = n[0] * jy - n[1] * jx
-    k = 3.0 * n_gg * n_gg
-    for j in range(3):
-        t[j] *= k
+    t[0], t[1], t[2] = gravity_gradient_xyz(n[0], n[1], n[2], J, 3.0 * n_gg * n_gg)
     return t
