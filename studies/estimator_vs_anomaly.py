@@ -53,11 +53,11 @@ if TYPE_CHECKING:
 
 DEFAULT_ESTIMATORS = ("ekf-thesis", "ekf-matched", "mekf", "mekf-huber", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc")
 #: The default size: the dispersed preset, 10 runs per cell (the paired tests need n >= 6 to reach p < 0.05 at
-#: all; 10 gives them power, tests/test_statistics.py), 0.4 orbit each (what fits the README's 10 minutes on
+#: all; 10 gives them power, tests/test_statistics.py), 0.3 orbit each (what fits the README's 10 minutes on
 #: 2 cores: docs/studies.md). ``--seeds 50`` is the publication setting.
 DEFAULT_SCENARIO = "dispersed"
 DEFAULT_SEEDS = 10
-DEFAULT_ORBITS = 0.4
+DEFAULT_ORBITS = 0.3
 
 
 LOCKOUT_WEIGHT = 0.1  # the lock-out floor of estimators.monitor.Monitored (weight_floor)
