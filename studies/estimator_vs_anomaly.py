@@ -67,6 +67,7 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     """Replay one estimator on one telemetry and summarise its errors (one result row)."""
     import estimators
     from testbed import metrics
+    from testbed.interfaces import DIRECTION_SENSORS
 
     est = estimators.make(pipeline.name)
     rng = np.random.default_rng([cell.seed, 0x5EED])  # the same initial error for every pipeline of the cell
@@ -89,7 +90,7 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     ev = metrics.per_event_rms_deg(err, active, after_burn)
     row["n_events"] = int(ev.size)
     row["event_rms_median_deg"] = float(np.median(ev)) if ev.size else float("nan")
-    n_dir = metrics.independent_directions({s: tel[f"valid_{s}"] for s in ("sun_fine", "sun_coarse", "nadir", "mag")},
+    n_dir = metrics.independent_directions({s: tel[f"valid_{s}"] for s in DIRECTION_SENSORS},
                                            tel["star_valid"] if "star_valid" in tel.arrays else None)
     row["under_two_vectors_fraction"] = float(np.mean(n_dir[after_burn] < 2))
     nees = metrics.nees(tel["q_bo"], tel["omega_bi_b"], hist.q_bo, hist.omega_bi_b, hist.P)

@@ -185,11 +185,7 @@ def quat_propagate(q, w, dt):
     out[1] = c * q2 + s * (-wz * q1 + wx * q3 + wy * q4)
     out[2] = c * q3 + s * (wy * q1 - wx * q2 + wz * q4)
     out[3] = c * q4 + s * (-wx * q1 - wy * q2 - wz * q3)
-    nq = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3])
-    sg = -1.0 if out[3] < 0.0 else 1.0
-    for j in range(4):
-        out[j] = sg * out[j] / nq
-    return out
+    return quat_normalize(out)
 
 
 @njit(cache=True)
