@@ -1,8 +1,11 @@
 """The thesis's physical anomalies (Ch. 5) as simulator hooks; the geometry lives in its own modules.
 
 * ``reflection`` — sun-sensor reflection from the solar panels (:mod:`anomalies.reflection`, Eq 5.1–5.3):
-  while the reflected sun reaches the sensor, it reports the reflected ray (worst case). Label: that
-  condition, in sunlight. Targets ``sun_fine`` (default), ``sun_coarse`` or ``sun_both``.
+  while the reflected sun reaches the sensor, it measures the irradiance-weighted centroid of the direct sun
+  and the reflected spot (``mode = "centroid"``, default: Fresnel cover-glass reflectance, pinhole fine
+  sensor, cosine-photodiode coarse sensor; :func:`anomalies.reflection.graded_reflection`), or reports the
+  reflected ray (``mode = "reflected_ray"``, the thesis's worst case). Label: a reflected spot reaches the
+  sensor, in sunlight. Targets ``sun_fine`` (default), ``sun_coarse`` or ``sun_both``.
 * ``moon_horizon`` — the moon on the IR earth sensor's horizon (:mod:`anomalies.moon_horizon`, §5.2 with the
   tangent-cone limb): the sensor reports the circle-fit centre of the limb it sees. Label: the moon changes
   the edge-point set inside the field of view.
@@ -24,19 +27,72 @@ import numpy as np
 from anomalies.base import Anomaly
 from anomalies.dipole import dipole_field_T, panel_dipoles_Am2
 from anomalies.moon_horizon import earth_sensor_measurement, moon_near_limb
-from anomalies.reflection import reflection
+from anomalies.reflection import graded_reflection, reflection
 
-__all__ = ["MoonOnHorizon", "PanelDipole", "Reflection"]
+__all__ = ["REFLECTION_RESPONSE", "MoonOnHorizon", "PanelDipole", "Reflection"]
+
+
+#: Sensor response model of each sun sensor in the graded reflection (:func:`graded_reflection`).
+REFLECTION_RESPONSE = {"sun_fine": "pinhole", "sun_coarse": "diodes"}
 
 
 @dataclass
 class Reflection(Anomaly):
-    """Solar-panel reflection on a sun sensor (thesis §5.1)."""
+    """Solar-panel reflection on a sun sensor (thesis §5.1), graded (centroid) or worst case (reflected ray).
+
+    Parameters (besides target and schedule): ``mode`` ("centroid" | "reflected_ray"); the reflectance —
+    ``specular_reflectance`` (a constant in [0, 1]) or, when None, Fresnel with ``refractive_index`` —
+    times ``reflectance_scale`` (the size parameter of the dispersions); the coarse sensor's
+    ``diode_cant_deg``; the sampling ``area_samples`` (per side of the coarse sensor's active area) and
+    ``disc_samples`` (of the mirrored sun's disc at the fine sensor's pinhole). The panel layout is the
+    scenario's ``[[spacecraft.panels]]``, the sensors' position and active area ``[sensors.*]``.
+    """
 
     name: ClassVar[str] = "reflection"
     kind: ClassVar[str] = "physical"
     targets: ClassVar[tuple[str, ...]] = ("sun_fine", "sun_coarse", "sun_both")
     default_target: ClassVar[str] = "sun_fine"
+    size_parameter: ClassVar[str | None] = "reflectance_scale"
+    mode: str = "centroid"
+    specular_reflectance: float | None = None
+    refractive_index: float = 1.5
+    reflectance_scale: float = 1.0
+    diode_cant_deg: float = 45.0
+    area_samples: int = 8
+    disc_samples: int = 64
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from anomalies.base import AnomalyError
+
+        if self.mode not in ("centroid", "reflected_ray"):
+            raise AnomalyError(f"{self.name}.mode: must be 'centroid' or 'reflected_ray', got {self.mode!r}")
+        if self.specular_reflectance is not None:
+            self._check_probability("specular_reflectance", self.specular_reflectance)
+        self._check_finite("refractive_index", self.refractive_index)
+        if not 1.0 <= self.refractive_index <= 4.0:
+            raise AnomalyError(f"{self.name}.refractive_index: must be in [1, 4], got {self.refractive_index!r}")
+        self._check_nonneg("reflectance_scale", self.reflectance_scale)
+        self._check_finite("diode_cant_deg", self.diode_cant_deg)
+        if not 0.0 < self.diode_cant_deg < 90.0:
+            raise AnomalyError(f"{self.name}.diode_cant_deg: must be in (0, 90), got {self.diode_cant_deg!r}")
+        for f, hi in (("area_samples", 64), ("disc_samples", 4096)):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= hi:
+                raise AnomalyError(f"{self.name}.{f}: must be an integer in [1, {hi}], got {v!r}")
+
+    def measure(self, name: str, sun_b: np.ndarray, sensors: Any, panels: Any, body: Any) -> tuple[bool, np.ndarray]:
+        """Is sensor ``name`` (``sun_fine`` or ``sun_coarse``) reached by a reflection at ``sun_b`` (3,), and what
+        does it then measure (unit (3,), body frame)? One step of the model the hook applies."""
+        if self.mode == "reflected_ray":
+            r = reflection(sun_b, sensors[name], panels, body)
+            return bool(r.active[0]), r.reflected_dir_b[0]
+        g = graded_reflection(sun_b, sensors[name], panels, body, response=REFLECTION_RESPONSE[name],
+                              refractive_index=self.refractive_index,
+                              specular_reflectance=self.specular_reflectance,
+                              reflectance_scale=self.reflectance_scale, diode_cant_deg=self.diode_cant_deg,
+                              area_samples=self.area_samples, disc_samples=self.disc_samples)
+        return bool(g.active[0]), g.measured_b[0]
 
     def setup(self, context: Any) -> None:
         s = context.scenario
@@ -52,9 +108,10 @@ class Reflection(Anomaly):
             return
         hit = False
         for name in self._state["names"]:
-            r = reflection(state.sun_b, self._state["sensors"][name], self._state["panels"], self._state["body"])
-            if bool(r.active[0]):
-                truth_b[name] = r.reflected_dir_b[0]
+            on, m = self.measure(name, state.sun_b, self._state["sensors"], self._state["panels"],
+                                 self._state["body"])
+            if on:
+                truth_b[name] = m
                 hit = True
         self.labels_[k] = hit
 
