@@ -570,8 +570,13 @@ class ControllerConfig:
     dump_delay_s: float = 200.0
     sun_axis_b: Vec3 = (0.0, 0.0, 1.0)
     normal_axis_b: Vec3 = (0.0, 1.0, 0.0)
+    #: "thesis" (nadir in eclipse, sun following in sunlight) or "nadir_yaw_steering" (testbed.controller)
+    attitude_profile: str = "thesis"
 
     def __post_init__(self) -> None:
+        if self.attitude_profile not in ("thesis", "nadir_yaw_steering"):
+            raise ScenarioError("controller.attitude_profile: must be 'thesis' or 'nadir_yaw_steering', "
+                                f"got {self.attitude_profile!r}")
         _positive("controller.omega_n_rad_s", self.omega_n_rad_s)
         _positive("controller.zeta", self.zeta)
         _positive("controller.k_w", self.k_w, strict=False)

@@ -132,7 +132,7 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
             np.array([x.config.saturation for x in sen], dtype=float), sensors["mag"].residual_field_b_T)
     ctrl = (controller.J, controller.kp, controller.kd, float(scenario.controller.k_w), controller.h_ref,
             controller.dump_delay_steps, controller.body_triad, bool(control),
-            np.ascontiguousarray(wheels.axes_pinv), wheels.axes_b)
+            np.ascontiguousarray(wheels.axes_pinv), wheels.axes_b, controller.profile)
     act = (wheels.torque_scale, float(wcfg.torque_max_Nm), float(wcfg.h_max_Nms), float(dt), coils.axes_pinv,
            float(coils.m_max), coils.dipole_scale, coils.axes_b, coils.unit_scale, coils.true_axes_b,
            bool(dist.aerodynamic), surfaces.area_m2, surfaces.normal_b, cp_centres, float(dist.sigma_t),

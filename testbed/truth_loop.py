@@ -23,7 +23,7 @@ Parameter groups are tuples of arrays (built by :func:`testbed.simulator.build_p
   has_face (4,), bias (4, 3), sigma (4,), bits (4,), saturation (4,), residual_field_b_T (3,))``, sensors in
   the order of :data:`testbed.interfaces.DIRECTION_SENSORS`;
 * ``ctrl``: ``(J, kp, kd, k_w, h_ref, dump_delay_steps, body_triad, control_on, wheel_pinv (n_w, 3),
-  wheel_axes_nominal (n_w, 3))``;
+  wheel_axes_nominal (n_w, 3), attitude_profile code (testbed.controller.ATTITUDE_PROFILES))``;
 * ``act``: ``(torque_scale (n_w,), torque_max, h_max, dt_s, coil_pinv (n_c, 3), m_max, coil_scale (n_c,),
   coil_axes_nominal (n_c, 3), coil_unit_scale (n_c,), coil_axes_true (n_c, 3), aero_on, area, normal, centre,
   sigma_t, sigma_n, exit_velocity_ratio)``;
@@ -107,7 +107,7 @@ def decide(k, q_bi, q_io, omega_bi_b, h_meas, eclipse_ref, sun_ref_o, omega_o_re
     Writes ``q_bo = q_bi ⊗ q_io`` (4,), the per-wheel commanded torques ``torque_cmd`` (n_w,), the commanded body
     dipole ``dipole_cmd`` (3, before coil saturation) and ``q_c`` (4,); returns the mode.
     """
-    J, kp, kd, k_w, h_ref, dump_delay, body_triad, control_on, pinv, axes_nom = ctrl
+    J, kp, kd, k_w, h_ref, dump_delay, body_triad, control_on, pinv, axes_nom, profile = ctrl
     qb = quat_product(q_bi, q_io)
     for j in range(4):
         q_bo[j] = qb[j]
@@ -122,7 +122,7 @@ def decide(k, q_bi, q_io, omega_bi_b, h_meas, eclipse_ref, sun_ref_o, omega_o_re
             h_b[j] += h_meas[i] * axes_nom[i, j]
     n_w_b = np.empty(3)
     mode = control_law(k, qb, omega_bi_b, h_b, eclipse_ref, sun_ref_o, omega_o_ref, mag_ref_o_T, J, kp, kd, k_w,
-                       h_ref, dump_delay, body_triad, state, n_w_b, dipole_cmd, q_c)
+                       h_ref, dump_delay, body_triad, state, n_w_b, dipole_cmd, q_c, profile)
     for i in range(pinv.shape[0]):
         torque_cmd[i] = pinv[i, 0] * n_w_b[0] + pinv[i, 1] * n_w_b[1] + pinv[i, 2] * n_w_b[2]
     return mode
