@@ -35,7 +35,10 @@ if TYPE_CHECKING:
 #: anomaly cases: name -> (list of anomaly tables, windowed?) ; a windowed case acts in the middle third
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
     "nominal": ([], False),
-    "reflection": ([{"name": "reflection", "target": "sun_fine"}], False),
+    # the thesis's worst case (the fine sensor reports the reflected ray), pinned so the studies keep the thesis
+    # comparison; the graded model (the anomaly's default) is its own case
+    "reflection": ([{"name": "reflection", "target": "sun_fine", "mode": "reflected_ray"}], False),
+    "reflection_graded": ([{"name": "reflection", "target": "sun_fine", "mode": "centroid"}], False),
     "moon_horizon": ([{"name": "moon_horizon"}], False),
     "panel_dipole": ([{"name": "panel_dipole"}], False),
     "wheel_failure": ([{"name": "wheel_failure", "target": "wheel_y"}], True),

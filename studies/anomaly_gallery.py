@@ -2,8 +2,9 @@
 
 ``python -m studies.anomaly_gallery [--orbits 1] [--out out/anomaly_gallery]``
 
-For each of the thesis's physical anomalies (reflection on the fine sun sensor, moon on the nadir sensor's
-horizon, the panels' magnetic dipole, the y-wheel failure) it simulates the thesis scenario with the anomaly
+For each of the thesis's physical anomalies (reflection on the fine sun sensor — graded, the default, and the
+thesis's reported-ray worst case —, moon on the nadir sensor's horizon, the panels' magnetic dipole, the y-wheel
+failure) it simulates the thesis scenario with the anomaly
 switched on from the first step (reference loop) beside the nominal run on the same seed, and plots the
 affected signal with and without it, eclipse shaded and the anomaly's label marked. It prints the fraction of
 the orbit each label is active and writes ``summary.md``.
@@ -20,11 +21,16 @@ import numpy as np
 from testbed.attitude import angle_between_attitudes_deg
 
 CASES = {
-    "reflection": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame"),
+    "reflection": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame (graded: centroid of sun and spot)"),
+    "reflection_ray": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame (worst case: reflected ray)"),
     "moon_horizon": ("meas_nadir", "nadir_true_b", "IR earth sensor (nadir), body frame"),
     "panel_dipole": ("meas_mag", "mag_true_b_T", "magnetometer (unit), body frame"),
     "wheel_failure": ("wheel_torque_applied", "wheel_torque_cmd", "wheel motor torque (N·m)"),
 }
+
+
+#: gallery case -> (registry name, parameters); the label column is ``label_<case>``
+ANOMALY_OF = {"reflection_ray": ("reflection", {"mode": "reflected_ray"})}
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -101,7 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for name in CASES:
-        tel = simulate(s, env=env, anomalies=[an.make(name)])
+        reg, params = ANOMALY_OF.get(name, (name, {}))
+        tel = simulate(s, env=env, anomalies=[an.make(reg, label=name, **params)])
         r = plot_case(name, tel, nominal, args.out / f"{name}.png")
         unit = "N·m" if name == "wheel_failure" else "deg"
         rows.append(f"| {name} | {100 * r['active_fraction']:.2f} % | {r['max_deviation']:.3g} {unit} | "

@@ -233,7 +233,7 @@ def test_inverted_polarity(eclipse_run):
 def test_reflection_over_an_orbit(orbit):
     s, env = orbit
     nominal = simulate(s, env=env)
-    tel = simulate(s, env=env, anomalies=[an.make("reflection")])
+    tel = simulate(s, env=env, anomalies=[an.make("reflection", mode="reflected_ray")])
     lab = tel["label_reflection"]
     frac = lab.mean()
     # SCENARIO.md: ~0.5–2 % of an orbit expected (rough); the author's inconsistent geometry gave 4–5 %

@@ -1,7 +1,8 @@
 """One orbit of the thesis preset: the χ² gate's false-alarm rate, and perfect-oracle recovery from reflection.
 
-Runs: the preset (seed 0) nominal and with ``anomalies.make("reflection")`` (identical noise streams: the
-anomaly draws from its own generator), replayed from the same seeded initial error.
+Runs: the preset (seed 0) nominal and with ``anomalies.make("reflection", mode="reflected_ray")`` (the thesis's
+worst case; identical noise streams: the anomaly draws from its own generator), replayed from the same seeded
+initial error.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ RESET_AFTER_FACTOR = 1.5
 def orbit():
     sc = Scenario()
     nominal = simulate(sc)
-    reflected = simulate(sc, anomalies=[anomalies.make("reflection")])
+    reflected = simulate(sc, anomalies=[anomalies.make("reflection", mode="reflected_ray")])
     return nominal, reflected
 
 
