@@ -285,3 +285,46 @@ def test_yaw_steering_puts_reflections_at_the_computed_orbit_phases(yaw_orbit):
                          + 5e-3)
     err = _angle_deg(m[ok], sun[ok])
     assert err.max() < bound and np.median(err) > 1.5
+
+
+def test_dispersed_yaw_steering_runs_reflect_at_several_orbit_phases():
+    # the dispersed preset (testbed/dispersions.py: orbit, epoch, RAAN, phase, initial attitude, anomaly onset and
+    # duration drawn per seed), 0.3 orbit as the main study, with the yaw-steering profile: issue 15 asks for
+    # reflections at several orbit phases and well before the run ends
+    from testbed.attitude import angle_between_attitudes_deg
+    from testbed.dispersions import disperse, dispersed
+    from testbed.environment import precompute
+    from testbed.scenario import AnomalySpec
+    from testbed.simulator import simulate
+
+    phases, firsts = [], []
+    for seed in range(12):
+        base = dispersed(n_orbits=0.3).replace(seed=seed)
+        base = base.replace(controller=dataclasses.replace(base.controller, attitude_profile="nadir_yaw_steering"),
+                            anomalies=(AnomalySpec.from_mapping({"name": "reflection"}),))
+        s, _ = disperse(base, an.registry.size_parameter)
+        env = precompute(s)
+        tel = simulate(s, env=env, anomalies=an.from_scenario(s))
+        k = np.flatnonzero(tel["label_reflection"])
+        if not k.size:
+            continue
+        # physics: a labelled step is scheduled, sunlit, and its sun zenith angle is in the window widened by the
+        # pointing error ε (the body tilt of the sun is within ε of the zenith angle under yaw steering)
+        a = s.anomalies[0].as_dict()
+        t = k * s.time.dt_s
+        assert np.all((t >= a["onset_s"] - 1e-9) & (t < a["onset_s"] + a["duration_s"]))
+        assert not tel["eclipse"][k].any()
+        zen = np.degrees(np.arccos(-env.sun_o[k, 2]))
+        eps = angle_between_attitudes_deg(tel["q_bo"][k], tel["q_c"][k])
+        assert np.all((zen > WINDOW_DEG[0] - eps - 1e-6) & (zen < WINDOW_DEG[1] + eps + 1e-6))
+        r, v = env.r_i_m[k[0]], env.v_i_m_s[k[0]]
+        h = np.cross(r, v)
+        node = np.cross([0.0, 0.0, 1.0], h)
+        phases.append(math.degrees(math.atan2(np.cross(node, r) @ h / np.linalg.norm(h), node @ r)) % 360.0)
+        firsts.append(k[0] / len(tel["t_s"]))
+    # several phases: at least two runs reflect, at arguments of latitude more than 30° apart
+    assert len(phases) >= 2
+    d = np.abs(np.subtract.outer(phases, phases))
+    assert np.minimum(d, 360.0 - d).max() > 30.0
+    # well before the end: every first reflection leaves at least 40 % of its run for recovery
+    assert max(firsts) < 0.6
