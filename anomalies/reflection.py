@@ -492,6 +492,7 @@ def coarse_diode_estimate(normals_b: ArrayLike, directions_b: ArrayLike, irradia
     return est, current
 
 
+@functools.lru_cache(maxsize=16)
 def _disc_offsets(n: int) -> FloatArray:
     """``n`` equal-area points of the unit disc (Vogel's sunflower spiral), (n, 2)."""
     j = np.arange(n) + 0.5
@@ -635,6 +636,8 @@ def graded_reflection(
     frac = np.empty((N, len(panels)))
     _spot_fraction_kernel(s, pos, bore, cos_fov, pts, disc, alpha, C, Nn, U, W, half, h,
                           REL_TOL * 2.0 * float(h.max()), frac)
+    if not frac.any():  # no spot reaches the sensor: the direct sun alone
+        return GradedReflection(s, np.zeros(N, dtype=np.bool_), frac, direct)
     cos_i = np.clip(s @ Nn.T, 0.0, 1.0)  # (N, P)
     rho = (fresnel_reflectance(cos_i, refractive_index) if specular_reflectance is None
            else np.full_like(cos_i, float(specular_reflectance)))
