@@ -328,3 +328,29 @@ def test_dispersed_yaw_steering_runs_reflect_at_several_orbit_phases():
     assert np.minimum(d, 360.0 - d).max() > 30.0
     # well before the end: every first reflection leaves at least 40 % of its run for recovery
     assert max(firsts) < 0.6
+
+
+def test_yaw_steering_rate_and_acceleration_match_finite_differences():
+    # the law's feedforward: ω_co = ψ̇ A ẑ_o (body) from ψ̇ = −ω_o s_y s_z/ρ², and ψ̈ its time derivative, against
+    # central differences of the commanded DCM and of ψ̇ over the thesis orbit's noon turn (β = −8°: ψ̇ up to
+    # ω_o/tan 8° ≈ 7.9e-3 rad/s). The law takes the sun as fixed in inertial space and the orbit frame turning at
+    # ω_o; the sun's own motion (2.0e-7 rad/s = 1.8e-4 ω_o) and the eccentricity (9.2e-5) make the environment's
+    # sun_o differ by a few 1e-4 relative: tolerance 1e-3 of the value, plus 1e-9 for the differences' own error
+    # (dt² ψ⃛/6 with dt = 1 s)
+    from testbed.controller import _yaw_rate, yaw_steering_dcm
+    from testbed.environment import precompute
+
+    s = Scenario()
+    s = s.replace(time=dataclasses.replace(s.time, n_orbits=0.3))
+    env = precompute(s)
+    z, y = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+    dt = s.time.dt_s
+    for k in range(800, 1500, 50):
+        A = [yaw_steering_dcm(env.sun_o[j], z, y) for j in (k - 1, k, k + 1)]
+        W = -((A[2] - A[0]) / (2 * dt)) @ A[1].T  # Ȧ = −[ω×] A
+        w_fd = np.array([W[2, 1], W[0, 2], W[1, 0]])
+        wo = float(env.omega_o_ref_rad_s[k])
+        psi_dot, psi_ddot = _yaw_rate(env.sun_o[k], wo)
+        np.testing.assert_allclose(w_fd, psi_dot * A[1][:, 2], atol=1e-3 * abs(psi_dot) + 1e-9)
+        dd = (_yaw_rate(env.sun_o[k + 1], wo)[0] - _yaw_rate(env.sun_o[k - 1], wo)[0]) / (2 * dt)
+        assert psi_ddot == pytest.approx(dd, abs=1e-3 * abs(dd) + 1e-9)
