@@ -4,8 +4,8 @@
 
 For each of the thesis's physical anomalies (reflection on the fine sun sensor — graded, the default, and the
 thesis's reported-ray worst case —, moon on the nadir sensor's horizon, the panels' magnetic dipole, the y-wheel
-failure) it simulates the thesis scenario with the anomaly
-switched on from the first step (reference loop) beside the nominal run on the same seed, and plots the
+failure; and the graded reflection under nadir pointing with yaw steering) it simulates the thesis scenario with
+the anomaly switched on from the first step (reference loop) beside the nominal run on the same seed, and plots the
 affected signal with and without it, eclipse shaded and the anomaly's label marked. It prints the fraction of
 the orbit each label is active and writes ``summary.md``.
 """
@@ -23,6 +23,8 @@ from testbed.attitude import angle_between_attitudes_deg
 CASES = {
     "reflection": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame (graded: centroid of sun and spot)"),
     "reflection_ray": ("meas_sun_fine", "sun_true_b", "fine sun sensor, body frame (worst case: reflected ray)"),
+    "reflection_yaw": ("meas_sun_fine", "sun_true_b",
+                       "fine sun sensor, body frame (graded, nadir pointing with yaw steering)"),
     "moon_horizon": ("meas_nadir", "nadir_true_b", "IR earth sensor (nadir), body frame"),
     "panel_dipole": ("meas_mag", "mag_true_b_T", "magnetometer (unit), body frame"),
     "wheel_failure": ("wheel_torque_applied", "wheel_torque_cmd", "wheel motor torque (N·m)"),
@@ -30,7 +32,24 @@ CASES = {
 
 
 #: gallery case -> (registry name, parameters); the label column is ``label_<case>``
-ANOMALY_OF = {"reflection_ray": ("reflection", {"mode": "reflected_ray"})}
+ANOMALY_OF = {"reflection_ray": ("reflection", {"mode": "reflected_ray"}), "reflection_yaw": ("reflection", {})}
+#: gallery cases flown with the yaw-steering attitude profile (testbed.controller), started on its attitude
+YAW_CASES = ("reflection_yaw",)
+
+
+def yaw_steering_scenario(s):
+    """``s`` with ``controller.attitude_profile = "nadir_yaw_steering"``, starting on the commanded attitude."""
+    from testbed.attitude import dcm_to_quat
+    from testbed.controller import yaw_steering_dcm
+    from testbed.environment import precompute
+
+    s = s.replace(controller=dataclasses.replace(s.controller, attitude_profile="nadir_yaw_steering"))
+    env = precompute(s)
+    c = s.controller
+    q0 = dcm_to_quat(yaw_steering_dcm(env.sun_o[0], np.asarray(c.sun_axis_b, dtype=float),
+                                      np.asarray(c.normal_axis_b, dtype=float)))
+    s = s.replace(initial=dataclasses.replace(s.initial, q_bo=tuple(float(x) for x in q0)))
+    return s, env
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -106,16 +125,24 @@ def main(argv: list[str] | None = None) -> None:
     nominal = simulate(s, env=env)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
+    yaw = None
     for name in CASES:
         reg, params = ANOMALY_OF.get(name, (name, {}))
-        tel = simulate(s, env=env, anomalies=[an.make(reg, label=name, **params)])
-        r = plot_case(name, tel, nominal, args.out / f"{name}.png")
+        run_s, run_env, run_nominal = s, env, nominal
+        if name in YAW_CASES:
+            if yaw is None:
+                ys, yenv = yaw_steering_scenario(s)
+                yaw = (ys, yenv, simulate(ys, env=yenv))
+            run_s, run_env, run_nominal = yaw
+        tel = simulate(run_s, env=run_env, anomalies=[an.make(reg, label=name, **params)])
+        r = plot_case(name, tel, run_nominal, args.out / f"{name}.png")
         unit = "N·m" if name == "wheel_failure" else "deg"
         rows.append(f"| {name} | {100 * r['active_fraction']:.2f} % | {r['max_deviation']:.3g} {unit} | "
                     f"{r['pointing_median_nominal_deg']:.2f} → {r['pointing_median_deg']:.2f} |")
     head = "| anomaly | label active | max deviation of the signal | median pointing error nominal → with (deg) |"
     table = "\n".join([head, "|---|---|---|---|", *rows])
-    title = f"# Physical anomalies, thesis scenario, {args.orbits:g} orbit(s)"
+    title = (f"# Physical anomalies, thesis scenario, {args.orbits:g} orbit(s) (`reflection_yaw`: the yaw-steering "
+             "attitude profile)")
     (args.out / "summary.md").write_text(f"{title}\n\n{table}\n")
     print(table)
     print(f"\nwrote {len(CASES)} figures to {args.out}")
