@@ -16,8 +16,9 @@ The loop's field at a point ``r`` from its centre (far field of a small loop, Eq
 
     B(r) = μ0/(4π) · (3 r̂ (r̂·m) − m) / |r|³
 
-is added to the Earth field the magnetometer measures (in tesla: the thesis author's code mixed nT and T), and
-the Earth field ``B`` exerts the torque ``τ = m × B`` (Eq 5.15) on the spacecraft.
+(:func:`testbed.magnetic_dipole.dipole_field_T`, the project's one implementation, also used for the
+magnetorquers' own field) is added to the Earth field the magnetometer measures (in tesla: the thesis author's
+code mixed nT and T), and the Earth field ``B`` exerts the torque ``τ = m × B`` (Eq 5.15) on the spacecraft.
 
 Thesis preset (two 0.3 × 0.3 m panels, I_max = 0.45 A, magnetometer at (0.1, 0.1, 0.133) m), sun along the
 sun-following axis +z: m = 0.0405 A·m² per panel, 0.081 A·m² in total along +z; field at the magnetometer
@@ -40,6 +41,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from anomalies.shadow import as_points, as_unit_rows, half_sizes, panel_arrays, panel_frame, shadowed_area_one
+from testbed.magnetic_dipole import MU0_T_M_A, dipole_field_T
 from testbed.scenario import PanelConfig
 
 FloatArray = NDArray[np.float64]
@@ -54,9 +56,6 @@ __all__ = [
     "panel_dipoles_Am2",
     "total_dipole_Am2",
 ]
-
-#: Vacuum permeability μ0 (T·m/A), the classical value the thesis uses (4π·1e-7).
-MU0_T_M_A = 4.0e-7 * np.pi
 
 
 def _illumination(eclipse: ArrayLike | None, sun_fraction: ArrayLike | None, N: int) -> FloatArray:
@@ -180,63 +179,6 @@ def total_dipole_Am2(
 ) -> FloatArray:
     """Sum of the panels' dipoles (Eq 5.13), body frame, A·m², shape (N, 3): the moment that feels ``m × B``."""
     return panel_dipoles_Am2(sun_b, panels, body_size_m, eclipse, sun_fraction).sum(axis=1)
-
-
-def dipole_field_T(r_m: ArrayLike, m_Am2: ArrayLike) -> FloatArray:
-    """Field of a point dipole, ``B = μ0/(4π) (3 r̂ (r̂·m) − m)/|r|³`` (Eq 5.16), tesla.
-
-    Parameters
-    ----------
-    r_m : array_like of shape (..., 3), e.g. (3,) or (N, 3)
-        Vector from the dipole to the field point, m (body frame).
-    m_Am2 : array_like of shape (..., 3)
-        Dipole moment, A·m² (same frame); broadcast against ``r_m``.
-
-    Returns
-    -------
-    ndarray of shape broadcast(r_m, m_Am2)
-        Magnetic flux density, T, in the frame of the inputs.
-
-    Raises
-    ------
-    ValueError
-        If ``r_m`` has a zero or non-finite vector, or ``m_Am2`` is not finite.
-    """
-    r = np.asarray(r_m, dtype=np.float64)
-    m = np.asarray(m_Am2, dtype=np.float64)
-    if r.shape[-1:] != (3,) or m.shape[-1:] != (3,):
-        raise ValueError(f"r_m, m_Am2: expected shapes (..., 3), got {r.shape} and {m.shape}")
-    shape = np.broadcast_shapes(r.shape, m.shape)
-    rr = np.ascontiguousarray(np.broadcast_to(r, shape).reshape(-1, 3))
-    mm = np.ascontiguousarray(np.broadcast_to(m, shape).reshape(-1, 3))
-    out = np.empty_like(rr)
-    status = _field_kernel(rr, mm, MU0_T_M_A / (4.0 * np.pi), out)
-    if status == 1:
-        raise ValueError("r_m: contains non-finite values")
-    if status == 2:
-        raise ValueError("r_m: zero distance (the field point is at the dipole)")
-    if status == 3:
-        raise ValueError("m_Am2: contains non-finite values")
-    return out.reshape(shape)
-
-
-@njit(cache=True)
-def _field_kernel(r, m, k, out):
-    """Eq 5.16 row by row; returns 0, or 1/2/3 for a non-finite r, a zero r, a non-finite m."""
-    for i in range(r.shape[0]):
-        d2 = r[i, 0] * r[i, 0] + r[i, 1] * r[i, 1] + r[i, 2] * r[i, 2]
-        if not np.isfinite(d2):
-            return 1
-        if d2 == 0.0:
-            return 2
-        if not (np.isfinite(m[i, 0]) and np.isfinite(m[i, 1]) and np.isfinite(m[i, 2])):
-            return 3
-        d = np.sqrt(d2)
-        rm = (r[i, 0] * m[i, 0] + r[i, 1] * m[i, 1] + r[i, 2] * m[i, 2]) / d2  # (r̂·m)/|r|
-        scale = k / (d2 * d)
-        for j in range(3):
-            out[i, j] = scale * (3.0 * r[i, j] * rm - m[i, j])
-    return 0
 
 
 def magnetometer_disturbance_T(

@@ -32,6 +32,7 @@ Vec3 = tuple[float, float, float]
 
 __all__ = [
     "ActuatorsConfig",
+    "AlbedoConfig",
     "AnomalySpec",
     "ControllerConfig",
     "DirectionSensorConfig",
@@ -43,6 +44,7 @@ __all__ = [
     "MagnetorquerConfig",
     "OrbitConfig",
     "PanelConfig",
+    "PhotodiodeHeadConfig",
     "Scenario",
     "ScenarioError",
     "SensorDispersion",
@@ -211,6 +213,31 @@ class TimeConfig:
 
 
 @dataclass(frozen=True)
+class AlbedoConfig:
+    """Earth albedo on the coarse sun sensor (:mod:`testbed.environment.albedo`; off in the thesis preset).
+
+    ``albedo`` is the uniform Lambertian albedo of the Earth (mean 0.30, CERES/ERBE; the dispersed preset draws it
+    over 0.25–0.40); ``n_rings`` × ``n_azimuth`` is the integration grid over the visible cap (docs/sun_sensors.md
+    "Earth albedo" gives its accuracy).
+    """
+
+    enabled: bool = False
+    albedo: float = 0.30
+    n_rings: int = 24
+    n_azimuth: int = 36
+
+    def __post_init__(self) -> None:
+        _bool("environment.albedo.enabled", self.enabled)
+        _finite("environment.albedo.albedo", self.albedo)
+        if not 0.0 <= self.albedo <= 1.0:
+            raise ScenarioError(f"environment.albedo.albedo: must be in [0, 1], got {self.albedo!r}")
+        for name in ("n_rings", "n_azimuth"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 10000:
+                raise ScenarioError(f"environment.albedo.{name}: must be an integer in 1..10000, got {v!r}")
+
+
+@dataclass(frozen=True)
 class EnvironmentConfig:
     """Environment model choices (truth versus onboard; DESIGN.md "Truth and onboard models").
 
@@ -228,6 +255,7 @@ class EnvironmentConfig:
     halve_density_in_eclipse: bool = True
     field_model: Literal["igrf", "igrf-extrapolated"] = "igrf"
     density_scale: float = 1.0
+    albedo: AlbedoConfig = field(default_factory=AlbedoConfig)
 
     def __post_init__(self) -> None:
         _positive("environment.density_scale", self.density_scale)
@@ -455,6 +483,28 @@ def _magnetometer() -> DirectionSensorConfig:
 
 
 @dataclass(frozen=True)
+class PhotodiodeHeadConfig:
+    """The coarse sun sensor as a head of ``n_diodes`` cosine photodiodes (docs/sun_sensors.md "Earth albedo").
+
+    The diode normals are tilted ``tilt_deg`` from the sensor's boresight, evenly spaced in azimuth about it; the
+    head's direction is the least-squares solve ``N⁺ I`` of the diode currents ``I``. Used to map the Earth
+    albedo's extra diode currents into the sensed direction (:mod:`testbed.sensors`).
+    """
+
+    n_diodes: int = 4
+    tilt_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        n = self.n_diodes
+        if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= 64:
+            raise ScenarioError(f"sensors.coarse_sun_head.n_diodes: must be an integer in 3..64, got {n!r}")
+        _finite("sensors.coarse_sun_head.tilt_deg", self.tilt_deg)
+        if not 5.0 <= self.tilt_deg <= 85.0:
+            raise ScenarioError("sensors.coarse_sun_head.tilt_deg: must be in [5, 85] (the diode normals must span "
+                                f"3-D), got {self.tilt_deg!r}")
+
+
+@dataclass(frozen=True)
 class SensorsConfig:
     """The sensor suite (SCENARIO.md "Sensors"); the thesis preset has no star tracker and no gyro."""
 
@@ -465,6 +515,7 @@ class SensorsConfig:
     star_tracker: StarTrackerConfig = field(default_factory=StarTrackerConfig)
     gyro: GyroConfig = field(default_factory=GyroConfig)
     tachometer_sigma_Nms: float = 1e-6
+    coarse_sun_head: PhotodiodeHeadConfig = field(default_factory=PhotodiodeHeadConfig)
 
     def __post_init__(self) -> None:
         for name in ("fine_sun", "coarse_sun", "nadir", "magnetometer", "star_tracker", "gyro"):
@@ -513,16 +564,30 @@ class MagnetorquerConfig:
     Truth-only errors (fixed per run; ``None`` = none, the preset): ``dipole_scale`` a per-coil scale factor on
     the produced dipole, ``axis_misalignment_rad`` a body rotation vector per coil turning its true axis away
     from ``axes_b`` (the onboard software keeps the nominal axes).
+
+    Coil coupling (off in the thesis preset): with ``field_at_magnetometer`` the coils' own dipole field at the
+    magnetometer (:func:`testbed.magnetic_dipole.coil_coupling_matrix`, coil ``i`` centred at ``positions_m[i]``,
+    body frame, m; ``None``: every coil at the body centre) is added to the field the magnetometer measures,
+    unless the controller blanks the magnetometer during actuation (``controller.mag_blanking``).
     """
 
     axes_b: tuple[Vec3, ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     m_max_Am2: float = 0.2
     dipole_scale: Vec3 | None = None
     axis_misalignment_rad: tuple[Vec3, ...] | None = None
+    field_at_magnetometer: bool = False
+    positions_m: tuple[Vec3, ...] | None = None
 
     def __post_init__(self) -> None:
         for i, a in enumerate(self.axes_b):
             _unit_direction(f"actuators.magnetorquers.axes_b[{i}]", a)
+        _bool("actuators.magnetorquers.field_at_magnetometer", self.field_at_magnetometer)
+        if self.positions_m is not None:
+            if len(self.positions_m) != len(self.axes_b):
+                raise ScenarioError(f"actuators.magnetorquers.positions_m: need one position per axis in axes_b "
+                                    f"({len(self.axes_b)}), got {len(self.positions_m)}")
+            for i, p in enumerate(self.positions_m):
+                _vec3(f"actuators.magnetorquers.positions_m[{i}]", p)
         _positive("actuators.magnetorquers.m_max_Am2", self.m_max_Am2)
         _check_actuator_errors("actuators.magnetorquers", len(self.axes_b), self.dipole_scale, "dipole_scale",
                                self.axis_misalignment_rad)
@@ -561,6 +626,11 @@ class ControllerConfig:
     ``Kp = 2 ωn²``, ``Kd = 2 ζ ωn``; the preset ``ωn = 1/(150·0.707)`` rad/s. Dumping starts
     ``dump_delay_s`` after the switch to nadir pointing. ``sun_axis_b`` is the body axis pointed at the sun
     (the panels' active face, +z).
+
+    Magnetometer blanking (off in the thesis preset): with ``mag_blanking`` the onboard software switches the
+    magnetorquers off for the fraction ``blanking_duty`` of every step and samples the magnetometer inside that
+    window, so the samples carry no coil field and the coils' mean dipole over the step is ``(1 − duty)`` of the
+    command (docs/anomalies.md "Coil coupling").
     """
 
     omega_n_rad_s: float = 1.0 / (150.0 * 0.707)
@@ -570,8 +640,15 @@ class ControllerConfig:
     dump_delay_s: float = 200.0
     sun_axis_b: Vec3 = (0.0, 0.0, 1.0)
     normal_axis_b: Vec3 = (0.0, 1.0, 0.0)
+    mag_blanking: bool = False
+    blanking_duty: float = 0.2
 
     def __post_init__(self) -> None:
+        _bool("controller.mag_blanking", self.mag_blanking)
+        _finite("controller.blanking_duty", self.blanking_duty)
+        if not 0.0 < self.blanking_duty < 1.0:
+            raise ScenarioError(f"controller.blanking_duty: the fraction of each step the coils are off for the "
+                                f"magnetometer sample, must be in (0, 1), got {self.blanking_duty!r}")
         _positive("controller.omega_n_rad_s", self.omega_n_rad_s)
         _positive("controller.zeta", self.zeta)
         _positive("controller.k_w", self.k_w, strict=False)

@@ -31,8 +31,24 @@ earth limb. The gyro measures ``ω_bi + b + n`` with a random-walk bias; the tac
 All noise is drawn before the run, once per sensor from its own child of the scenario's seed sequence, so
 switching one sensor on or off does not change another sensor's noise.
 
-The per-step formulas are numba kernels (:func:`direction_measurement`, :func:`sees`), used by both simulator
-paths (:mod:`testbed.truth_loop`) and by :class:`DirectionSensor`.
+Earth albedo on the coarse sun sensor (``environment.albedo``, off in the thesis preset). The coarse sensor is a
+head of K cosine photodiodes (``sensors.coarse_sun_head``: normals ``n_i`` tilted from the boresight, matrix
+``N`` with rows ``n_i``) whose direction is the least-squares solve ``N⁺ I`` of the diode currents. Its response
+to the (possibly reflected) sun is the direction model above; the albedo adds the currents
+``ΔI_i = E_alb,i / E_sun`` (:func:`testbed.environment.albedo.albedo_step`: the sunlit visible cap seen through
+each diode's cosine response, cells behind the mounting face blocked), so the sensor sees::
+
+    v = s + N⁺ ΔI          (then misalignment, bias, noise as above)
+
+exact for the linear head when every diode is sunlit, first order otherwise (:func:`albedo_offset`).
+
+Coil coupling (``actuators.magnetorquers.field_at_magnetometer``, off in the thesis preset): the magnetometer
+sample at step ``k`` is taken before the step's command, so it sees the coils' dipole ``m`` of step ``k − 1``
+through ``B_coil = K m`` (:func:`testbed.magnetic_dipole.coil_coupling_matrix`), added to the Earth field and
+``B_res``; with ``controller.mag_blanking`` the sample falls in the coils' off-window and carries none.
+
+The per-step formulas are numba kernels (:func:`direction_measurement`, :func:`sees`, :func:`albedo_offset`),
+used by both simulator paths (:mod:`testbed.truth_loop`) and by :class:`DirectionSensor`.
 """
 
 from __future__ import annotations
@@ -44,10 +60,12 @@ import numpy as np
 from numba import njit
 
 from testbed.attitude import quat_mul, quat_to_dcm, rotvec_to_quat
+from testbed.environment.albedo import albedo_step
 from testbed.scenario import DirectionSensorConfig, SensorsConfig
 
-__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "direction_measurement", "mount_face_normal",
-           "quantise", "rotation_matrix", "sees", "star_tracker_measurement", "star_tracker_valid"]
+__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "albedo_offset", "direction_measurement",
+           "mount_face_normal", "photodiode_head", "quantise", "rotation_matrix", "sees", "star_tracker_measurement",
+           "star_tracker_valid"]
 
 # fixed child indices of the scenario seed sequence (stable across sensor selections)
 SENSOR_STREAMS = {"sun_fine": 0, "sun_coarse": 1, "nadir": 2, "mag": 3, "star": 4, "gyro": 5, "tacho": 6,
@@ -73,6 +91,51 @@ def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
     ``R = A(q(θ))ᵀ`` with the thesis attitude matrix (Eq 3.10, passive) of :func:`testbed.attitude.rotvec_to_quat`.
     """
     return np.ascontiguousarray(quat_to_dcm(rotvec_to_quat(np.asarray(rotvec, dtype=float))).T)
+
+
+def photodiode_head(boresight_b: np.ndarray, n_diodes: int, tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Diode normals of a coarse sun sensor head and its least-squares solve.
+
+    Normals ``n_i = cos t b + sin t (cos φ_i u + sin φ_i w)``, ``φ_i = 2π i / K``, with ``b`` the unit boresight,
+    ``u`` perpendicular to it (from the body axis least aligned with ``b``) and ``w = b × u``.
+
+    Returns
+    -------
+    normals : ndarray (K, 3)
+        Unit diode normals, body frame.
+    solve : ndarray (3, K)
+        ``N⁺`` (Moore–Penrose): the head's direction from its K diode currents (``N⁺ N = I₃``).
+    """
+    b = np.asarray(boresight_b, dtype=float)
+    b = b / np.linalg.norm(b)
+    h = np.eye(3)[int(np.argmin(np.abs(b)))]
+    u = np.cross(b, h)
+    u /= np.linalg.norm(u)
+    w = np.cross(b, u)
+    t = math.radians(tilt_deg)
+    phi = 2.0 * np.pi * np.arange(n_diodes) / n_diodes
+    normals = math.cos(t) * b + math.sin(t) * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+    return np.ascontiguousarray(normals), np.ascontiguousarray(np.linalg.pinv(normals))
+
+
+@njit(cache=True)
+def albedo_offset(nadir_b, sun_b, r_m, normals, solve, face, has_face, albedo, radius_m, n_rings, n_azimuth,
+                  currents, out):
+    """The albedo's change of a photodiode head's sensed direction, ``N⁺ ΔI`` (3,) into ``out`` (body frame).
+
+    ``nadir_b``, ``sun_b`` true unit vectors in body; ``r_m`` the orbit radius (m); ``normals`` (K, 3) and
+    ``solve`` (3, K) from :func:`photodiode_head`; ``face`` the mounting face's outward normal (body);
+    ``currents`` (K,) receives ``ΔI_i = E_alb,i/E_sun`` (:func:`testbed.environment.albedo.albedo_step`).
+    """
+    zen = np.empty(3)
+    for j in range(3):
+        zen[j] = -nadir_b[j]
+    albedo_step(r_m, zen, sun_b, normals, face, has_face, albedo, radius_m, n_rings, n_azimuth, currents)
+    for j in range(3):
+        acc = 0.0
+        for i in range(currents.shape[0]):
+            acc += solve[j, i] * currents[i]
+        out[j] = acc
 
 
 @njit(cache=True)

@@ -36,11 +36,13 @@ from testbed.dynamics import MU_EARTH_M3_S2, wheel_radial_axes
 from testbed.environment import Environment, precompute
 from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements, PlantInput, StepState, read_only
 from testbed.kernels import quat_product
+from testbed.magnetic_dipole import coil_coupling_matrix
 from testbed.scenario import Scenario, dumps
 from testbed.sensors import (
     DirectionSensor,
     SensorNoise,
     mount_face_normal,
+    photodiode_head,
     star_tracker_measurement,
     star_tracker_valid,
 )
@@ -129,14 +131,16 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
             np.array([x.face_normal_b is not None for x in sen]), np.array([x.bias for x in sen]),
             np.array([x.sigma for x in sen], dtype=float),
             np.array([x.config.quantisation_bits for x in sen], dtype=np.int64),
-            np.array([x.config.saturation for x in sen], dtype=float), sensors["mag"].residual_field_b_T)
+            np.array([x.config.saturation for x in sen], dtype=float), sensors["mag"].residual_field_b_T,
+            *_albedo_params(scenario), *_coupling_params(scenario, coils))
     ctrl = (controller.J, controller.kp, controller.kd, float(scenario.controller.k_w), controller.h_ref,
             controller.dump_delay_steps, controller.body_triad, bool(control),
             np.ascontiguousarray(wheels.axes_pinv), wheels.axes_b)
     act = (wheels.torque_scale, float(wcfg.torque_max_Nm), float(wcfg.h_max_Nms), float(dt), coils.axes_pinv,
            float(coils.m_max), coils.dipole_scale, coils.axes_b, coils.unit_scale, coils.true_axes_b,
            bool(dist.aerodynamic), surfaces.area_m2, surfaces.normal_b, cp_centres, float(dist.sigma_t),
-           float(dist.sigma_n), float(dist.exit_velocity_ratio))
+           float(dist.sigma_n), float(dist.exit_velocity_ratio),
+           1.0 - scenario.controller.blanking_duty if scenario.controller.mag_blanking else 1.0)
     e1, e2 = wheel_radial_axes(wheels.true_axes_b)
     dyn = (float(dt), int(scenario.time.substeps), J, np.linalg.inv(J), wheels.true_axes_b, MU_EARTH_M3_S2,
            bool(dist.gravity_gradient), bool(dist.gyroscopic), bool(dist.wheel_imbalance), float(wcfg.inertia_kg_m2),
@@ -174,6 +178,30 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
                 controller, bool(control), moon_o, np.arcsin(R_MOON_M / moon_dist),
                 np.arcsin(np.minimum(R_EARTH_M / r_norm, 1.0)), r_norm, refs,
                 (q_bi, w, h_w, np.zeros(wheels.n)), ss_anomalies)
+
+
+def _albedo_params(scenario: Scenario) -> tuple:
+    """The albedo entries of the ``sens`` tuple: ``(on, albedo, diode normals (K, 3), solve (3, K), R_E, n_rings,
+    n_azimuth)`` (:mod:`testbed.sensors`, ``environment.albedo`` and ``sensors.coarse_sun_head``)."""
+    cfg, head = scenario.environment.albedo, scenario.sensors.coarse_sun_head
+    normals, solve = photodiode_head(scenario.sensors.coarse_sun.boresight_b, head.n_diodes, head.tilt_deg)
+    return (bool(cfg.enabled), float(cfg.albedo), normals, solve, float(R_EARTH_M), int(cfg.n_rings),
+            int(cfg.n_azimuth))
+
+
+def _coupling_params(scenario: Scenario, coils: Magnetorquers) -> tuple:
+    """The coil-coupling entries of the ``sens`` tuple: ``(on, K (3, 3))``; on when the coils' field reaches the
+    magnetometer and the onboard software does not blank it (``controller.mag_blanking``)."""
+    mtq = scenario.actuators.magnetorquers
+    on = bool(mtq.field_at_magnetometer) and not scenario.controller.mag_blanking
+    if not mtq.field_at_magnetometer:
+        return on, np.zeros((3, 3))
+    pos = np.zeros((coils.axes_b.shape[0], 3)) if mtq.positions_m is None else np.asarray(mtq.positions_m, float)
+    mag = np.asarray(scenario.sensors.magnetometer.position_m, dtype=float)
+    if np.any(np.all(pos == mag, axis=1)):
+        raise ValueError("actuators.magnetorquers.positions_m: a coil sits at sensors.magnetometer.position_m "
+                         "(the dipole field is singular there)")
+    return on, coil_coupling_matrix(mag, pos, coils.true_axes_b)
 
 
 def _allocate(plan: Plan) -> tuple[dict[str, np.ndarray], tuple]:
@@ -245,7 +273,8 @@ class _ReadableLoop:
             state = self._step_state(k, A_bo, q_bi, w, h_w, truth) if self.truth_hooks or self.plant_hooks else None
             sensed = self._truth_side(k, state, truth) if self.truth_hooks else truth
             # 2. sensors, generic anomalies on the measurements
-            stages.sense(k, sensed, truth[0].copy(), bool(ecl[k]), p.sens, p.direction_noise, meas, valid)
+            stages.sense(k, sensed, truth[0].copy(), bool(ecl[k]), p.sens, p.direction_noise, meas, valid,
+                         truth[2].copy(), r[k], a["dipole_applied_b"][k - 1] if k > 0 else np.zeros(3))
             a["wheel_h_meas"][k] = h_w + p.noise.tacho[k]
             m = self._measurements(k) if self.needs_measurements else None
             # 3. onboard software

@@ -20,13 +20,16 @@ pipeline in between; ``tests/test_simulation.py`` checks that both paths give th
 Parameter groups are tuples of arrays (built by :func:`testbed.simulator.build_plan`):
 
 * ``sens``: ``(enabled (4,), R (4, 3, 3), boresight (4, 3), cos_fov (4,), fov_limited (4,), face (4, 3),
-  has_face (4,), bias (4, 3), sigma (4,), bits (4,), saturation (4,), residual_field_b_T (3,))``, sensors in
-  the order of :data:`testbed.interfaces.DIRECTION_SENSORS`;
+  has_face (4,), bias (4, 3), sigma (4,), bits (4,), saturation (4,), residual_field_b_T (3,), albedo_on,
+  albedo, diode_normals (K, 3), diode_solve (3, K), earth_radius_m, n_rings, n_azimuth, coupling_on,
+  coil_coupling (3, 3))``, sensors in the order of :data:`testbed.interfaces.DIRECTION_SENSORS` (albedo on the
+  coarse sun sensor and coil coupling on the magnetometer, :mod:`testbed.sensors`);
 * ``ctrl``: ``(J, kp, kd, k_w, h_ref, dump_delay_steps, body_triad, control_on, wheel_pinv (n_w, 3),
   wheel_axes_nominal (n_w, 3))``;
 * ``act``: ``(torque_scale (n_w,), torque_max, h_max, dt_s, coil_pinv (n_c, 3), m_max, coil_scale (n_c,),
   coil_axes_nominal (n_c, 3), coil_unit_scale (n_c,), coil_axes_true (n_c, 3), aero_on, area, normal, centre,
-  sigma_t, sigma_n, exit_velocity_ratio)``;
+  sigma_t, sigma_n, exit_velocity_ratio, coil_duty)``, ``coil_duty`` the coils' on-fraction of a step (1, or
+  ``1 − controller.blanking_duty`` with magnetometer blanking);
 * ``dyn``: ``(dt_s, substeps, J, Jinv, wheel_axes_true, mu, gg_on, gyro_on, imb_on, wheel_inertia, us, ud,
   wheel_pos, e1, e2)``, the arguments of :func:`testbed.dynamics.rk4_step` after the state.
 """
@@ -42,7 +45,7 @@ from testbed.actuators import coil_dipole, saturate_wheel_torques
 from testbed.controller import MODE_OFF, control_law
 from testbed.dynamics import rk4_step
 from testbed.kernels import aero_torque, cross, dcm_from_quat, quat_product
-from testbed.sensors import direction_measurement, sees
+from testbed.sensors import albedo_offset, direction_measurement, sees
 
 __all__ = ["actuate", "decide", "integrate", "run", "saturate", "sense", "true_vectors"]
 
@@ -70,13 +73,16 @@ def true_vectors(q_bi, A_io, sun_o, mag_o_T, A_bi, A_bo, truth):
 
 
 @njit(cache=True)
-def sense(k, truth, sun_b, eclipse, sens, noise, meas, valid):
+def sense(k, truth, sun_b, eclipse, sens, noise, meas, valid, nadir_b, r_i, dipole_prev):
     """Stage 2: direction-sensor outputs of step ``k`` into ``meas[:, k]`` (4, N, 3) and ``valid[:, k]`` (4, N).
 
-    ``truth`` (4, 3) the (possibly anomaly-changed) true vectors, ``sun_b`` the true sun (blinds the nadir
-    sensor), ``noise`` (4, N, 3) the pre-drawn standard-normal draws. Invalid outputs stay NaN.
+    ``truth`` (4, 3) the (possibly anomaly-changed) true vectors, ``sun_b`` and ``nadir_b`` the true sun (blinds
+    the nadir sensor) and nadir, ``noise`` (4, N, 3) the pre-drawn standard-normal draws, ``r_i`` (3,) the
+    position (m, for the albedo), ``dipole_prev`` (3,) the coils' body dipole of step ``k − 1`` (A·m², for the
+    coil coupling). Invalid outputs stay NaN.
     """
-    enabled, R, bore, cos_fov, limited, face, has_face, bias, sigma, bits, sat, resid = sens
+    (enabled, R, bore, cos_fov, limited, face, has_face, bias, sigma, bits, sat, resid, alb_on, albedo, normals,
+     solve, radius, n_rings, n_az, coupling_on, K) = sens
     out = np.empty(3)
     v = np.empty(3)
     for s in range(4):
@@ -87,12 +93,23 @@ def sense(k, truth, sun_b, eclipse, sens, noise, meas, valid):
         if s == MAG:
             for j in range(3):
                 v[j] += resid[j]
+            if coupling_on:
+                for j in range(3):
+                    v[j] += K[j, 0] * dipole_prev[0] + K[j, 1] * dipole_prev[1] + K[j, 2] * dipole_prev[2]
             ok = True
         elif s == NADIR:
             ok = (sees(v, R[s], bore[s], cos_fov[s], limited[s], face[s], has_face[s])
                   and (eclipse or not sees(sun_b, R[s], bore[s], cos_fov[s], limited[s], face[s], has_face[s])))
         else:
             ok = (not eclipse) and sees(v, R[s], bore[s], cos_fov[s], limited[s], face[s], has_face[s])
+            if ok and s == SUN_COARSE and alb_on:
+                r_m = math.sqrt(r_i[0] * r_i[0] + r_i[1] * r_i[1] + r_i[2] * r_i[2])
+                currents = np.empty(normals.shape[0])
+                dv = np.empty(3)
+                albedo_offset(nadir_b, sun_b, r_m, normals, solve, face[s], has_face[s], albedo, radius, n_rings,
+                              n_az, currents, dv)
+                for j in range(3):
+                    v[j] += dv[j]
         if ok and direction_measurement(v, R[s], bias[s], sigma[s], noise[s, k], bits[s], sat[s], out):
             for j in range(3):
                 meas[s, k, j] = out[j]
@@ -131,19 +148,24 @@ def decide(k, q_bi, q_io, omega_bi_b, h_meas, eclipse_ref, sun_ref_o, omega_o_re
 @njit(cache=True)
 def saturate(torque_cmd, dipole_cmd, h_w, act, torque_w, dipole_nominal, dipole_true):
     """Stage 4a: the actuators' response — applied wheel torques (n_w,), the coil dipole as commanded (nominal axes
-    and scales, what the onboard software believes) and as produced (true axes and scale factors), (3,) each."""
+    and scales, what the onboard software believes) and as produced (true axes and scale factors), (3,) each; both
+    times the coils' on-fraction ``coil_duty`` (magnetometer blanking)."""
     (scale, torque_max, h_max, dt_s, coil_pinv, m_max, coil_scale, coil_axes_nom, unit_scale, coil_axes_true,
-     _, _, _, _, _, _, _) = act
+     _, _, _, _, _, _, _, duty) = act
     saturate_wheel_torques(torque_cmd, h_w, scale, torque_max, h_max, dt_s, torque_w)
     coil_dipole(dipole_cmd, coil_pinv, m_max, unit_scale, coil_axes_nom, dipole_nominal)
     coil_dipole(dipole_cmd, coil_pinv, m_max, coil_scale, coil_axes_true, dipole_true)
+    if duty != 1.0:  # magnetometer blanking: the coils are on for the fraction ``duty`` of the step
+        for j in range(3):
+            dipole_nominal[j] *= duty
+            dipole_true[j] *= duty
 
 
 @njit(cache=True)
 def actuate(dipole_b, extra_dipole_b, extra_torque_b, mag_b_T, A_bi, v_rel_i, density, act, n_mag, n_aero):
     """Stage 4b: external torques held over the step (N·m, (3,)): magnetic ``(m + m_extra) × B`` into ``n_mag``,
     aerodynamic (thesis Eq 3.20, flow ``A_bi v_rel_i``) into ``n_aero``; returns their sum with ``extra_torque_b``."""
-    _, _, _, _, _, _, _, _, _, _, aero_on, area, normal, centre, sigma_t, sigma_n, s_ratio = act
+    _, _, _, _, _, _, _, _, _, _, aero_on, area, normal, centre, sigma_t, sigma_n, s_ratio, _ = act
     m = dipole_b + extra_dipole_b
     nm = cross(m, mag_b_T)
     n_ext = np.empty(3)
@@ -222,7 +244,8 @@ def run(q_bi, omega_bi_b, h_w, theta_w, env, sens, ctrl, act, dyn, noise, tacho,
         o_sun[k] = truth[SUN_FINE]
         o_nadir[k] = truth[NADIR]
         o_mag[k] = truth[MAG]
-        sense(k, truth, truth[SUN_FINE], ecl[k], sens, noise, meas, valid)
+        sense(k, truth, truth[SUN_FINE], ecl[k], sens, noise, meas, valid, truth[NADIR], r[k],
+              o_dapp[k - 1] if k > 0 else zero3)
         for i in range(h_w.shape[0]):
             o_hmeas[k, i] = h_w[i] + tacho[k, i]
         o_mode[k] = decide(k, q_bi, q_io[k], omega_bi_b, o_hmeas[k], ecl_ref[k], sun_ref[k], w_o_ref[k],
