@@ -6,6 +6,7 @@ import types
 import typing
 from typing import Any
 
+from anomalies.albedo import BrightAlbedo
 from anomalies.base import Anomaly, AnomalyError
 from anomalies.generic import (
     Bias,
@@ -32,7 +33,7 @@ ANOMALIES: dict[str, type[Anomaly]] = {
     for cls in (
         Reflection, MoonOnHorizon, PanelDipole, WheelFailure, WheelRamp, WheelOscillation,
         Bias, Drift, NoiseIncrease, Stuck, Dropout, Scale, Spikes, BitFlip, SignFlip, ZeroBitInsertion,
-        InvertedPolarity,
+        InvertedPolarity, BrightAlbedo,
     )
 }
 # installed packages add anomalies through entry points (testbed.plugins), loaded on the registry's first use:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from testbed.attitude import quat_normalize, quat_to_dcm, rotvec_to_quat
+from testbed.environment.albedo import ALBEDO_RANGE
 from testbed.environment.orbit import tle_checksum
 from testbed.scenario import (
     AnomalySpec,
@@ -235,6 +236,13 @@ def disperse(scenario: Scenario, size_parameter: SizeParameter | None = None,
     if dist:
         s = s.replace(disturbances=_replace(s.disturbances, "disturbances", **dist))
 
+    # Earth albedo on the coarse sun sensor (zonal/cloud range; only when the scenario has it on)
+    if d.albedo is not None and s.environment.albedo.enabled:
+        a = float(rng("albedo").uniform(*d.albedo))
+        s = s.replace(environment=_replace(s.environment, "environment", albedo=_replace(
+            s.environment.albedo, "environment.albedo", albedo=a)))
+        rec["albedo"] = a
+
     # truth inertia against the onboard model
     if d.inertia_principal_frac > 0 or d.inertia_axes_deg > 0:
         J0 = s.spacecraft.inertia
@@ -348,13 +356,17 @@ DISPERSED = DispersionsConfig(
     ),
     wheel_torque_scale=0.01, wheel_misalignment_deg=0.2, coil_dipole_scale=0.05, coil_misalignment_deg=1.0,
     anomaly_onset=True, anomaly_duration_frac=(0.1, 0.4), anomaly_size_scale=(0.5, 2.0),
+    albedo=ALBEDO_RANGE,
 )
 
 
 def dispersed(**time_changes: Any) -> Scenario:
-    """The dispersed preset: the thesis scenario with :data:`DISPERSED` (``scenarios/dispersed.toml``);
-    keyword arguments replace :class:`~testbed.scenario.TimeConfig` fields."""
-    s = Scenario(name="dispersed", dispersions=DISPERSED)
+    """The dispersed preset: the thesis scenario with :data:`DISPERSED` (``scenarios/dispersed.toml``) and the
+    Earth albedo on the coarse sun sensor switched on (drawn over :data:`ALBEDO_RANGE`); keyword arguments
+    replace :class:`~testbed.scenario.TimeConfig` fields."""
+    base = Scenario()
+    env = dataclasses.replace(base.environment, albedo=dataclasses.replace(base.environment.albedo, enabled=True))
+    s = Scenario(name="dispersed", environment=env, dispersions=DISPERSED)
     if time_changes:
         s = s.replace(time=dataclasses.replace(s.time, **time_changes))
     return s

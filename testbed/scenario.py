@@ -766,7 +766,9 @@ class DispersionsConfig:
       ``wheel_misalignment_deg`` / ``coil_misalignment_deg``: σ per component of each axis' rotation;
     - ``anomaly_onset``: onset U over the run (sunlit, eclipse and transitions all occur);
       ``anomaly_duration_frac``: duration U(min, max) × run length; ``anomaly_size_scale``: the anomaly's size
-      parameter × U(min, max) (for anomalies with an onset / a size parameter; geometric anomalies keep theirs).
+      parameter × U(min, max) (for anomalies with an onset / a size parameter; geometric anomalies keep theirs);
+    - ``albedo``: [min, max] of U for the Earth's albedo (``environment.albedo.albedo``; drawn only when the
+      scenario's albedo is on).
 
     ``stream`` separates the run sets (DESIGN.md: training, tuning and evaluation by generator stream): the
     same seed in two streams gives independent draws.
@@ -794,8 +796,13 @@ class DispersionsConfig:
     anomaly_onset: bool = False
     anomaly_duration_frac: tuple[float, float] | None = None
     anomaly_size_scale: tuple[float, float] | None = None
+    albedo: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.albedo is not None:
+            _range("dispersions.albedo", self.albedo)
+            if self.albedo[1] > 1.0:
+                raise ScenarioError(f"dispersions.albedo: an albedo lies in [0, 1], got {self.albedo!r}")
         if self.stream not in ("evaluation", "tuning", "training"):
             raise ScenarioError(
                 f"dispersions.stream: must be 'evaluation', 'tuning' or 'training', got {self.stream!r}")

@@ -47,7 +47,7 @@ def orbit():
 def test_registry_complete():
     expected = {"reflection", "moon_horizon", "panel_dipole", "wheel_failure", "wheel_ramp", "wheel_oscillation",
                 "bias", "drift", "noise", "stuck", "dropout", "scale", "spikes", "bit_flip", "sign_flip", "zero_bit",
-                "inverted_polarity"}
+                "inverted_polarity", "albedo"}
     assert set(an.ANOMALIES) == expected
     for name in an.ANOMALIES:
         a = an.make(name)
