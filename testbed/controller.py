@@ -18,6 +18,12 @@ way round. The body receives ``−N_w`` (Eq 3.11). Modes:
 Momentum dumping (Eq 4.18–4.19 with the sign fixed): in nadir mode, ``dump_delay_s`` after entering it,
 ``e = −K_w (h_w − h_ref)`` and ``m = (B × e)/|B|²`` so that ``m × B = e⊥``.
 
+Magnetometer blanking (``controller.mag_blanking``, off in the thesis preset): the onboard software switches the
+magnetorquers off for the fraction ``controller.blanking_duty`` of each step and samples the magnetometer in that
+window, so the samples carry none of the coils' own field; the coils' mean dipole over the step is then
+``(1 − duty)`` of the command. The simulator applies both where the coil drive and the sample happen
+(``testbed.truth_loop.saturate`` and ``sense``), for the reference loop and every onboard pipeline alike.
+
 The law is one numba kernel, :func:`control_law`, with the mode history in a small state array; the compiled truth
 loop (:mod:`testbed.truth_loop`) calls it directly and :class:`Controller` wraps it for Python callers (the
 simulator's hook path and the closed-loop onboard pipelines).
