@@ -24,6 +24,7 @@ CASES = {
     "moon_horizon": ("meas_nadir", "nadir_true_b", "IR earth sensor (nadir), body frame"),
     "panel_dipole": ("meas_mag", "mag_true_b_T", "magnetometer (unit), body frame"),
     "wheel_failure": ("wheel_torque_applied", "wheel_torque_cmd", "wheel motor torque (N·m)"),
+    "albedo": ("meas_sun_coarse", "sun_true_b", "coarse sun sensor, body frame"),
 }
 
 
