@@ -30,9 +30,9 @@ REFERENCE = Path(__file__).parent / "data" / "albedo_reference.npz"
 # Tolerance against Basilisk: the two models integrate the same Lambertian cell sum but (a) Basilisk 2.12.1's planet
 # grid has an equatorial and a polar radius (an oblate Earth, flattening 1/298) while ours is a sphere of the
 # equatorial radius (measured up to 1.15 % with both grids refined, largest over the equator) and (b) our default
-# 24 × 36 grid over the visible cap is within 0.6 % of a 400 × 720 grid (measured, below). 2.5 % covers (a) + (b) with margin;
-# the absolute floor 0.004 (1.5 % of the largest value, 0.27) covers geometries near the terminator or the diode's
-# horizon, where a few cells decide.
+# 24 × 36 grid over the visible cap is within 0.6 % of a 400 × 720 grid (measured, below). 2.5 % covers (a) + (b)
+# with margin; the absolute floor 0.004 (1.5 % of the largest value, 0.27) covers geometries near the terminator or
+# the diode's horizon, where a few cells decide.
 BASILISK_RTOL = 0.025
 BASILISK_ATOL = 0.004
 
