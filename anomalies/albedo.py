@@ -46,7 +46,7 @@ class BrightAlbedo(Anomaly):
     def setup(self, context: Any) -> None:
         s = context.scenario
         cs, head, alb = s.sensors.coarse_sun, s.sensors.coarse_sun_head, s.environment.albedo
-        normals, solve = photodiode_head(cs.boresight_b, head.n_diodes, head.tilt_deg)
+        normals, solve = photodiode_head(cs.boresight_b, head)
         face = mount_face_normal(cs.position_m, s.spacecraft.body_size_m)
         self._state.update(
             normals=normals, solve=solve, face=face, sensor=DirectionSensor("sun_coarse", cs, face),

@@ -42,10 +42,11 @@ class Reflection(Anomaly):
 
     Parameters (besides target and schedule): ``mode`` ("centroid" | "reflected_ray"); the reflectance —
     ``specular_reflectance`` (a constant in [0, 1]) or, when None, Fresnel with ``refractive_index`` —
-    times ``reflectance_scale`` (the size parameter of the dispersions); the coarse sensor's
-    ``diode_cant_deg``; the sampling ``area_samples`` (per side of the coarse sensor's active area) and
+    times ``reflectance_scale`` (the size parameter of the dispersions); the sampling ``area_samples`` (per
+    side of the coarse sensor's active area) and
     ``disc_samples`` (of the mirrored sun's disc at the fine sensor's pinhole). The panel layout is the
-    scenario's ``[[spacecraft.panels]]``, the sensors' position and active area ``[sensors.*]``.
+    scenario's ``[[spacecraft.panels]]``, the sensors' position and active area ``[sensors.*]``, the coarse
+    sensor's diode head ``[sensors.coarse_sun_head]``.
     """
 
     name: ClassVar[str] = "reflection"
@@ -57,7 +58,6 @@ class Reflection(Anomaly):
     specular_reflectance: float | None = None
     refractive_index: float = 1.5
     reflectance_scale: float = 1.0
-    diode_cant_deg: float = 45.0
     area_samples: int = 8
     disc_samples: int = 64
 
@@ -73,24 +73,23 @@ class Reflection(Anomaly):
         if not 1.0 <= self.refractive_index <= 4.0:
             raise AnomalyError(f"{self.name}.refractive_index: must be in [1, 4], got {self.refractive_index!r}")
         self._check_nonneg("reflectance_scale", self.reflectance_scale)
-        self._check_finite("diode_cant_deg", self.diode_cant_deg)
-        if not 0.0 < self.diode_cant_deg < 90.0:
-            raise AnomalyError(f"{self.name}.diode_cant_deg: must be in (0, 90), got {self.diode_cant_deg!r}")
         for f, hi in (("area_samples", 64), ("disc_samples", 4096)):
             v = getattr(self, f)
             if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= hi:
                 raise AnomalyError(f"{self.name}.{f}: must be an integer in [1, {hi}], got {v!r}")
 
-    def measure(self, name: str, sun_b: np.ndarray, sensors: Any, panels: Any, body: Any) -> tuple[bool, np.ndarray]:
+    def measure(self, name: str, sun_b: np.ndarray, sensors: Any, panels: Any, body: Any,
+                diode_normals_b: np.ndarray | None = None) -> tuple[bool, np.ndarray]:
         """Is sensor ``name`` (``sun_fine`` or ``sun_coarse``) reached by a reflection at ``sun_b`` (3,), and what
-        does it then measure (unit (3,), body frame)? One step of the model the hook applies."""
+        does it then measure (unit (3,), body frame)? One step of the model the hook applies; ``diode_normals_b``
+        (K, 3) is the coarse head (default: the preset head, :func:`testbed.sensors.photodiode_head`)."""
         if self.mode == "reflected_ray":
             r = reflection(sun_b, sensors[name], panels, body)
             return bool(r.active[0]), r.reflected_dir_b[0]
         g = graded_reflection(sun_b, sensors[name], panels, body, response=REFLECTION_RESPONSE[name],
                               refractive_index=self.refractive_index,
                               specular_reflectance=self.specular_reflectance,
-                              reflectance_scale=self.reflectance_scale, diode_cant_deg=self.diode_cant_deg,
+                              reflectance_scale=self.reflectance_scale, diode_normals_b=diode_normals_b,
                               area_samples=self.area_samples, disc_samples=self.disc_samples)
         return bool(g.active[0]), g.measured_b[0]
 
@@ -102,6 +101,9 @@ class Reflection(Anomaly):
         self._state["names"] = ("sun_fine", "sun_coarse") if self.target == "sun_both" else (self.target,)
         self._state["panels"] = s.spacecraft.panels
         self._state["body"] = s.spacecraft.body_size_m
+        from testbed.sensors import photodiode_head
+
+        self._state["diodes"] = photodiode_head(s.sensors.coarse_sun.boresight_b, s.sensors.coarse_sun_head)[0]
 
     def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
         if state.eclipse or not self.scheduled_[k]:
@@ -109,7 +111,7 @@ class Reflection(Anomaly):
         hit = False
         for name in self._state["names"]:
             on, m = self.measure(name, state.sun_b, self._state["sensors"], self._state["panels"],
-                                 self._state["body"])
+                                 self._state["body"], self._state["diodes"])
             if on:
                 truth_b[name] = m
                 hit = True

@@ -78,11 +78,13 @@ Sensor response:
 
   — the irradiance-weighted vector sum of the sources in the field of view: equal irradiances give the
   bisector, ``ρ → 0`` gives ``s``, a blocked direct sun gives ``s_ref``.
-* **cosine photodiode coarse sensor**: a cluster of diodes at the sensor (normals ``n_k``: one on the
-  boresight and four canted ``diode_cant_deg`` about it, the classic pyramid; Wertz, *Spacecraft Attitude
-  Determination and Control*, §6.2), each with current ``I_k = E_d max(0, n_k·s) + Σ_p E_p max(0, n_k·s_ref,p)``.
+* **cosine photodiode coarse sensor**: the scenario's diode head (``sensors.coarse_sun_head``, the one head the
+  albedo model uses too; preset: one diode on the boresight and four tilted 45° about it, the classic pyramid;
+  Wertz, *Spacecraft Attitude Determination and Control*, §6.2), each with current
+  ``I_k = E_d max(0, n_k·s) + Σ_p E_p max(0, n_k·s_ref,p)``.
   The sensor's solution is the least-squares fit over the lit diodes (``I_k > 0``),
-  ``m = normalise((Σ_lit n_k n_kᵀ)⁻¹ Σ_lit I_k n_k)`` (as Basilisk's ``cssWlsEst``, unit weights). With the
+  ``m = normalise((Σ_lit n_k n_kᵀ)⁻¹ Σ_lit I_k n_k)`` (as Basilisk's ``cssWlsEst``, unit weights;
+  :func:`testbed.sensors.coarse_diode_estimate`). With the
   direct sun alone (≥ 3 independent lit diodes: any sun within 90° of the boresight) it returns ``s`` exactly,
   so the error is the reflection's alone.
 
@@ -117,7 +119,8 @@ from anomalies.shadow import (
     panel_frame,
     ray_blocked,
 )
-from testbed.scenario import DirectionSensorConfig, PanelConfig
+from testbed.scenario import DirectionSensorConfig, PanelConfig, PhotodiodeHeadConfig
+from testbed.sensors import coarse_diode_estimate, photodiode_head
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -129,7 +132,6 @@ __all__ = [
     "ReflectionResult",
     "active_area_corners",
     "coarse_diode_estimate",
-    "diode_normals",
     "fresnel_reflectance",
     "graded_reflection",
     "pinhole_centroid",
@@ -441,57 +443,6 @@ def pinhole_centroid(directions_b: ArrayLike, irradiance: ArrayLike, boresight_b
     return m / np.linalg.norm(m, axis=1, keepdims=True)
 
 
-def diode_normals(boresight_b: ArrayLike, cant_deg: float, n_ring: int = 4) -> FloatArray:
-    """Normals of a coarse sun sensor's photodiode cluster: one on the boresight, ``n_ring`` canted about it.
-
-    The ring diodes are canted ``cant_deg`` from the boresight at azimuths ``2πj/n_ring`` measured from the
-    sensor's first active-area axis ``e1`` (module notes). Returns ``(n_ring + 1, 3)`` unit rows, body frame.
-    """
-    b = as_unit_rows(boresight_b, "boresight_b")[0]
-    c = float(cant_deg)
-    if not (math.isfinite(c) and 0.0 < c < 90.0):
-        raise ValueError(f"diode_cant_deg: must be in (0, 90) degrees, got {cant_deg!r}")
-    e1, e2 = _sensor_axes(b)
-    a = np.radians(c)
-    phi = 2.0 * np.pi * np.arange(n_ring) / n_ring
-    ring = (np.cos(a) * b + np.sin(a) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2))
-    return np.vstack([b, ring])
-
-
-def coarse_diode_estimate(normals_b: ArrayLike, directions_b: ArrayLike, irradiance: ArrayLike
-                          ) -> tuple[FloatArray, FloatArray]:
-    """Cosine-photodiode currents and the least-squares sun direction over the lit diodes (module notes).
-
-    Parameters
-    ----------
-    normals_b : array_like of shape (K, 3)
-        Unit diode normals, body frame.
-    directions_b : array_like of shape (N, S, 3)
-        Unit source directions, body frame.
-    irradiance : array_like of shape (N, S)
-        Source irradiances (≥ 0) in units of the direct solar irradiance.
-
-    Returns
-    -------
-    estimate : ndarray of shape (N, 3)
-        ``normalise((Σ_lit n nᵀ)⁺ Σ_lit I n)``, unit, body frame (NaN rows where no diode is lit).
-    currents : ndarray of shape (N, K)
-        ``I_k = Σ_s E_s max(0, n_k·d_s)`` (diode current per unit responsivity and area).
-    """
-    Nk = np.asarray(normals_b, dtype=np.float64)
-    d = np.asarray(directions_b, dtype=np.float64)
-    E = np.asarray(irradiance, dtype=np.float64)
-    cosk = np.maximum(np.einsum("kj,nsj->nsk", Nk, d), 0.0)
-    current = np.einsum("ns,nsk->nk", E, cosk)
-    lit = current > 0.0
-    A = np.einsum("nk,ki,kj->nij", lit.astype(np.float64), Nk, Nk)
-    rhs = np.einsum("nk,kj->nj", current, Nk)
-    x = np.einsum("nij,nj->ni", np.linalg.pinv(A), rhs)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        est = x / np.linalg.norm(x, axis=1, keepdims=True)
-    return est, current
-
-
 @functools.lru_cache(maxsize=16)
 def _disc_offsets(n: int) -> FloatArray:
     """``n`` equal-area points of the unit disc (Vogel's sunflower spiral), (n, 2)."""
@@ -572,7 +523,7 @@ def graded_reflection(
     refractive_index: float = 1.5,
     specular_reflectance: float | None = None,
     reflectance_scale: float = 1.0,
-    diode_cant_deg: float = 45.0,
+    diode_normals_b: ArrayLike | None = None,
     area_samples: int = 8,
     disc_samples: int = 64,
 ) -> GradedReflection:
@@ -596,8 +547,10 @@ def graded_reflection(
         A constant specular reflectance in [0, 1] instead of Fresnel.
     reflectance_scale : float
         Factor (≥ 0) on the reflectance; the product is capped at 1.
-    diode_cant_deg : float
-        Cant of the four ring diodes from the boresight (``response = "diodes"``).
+    diode_normals_b : array_like of shape (K, 3), optional
+        The coarse sensor head's diode normals, body frame (``response = "diodes"``; from
+        :func:`testbed.sensors.photodiode_head` of the scenario's ``sensors.coarse_sun_head``; default: the
+        preset head about the sensor's boresight).
     area_samples : int
         Samples per side of the active area (``response = "diodes"``).
     disc_samples : int
@@ -652,5 +605,7 @@ def graded_reflection(
         if response == "pinhole":
             measured[a] = pinhole_centroid(dirs[a], E[a], bore)
         else:
-            measured[a] = coarse_diode_estimate(diode_normals(bore, diode_cant_deg), dirs[a], E[a])[0]
+            normals = (photodiode_head(bore, PhotodiodeHeadConfig())[0] if diode_normals_b is None
+                       else as_unit_rows(diode_normals_b, "diode_normals_b"))
+            measured[a] = coarse_diode_estimate(normals, dirs[a], E[a])[0]
     return GradedReflection(measured, active, E_ref, direct)

@@ -484,21 +484,25 @@ def _magnetometer() -> DirectionSensorConfig:
 
 @dataclass(frozen=True)
 class PhotodiodeHeadConfig:
-    """The coarse sun sensor as a head of ``n_diodes`` cosine photodiodes (docs/sun_sensors.md "Earth albedo").
+    """The coarse sun sensor as a head of cosine photodiodes (docs/sun_sensors.md "Earth albedo").
 
-    The diode normals are tilted ``tilt_deg`` from the sensor's boresight, evenly spaced in azimuth about it; the
-    head's direction is the least-squares solve ``N⁺ I`` of the diode currents ``I``. Used to map the Earth
-    albedo's extra diode currents into the sensed direction (:mod:`testbed.sensors`).
+    ``n_diodes`` ring diodes tilted ``tilt_deg`` from the sensor's boresight, evenly spaced in azimuth about it,
+    plus one on the boresight when ``boresight_diode`` (the classic pyramid; Wertz, *Spacecraft Attitude
+    Determination and Control*, §6.2). One head per sensor, used by every model that sends light into it: the
+    Earth albedo (:func:`testbed.sensors.albedo_offset`, the linear solve ``N⁺ I``) and the graded panel
+    reflection (:func:`testbed.sensors.coarse_diode_estimate`, least squares over the lit diodes).
     """
 
     n_diodes: int = 4
     tilt_deg: float = 45.0
+    boresight_diode: bool = True
 
     def __post_init__(self) -> None:
         n = self.n_diodes
         if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= 64:
             raise ScenarioError(f"sensors.coarse_sun_head.n_diodes: must be an integer in 3..64, got {n!r}")
         _finite("sensors.coarse_sun_head.tilt_deg", self.tilt_deg)
+        _bool("sensors.coarse_sun_head.boresight_diode", self.boresight_diode)
         if not 5.0 <= self.tilt_deg <= 85.0:
             raise ScenarioError("sensors.coarse_sun_head.tilt_deg: must be in [5, 85] (the diode normals must span "
                                 f"3-D), got {self.tilt_deg!r}")

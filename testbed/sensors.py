@@ -61,9 +61,10 @@ from numba import njit
 
 from testbed.attitude import quat_mul, quat_to_dcm, rotvec_to_quat
 from testbed.environment.albedo import albedo_step
-from testbed.scenario import DirectionSensorConfig, SensorsConfig
+from testbed.scenario import DirectionSensorConfig, PhotodiodeHeadConfig, SensorsConfig
 
-__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "albedo_offset", "direction_measurement",
+__all__ = ["SENSOR_STREAMS", "DirectionSensor", "SensorNoise", "albedo_offset", "coarse_diode_estimate",
+           "direction_measurement",
            "mount_face_normal", "photodiode_head", "quantise", "rotation_matrix", "sees", "star_tracker_measurement",
            "star_tracker_valid"]
 
@@ -93,18 +94,20 @@ def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(quat_to_dcm(rotvec_to_quat(np.asarray(rotvec, dtype=float))).T)
 
 
-def photodiode_head(boresight_b: np.ndarray, n_diodes: int, tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Diode normals of a coarse sun sensor head and its least-squares solve.
+def photodiode_head(boresight_b: np.ndarray, head: PhotodiodeHeadConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Diode normals of a coarse sun sensor head (``sensors.coarse_sun_head``) and its linear solve.
 
-    Normals ``n_i = cos t b + sin t (cos φ_i u + sin φ_i w)``, ``φ_i = 2π i / K``, with ``b`` the unit boresight,
-    ``u`` perpendicular to it (from the body axis least aligned with ``b``) and ``w = b × u``.
+    Ring normals ``n_i = cos t b + sin t (cos φ_i u + sin φ_i w)``, ``φ_i = 2π i / K`` (``K = head.n_diodes``,
+    ``t = head.tilt_deg``), with ``b`` the unit boresight, ``u`` perpendicular to it (from the body axis least
+    aligned with ``b``) and ``w = b × u``; with ``head.boresight_diode`` the first row is ``b`` itself.
 
     Returns
     -------
-    normals : ndarray (K, 3)
+    normals : ndarray (K or K + 1, 3)
         Unit diode normals, body frame.
-    solve : ndarray (3, K)
-        ``N⁺`` (Moore–Penrose): the head's direction from its K diode currents (``N⁺ N = I₃``).
+    solve : ndarray (3, K or K + 1)
+        ``N⁺`` (Moore–Penrose): the head's direction from its diode currents when every diode is lit
+        (``N⁺ N = I₃``).
     """
     b = np.asarray(boresight_b, dtype=float)
     b = b / np.linalg.norm(b)
@@ -112,10 +115,51 @@ def photodiode_head(boresight_b: np.ndarray, n_diodes: int, tilt_deg: float) -> 
     u = np.cross(b, h)
     u /= np.linalg.norm(u)
     w = np.cross(b, u)
-    t = math.radians(tilt_deg)
-    phi = 2.0 * np.pi * np.arange(n_diodes) / n_diodes
+    t = math.radians(head.tilt_deg)
+    phi = 2.0 * np.pi * np.arange(head.n_diodes) / head.n_diodes
     normals = math.cos(t) * b + math.sin(t) * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+    if head.boresight_diode:
+        normals = np.vstack([b, normals])
     return np.ascontiguousarray(normals), np.ascontiguousarray(np.linalg.pinv(normals))
+
+
+def coarse_diode_estimate(normals_b: np.ndarray, directions_b: np.ndarray, irradiance: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine-photodiode currents and the head's least-squares sun direction over its lit diodes.
+
+    The currents of several sources add through each diode's clipped cosine response; the head solves
+    ``x = (Σ_lit n nᵀ)⁺ Σ_lit I n`` over the diodes with ``I > 0`` (Basilisk's ``cssWlsEst`` with unit weights).
+    With one source and ≥ 3 independent lit diodes it returns that source exactly; :func:`albedo_offset` is
+    its linearisation for a small extra current with every diode lit (then ``x = s + N⁺ ΔI``).
+
+    Parameters
+    ----------
+    normals_b : array_like of shape (K, 3)
+        Unit diode normals, body frame (:func:`photodiode_head`).
+    directions_b : array_like of shape (N, S, 3)
+        Unit source directions, body frame.
+    irradiance : array_like of shape (N, S)
+        Source irradiances (≥ 0) in units of the direct solar irradiance.
+
+    Returns
+    -------
+    estimate : ndarray of shape (N, 3)
+        ``normalise(x)``, unit, body frame (NaN rows where no diode is lit).
+    currents : ndarray of shape (N, K)
+        ``I_k = Σ_s E_s max(0, n_k·d_s)`` (diode current per unit responsivity and area).
+    """
+    Nk = np.asarray(normals_b, dtype=np.float64)
+    d = np.asarray(directions_b, dtype=np.float64)
+    E = np.asarray(irradiance, dtype=np.float64)
+    cosk = np.maximum(np.einsum("kj,nsj->nsk", Nk, d), 0.0)
+    current = np.einsum("ns,nsk->nk", E, cosk)
+    lit = current > 0.0
+    A = np.einsum("nk,ki,kj->nij", lit.astype(np.float64), Nk, Nk)
+    rhs = np.einsum("nk,kj->nj", current, Nk)
+    x = np.einsum("nij,nj->ni", np.linalg.pinv(A), rhs)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        est = x / np.linalg.norm(x, axis=1, keepdims=True)
+    return est, current
 
 
 @njit(cache=True)

@@ -184,7 +184,7 @@ def _albedo_params(scenario: Scenario) -> tuple:
     """The albedo entries of the ``sens`` tuple: ``(on, albedo, diode normals (K, 3), solve (3, K), R_E, n_rings,
     n_azimuth)`` (:mod:`testbed.sensors`, ``environment.albedo`` and ``sensors.coarse_sun_head``)."""
     cfg, head = scenario.environment.albedo, scenario.sensors.coarse_sun_head
-    normals, solve = photodiode_head(scenario.sensors.coarse_sun.boresight_b, head.n_diodes, head.tilt_deg)
+    normals, solve = photodiode_head(scenario.sensors.coarse_sun.boresight_b, head)
     return (bool(cfg.enabled), float(cfg.albedo), normals, solve, float(R_EARTH_M), int(cfg.n_rings),
             int(cfg.n_azimuth))
 

@@ -135,11 +135,17 @@ def test_albedo_constants_and_bad_input():
 
 def test_photodiode_head_solve_recovers_a_direction():
     s = Scenario().sensors
-    normals, solve = photodiode_head(s.coarse_sun.boresight_b, s.coarse_sun_head.n_diodes, s.coarse_sun_head.tilt_deg)
+    normals, solve = photodiode_head(s.coarse_sun.boresight_b, s.coarse_sun_head)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, rtol=1e-15)
     np.testing.assert_allclose(solve @ normals, np.eye(3), atol=1e-14)
     b = np.asarray(s.coarse_sun.boresight_b) / np.linalg.norm(s.coarse_sun.boresight_b)
-    np.testing.assert_allclose(normals @ b, math.cos(math.radians(45.0)), rtol=1e-14)
+    # the preset head: the boresight diode, then 4 ring diodes tilted 45°
+    assert normals.shape == (5, 3)
+    np.testing.assert_allclose(normals[0], b, atol=1e-15)
+    np.testing.assert_allclose(normals[1:] @ b, math.cos(math.radians(45.0)), rtol=1e-14)
+    ring, _ = photodiode_head(s.coarse_sun.boresight_b,
+                              dataclasses.replace(s.coarse_sun_head, boresight_diode=False))
+    np.testing.assert_allclose(ring, normals[1:], atol=1e-15)
 
 
 def _albedo_scenario(albedo=0.3, duration_s=900.0):
@@ -157,13 +163,13 @@ def test_coarse_sensor_sees_sun_plus_albedo_through_its_diodes():
     off = simulate(s.replace(environment=Scenario().environment), env=env)
     sun, nadir = tel["sun_true_b"], tel["nadir_true_b"]
     cfg = s.sensors
-    normals, solve = photodiode_head(cfg.coarse_sun.boresight_b, 4, 45.0)
+    normals, solve = photodiode_head(cfg.coarse_sun.boresight_b, cfg.coarse_sun_head)
     face = mount_face_normal(cfg.coarse_sun.position_m, s.spacecraft.body_size_m)
     r = np.linalg.norm(env.r_i_m, axis=1)
     v = tel["valid_sun_coarse"]
     assert v.sum() > 100  # the sensor sees the sun on part of the run (slew from the initial attitude)
     expected = np.full((len(r), 3), np.nan)
-    cur, dv = np.empty(4), np.empty(3)
+    cur, dv = np.empty(len(normals)), np.empty(3)
     for k in np.flatnonzero(v):
         albedo_offset(nadir[k], sun[k], r[k], normals, solve, face, True, 0.3, R_EARTH_M, 24, 36, cur, dv)
         expected[k] = (sun[k] + dv) / np.linalg.norm(sun[k] + dv)

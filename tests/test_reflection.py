@@ -17,13 +17,13 @@ import anomalies as an
 from anomalies.reflection import (
     SUN_ANGULAR_RADIUS_RAD,
     coarse_diode_estimate,
-    diode_normals,
     fresnel_reflectance,
     graded_reflection,
     pinhole_centroid,
     reflection,
 )
-from testbed.scenario import Scenario, ScenarioError, loads
+from testbed.scenario import PhotodiodeHeadConfig, Scenario, ScenarioError, loads
+from testbed.sensors import photodiode_head
 
 S = Scenario()
 FINE, COARSE = S.sensors.fine_sun, S.sensors.coarse_sun
@@ -97,8 +97,10 @@ def test_two_spot_closed_forms():
 
 # ------------------------------------------------------------------------------------ cosine photodiodes
 def test_coarse_diode_solution_by_hand():
-    # boresight +z, 4 ring diodes canted 45° at azimuths 0, 90, 180, 270° from e1 = +x (e2 = +y)
-    N = diode_normals([0.0, 0.0, 1.0], 45.0)
+    # the preset head (sensors.coarse_sun_head) about boresight +z: the boresight diode, then 4 ring diodes
+    # tilted 45° (the ring starts at +y for this boresight: testbed.sensors.photodiode_head); reordered here
+    # to +x, +y, −x, −y so the hand computation below reads in that order
+    N = photodiode_head([0.0, 0.0, 1.0], PhotodiodeHeadConfig())[0][[0, 4, 1, 2, 3]]
     c = math.sqrt(0.5)
     np.testing.assert_allclose(N, [[0, 0, 1], [c, 0, c], [0, c, c], [-c, 0, c], [0, -c, c]], atol=EXACT)
     # direct sun on the boresight, a reflected spot of irradiance ρ along +x (90° off: only the +x diode sees it)
@@ -207,7 +209,6 @@ def test_graded_modes_of_the_anomaly_and_bad_parameters():
                        (dict(specular_reflectance=1.2), "reflection.specular_reflectance"),
                        (dict(refractive_index=0.8), "reflection.refractive_index"),
                        (dict(reflectance_scale=-1.0), "reflection.reflectance_scale"),
-                       (dict(diode_cant_deg=90.0), "reflection.diode_cant_deg"),
                        (dict(area_samples=0), "reflection.area_samples")):
         with pytest.raises(an.AnomalyError, match=field.replace(".", r"\.")):
             an.make("reflection", **bad)

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     t = tel[0.30]
     sun, nadir, ecl = t["sun_true_b"], t["nadir_true_b"], t["eclipse"]
     cs = s.sensors.coarse_sun
-    normals, _ = photodiode_head(cs.boresight_b, s.sensors.coarse_sun_head.n_diodes, s.sensors.coarse_sun_head.tilt_deg)
+    normals, _ = photodiode_head(cs.boresight_b, s.sensors.coarse_sun_head)
     face = mount_face_normal(cs.position_m, s.spacecraft.body_size_m)
     # the diodes' albedo currents over the orbit, in body axes (zenith = −nadir, r from the environment)
     r = np.linalg.norm(env.r_i_m, axis=1)
