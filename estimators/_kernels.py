@@ -654,6 +654,24 @@ def torque_qc(Jinv, torque_psd, attitude_psd):
 
 # --------------------------------------------------------------------------------- MEKF
 @_jit
+def add_tachometer_noise(Qd, Jinv, w, dt, tach_sigma):
+    """Add to ``Q_d`` (its leading 6×6 block, in place) the tachometer term of :func:`mekf_propagate_dynamics`:
+    ``σ_h² G Gᵀ`` with ``G = [−J⁻¹[ω̂×] dt²/2; −J⁻¹[ω̂×] dt]`` (nothing when ``tach_sigma`` is 0)."""
+    if tach_sigma > 0.0:
+        JW = _mm(Jinv, skew(w))
+        G = np.zeros((6, 3))
+        for i in range(3):
+            for j in range(3):
+                G[i, j] = -JW[i, j] * 0.5 * dt * dt
+                G[3 + i, j] = -JW[i, j] * dt
+        Qh = _mmT(G, G)
+        s2 = tach_sigma * tach_sigma
+        for i in range(6):
+            for j in range(6):
+                Qd[i, j] += s2 * Qh[i, j]
+
+
+@_jit
 def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                             torque_psd, attitude_psd, tau_c, tau_sigma, tach_sigma, A_oi0, A_oi1):
     """Dynamics-form MEKF time update over ``dt``: returns ``(q, x2, P)``.
@@ -697,18 +715,7 @@ def mekf_propagate_dynamics(q, x2, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg,
             Qc[6 + i, 6 + i] = 2.0 * tau_sigma * tau_sigma / tau_c
     Phi = taylor_phi(F, dt)
     Qd = discrete_q(F, Qc, dt)
-    if tach_sigma > 0.0:
-        JW = _mm(Jinv, skew(w))
-        G = np.zeros((6, 3))
-        for i in range(3):
-            for j in range(3):
-                G[i, j] = -JW[i, j] * 0.5 * dt * dt
-                G[3 + i, j] = -JW[i, j] * dt
-        Qh = _mmT(G, G)
-        s2 = tach_sigma * tach_sigma
-        for i in range(6):
-            for j in range(6):
-                Qd[i, j] += s2 * Qh[i, j]
+    add_tachometer_noise(Qd, Jinv, w, dt, tach_sigma)
     x2n = x2.copy()
     for j in range(3):
         x2n[j] = w1[j]

@@ -67,6 +67,11 @@ direction_residual = _K.direction_residual
 chol_solve = _K.chol_solve
 propagate_cov = _K.propagate_cov
 mekf_propagate_dynamics = _K.mekf_propagate_dynamics
+mekf_F = _K.mekf_F
+discrete_q = _K.discrete_q
+torque_qc = _K.torque_qc
+add_tachometer_noise = _K.add_tachometer_noise
+_symmetrize = _K._symmetrize
 mekf_propagate_gyro = _K.mekf_propagate_gyro
 torque_jacobians = _K.torque_jacobians
 _dcm = _K._dcm
@@ -139,11 +144,52 @@ def right_jacobian_inv(phi):
 
 # --------------------------------------------------------------------------------- RK4 tangent-linear model
 @_jit
+def _rate_jacobian_into(w, h, J, Jinv, M):
+    """``M = ∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` (3, 3) in place (the ``T_w`` of
+    :func:`estimators._kernels.torque_jacobians` times ``J⁻¹``, without its allocations)."""
+    H0 = J[0, 0] * w[0] + J[0, 1] * w[1] + J[0, 2] * w[2] + h[0]
+    H1 = J[1, 0] * w[0] + J[1, 1] * w[1] + J[1, 2] * w[2] + h[1]
+    H2 = J[2, 0] * w[0] + J[2, 1] * w[1] + J[2, 2] * w[2] + h[2]
+    T00 = -(-w[2] * J[1, 0] + w[1] * J[2, 0])
+    T01 = -H2 - (-w[2] * J[1, 1] + w[1] * J[2, 1])
+    T02 = H1 - (-w[2] * J[1, 2] + w[1] * J[2, 2])
+    T10 = H2 - (w[2] * J[0, 0] - w[0] * J[2, 0])
+    T11 = -(w[2] * J[0, 1] - w[0] * J[2, 1])
+    T12 = -H0 - (w[2] * J[0, 2] - w[0] * J[2, 2])
+    T20 = -H1 - (-w[1] * J[0, 0] + w[0] * J[1, 0])
+    T21 = H0 - (-w[1] * J[0, 1] + w[0] * J[1, 1])
+    T22 = -(-w[1] * J[0, 2] + w[0] * J[1, 2])
+    for i in range(3):
+        a, b, c = Jinv[i, 0], Jinv[i, 1], Jinv[i, 2]
+        M[i, 0] = a * T00 + b * T10 + c * T20
+        M[i, 1] = a * T01 + b * T11 + c * T21
+        M[i, 2] = a * T02 + b * T12 + c * T22
+
+
+@_jit
+def _tlm_stage(M, Dw, Dt, dkw_prev, dkt_prev, a, Jinv, dkw, dkt):
+    """One RK4 stage of the tangent-linear model in place: ``dkw = M (D_ω + a dkw_prev)``,
+    ``dkt = M (D_τ + a dkt_prev) + J⁻¹``."""
+    for i in range(3):
+        for j in range(3):
+            sw = 0.0
+            st = 0.0
+            for k in range(3):
+                sw += M[i, k] * (Dw[k, j] + a * dkw_prev[k, j])
+                st += M[i, k] * (Dt[k, j] + a * dkt_prev[k, j])
+            dkw[i, j] = sw
+            dkt[i, j] = st + Jinv[i, j]
+
+
+@_jit
 def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
     """:func:`estimators._kernels.rk4_omega` and its derivatives.
 
     Returns ``(ω, D_ω, D_τ)``: the rate after ``dt`` (3,), ``∂ω/∂ω₀`` (3, 3) and ``∂ω/∂τ`` (3, 3) for the
-    held torque ``τ``; stage by stage, ``∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` and ``∂ω̇/∂τ = J⁻¹``.
+    held torque ``τ``; stage by stage, ``∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` and ``∂ω̇/∂τ = J⁻¹``. The
+    rate stages are :func:`estimators._kernels.omega_dot`'s (the same values as ``rk4_omega``); the
+    derivatives are written into preallocated 3×3 buffers (a handful of allocations per call instead of
+    ~70: this runs twice per prediction and per linearisation).
     """
     hs = dt / substeps
     w = w0.copy()
@@ -151,62 +197,43 @@ def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
     Dt = np.zeros((3, 3))
     h = np.empty(3)
     wt = np.empty(3)
-    zero = np.zeros(3)
-    eye = np.eye(3)
+    M = np.empty((3, 3))
+    dk = np.zeros((8, 3, 3))  # dk1w, dk1t, …, dk4w, dk4t
+    Z = np.zeros((3, 3))
     for s in range(substeps):
         t0 = s * hs
         # stage 1
         for j in range(3):
             h[j] = h0[j] + N_w[j] * t0
         k1 = omega_dot(w, h, tau, J, Jinv)
-        M = _mm(Jinv, torque_jacobians(eye, w, h, zero, zero, 0.0, J)[2])
-        dk1w = _mm(M, Dw)
-        dk1t = _mm(M, Dt)
-        for i in range(3):
-            for j in range(3):
-                dk1t[i, j] += Jinv[i, j]
+        _rate_jacobian_into(w, h, J, Jinv, M)
+        _tlm_stage(M, Dw, Dt, Z, Z, 0.0, Jinv, dk[0], dk[1])
         # stage 2
         for j in range(3):
             wt[j] = w[j] + 0.5 * hs * k1[j]
             h[j] = h0[j] + N_w[j] * (t0 + 0.5 * hs)
         k2 = omega_dot(wt, h, tau, J, Jinv)
-        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
-        dw = Dw + 0.5 * hs * dk1w
-        dt_ = Dt + 0.5 * hs * dk1t
-        dk2w = _mm(M, dw)
-        dk2t = _mm(M, dt_)
-        for i in range(3):
-            for j in range(3):
-                dk2t[i, j] += Jinv[i, j]
+        _rate_jacobian_into(wt, h, J, Jinv, M)
+        _tlm_stage(M, Dw, Dt, dk[0], dk[1], 0.5 * hs, Jinv, dk[2], dk[3])
         # stage 3
         for j in range(3):
             wt[j] = w[j] + 0.5 * hs * k2[j]
         k3 = omega_dot(wt, h, tau, J, Jinv)
-        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
-        dw = Dw + 0.5 * hs * dk2w
-        dt_ = Dt + 0.5 * hs * dk2t
-        dk3w = _mm(M, dw)
-        dk3t = _mm(M, dt_)
-        for i in range(3):
-            for j in range(3):
-                dk3t[i, j] += Jinv[i, j]
+        _rate_jacobian_into(wt, h, J, Jinv, M)
+        _tlm_stage(M, Dw, Dt, dk[2], dk[3], 0.5 * hs, Jinv, dk[4], dk[5])
         # stage 4
         for j in range(3):
             wt[j] = w[j] + hs * k3[j]
             h[j] = h0[j] + N_w[j] * (t0 + hs)
         k4 = omega_dot(wt, h, tau, J, Jinv)
-        M = _mm(Jinv, torque_jacobians(eye, wt, h, zero, zero, 0.0, J)[2])
-        dw = Dw + hs * dk3w
-        dt_ = Dt + hs * dk3t
-        dk4w = _mm(M, dw)
-        dk4t = _mm(M, dt_)
-        for i in range(3):
-            for j in range(3):
-                dk4t[i, j] += Jinv[i, j]
+        _rate_jacobian_into(wt, h, J, Jinv, M)
+        _tlm_stage(M, Dw, Dt, dk[4], dk[5], hs, Jinv, dk[6], dk[7])
         for j in range(3):
             w[j] += hs / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        Dw = Dw + hs / 6.0 * (dk1w + 2.0 * dk2w + 2.0 * dk3w + dk4w)
-        Dt = Dt + hs / 6.0 * (dk1t + 2.0 * dk2t + 2.0 * dk3t + dk4t)
+        for i in range(3):
+            for j in range(3):
+                Dw[i, j] += hs / 6.0 * (dk[0, i, j] + 2.0 * dk[2, i, j] + 2.0 * dk[4, i, j] + dk[6, i, j])
+                Dt[i, j] += hs / 6.0 * (dk[1, i, j] + 2.0 * dk[3, i, j] + 2.0 * dk[5, i, j] + dk[7, i, j])
     return w, Dw, Dt
 
 
@@ -448,19 +475,31 @@ def gyro_factor(R1, b1, R2, b2, c):
 
 # --------------------------------------------------------------------------------- time update of a step
 @_jit
+def dynamics_qd(q, w, dt, J, Jinv, dipole_b, B_o, h0, n_gg, torque_psd, attitude_psd, tach_sigma):
+    """The MEKF's discrete process noise ``Q_d`` (6, 6) of the dynamics form over ``dt``, without its mean
+    propagation: :func:`estimators._kernels.mekf_propagate_dynamics` on a zero covariance computes exactly
+    ``sym(discrete_q(F, Q_c, dt) + Q_h)`` with ``F`` (:func:`estimators._kernels.mekf_F`) at the step start,
+    ``Q_c`` of :func:`estimators._kernels.torque_qc` and the tachometer term
+    (:func:`estimators._kernels.add_tachometer_noise`) — the same operations here (bit-identical; the mean
+    propagation it skips, two RK4 passes, is the factor's own :func:`dyn_predict`)."""
+    Qd = discrete_q(mekf_F(q, w, h0, dipole_b, B_o, n_gg, J, Jinv), torque_qc(Jinv, torque_psd, attitude_psd), dt)
+    add_tachometer_noise(Qd, Jinv, w, dt, tach_sigma)
+    _symmetrize(Qd)
+    return Qd
+
+
+@_jit
 def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
                     tach_sigma, A_oi0, A_oi1):
     """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c)``.
 
     The prediction and its Jacobian Φ from :func:`dyn_predict`; the process noise ``Q_d`` (6, 6) is the MEKF's
-    (:func:`estimators._kernels.mekf_propagate_dynamics` applied to a zero covariance: white torque noise,
-    white attitude noise and the tachometer term); ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations;
+    (:func:`dynamics_qd`: white torque noise, white attitude noise and the tachometer term); ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations;
     ``c`` the factor constants of :func:`dyn_constants`.
     """
     c = dyn_constants(dt, n_gg, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
     R_pred, w_pred, Phi = dyn_predict(_dcm(q).T.copy(), w, c, J, Jinv)
-    Qd = mekf_propagate_dynamics(q, w, np.zeros((6, 6)), dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
-                                 torque_psd, attitude_psd, 1.0, 0.0, tach_sigma, A_oi0, A_oi1)[2]
+    Qd = dynamics_qd(q, w, dt, J, Jinv, dipole_b, B_o, h0, n_gg, torque_psd, attitude_psd, tach_sigma)
     return _q_from_dcm(R_pred.T.copy()), w_pred, propagate_cov(P, Phi, Qd), Qd, c
 
 
