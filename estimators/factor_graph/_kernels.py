@@ -494,8 +494,8 @@ def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps
     """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c)``.
 
     The prediction and its Jacobian Φ from :func:`dyn_predict`; the process noise ``Q_d`` (6, 6) is the MEKF's
-    (:func:`dynamics_qd`: white torque noise, white attitude noise and the tachometer term); ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations;
-    ``c`` the factor constants of :func:`dyn_constants`.
+    (:func:`dynamics_qd`: white torque noise, white attitude noise and the tachometer term);
+    ``P⁻ = Φ P Φᵀ + Q_d`` for the predicted innovations; ``c`` the factor constants of :func:`dyn_constants`.
     """
     c = dyn_constants(dt, n_gg, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
     R_pred, w_pred, Phi = dyn_predict(_dcm(q).T.copy(), w, c, J, Jinv)
