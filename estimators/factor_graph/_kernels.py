@@ -491,7 +491,7 @@ def dynamics_qd(q, w, dt, J, Jinv, dipole_b, B_o, h0, n_gg, torque_psd, attitude
 @_jit
 def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
                     tach_sigma, A_oi0, A_oi1):
-    """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c)``.
+    """Everything the dynamics form needs to add a step: ``(q⁻, ω⁻, P⁻, Q_d, c, Φ)``.
 
     The prediction and its Jacobian Φ from :func:`dyn_predict`; the process noise ``Q_d`` (6, 6) is the MEKF's
     (:func:`dynamics_qd`: white torque noise, white attitude noise and the tachometer term);
@@ -500,29 +500,30 @@ def dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps
     c = dyn_constants(dt, n_gg, dipole_b, B_o, N_w, h0, substeps, A_oi0, A_oi1)
     R_pred, w_pred, Phi = dyn_predict(_dcm(q).T.copy(), w, c, J, Jinv)
     Qd = dynamics_qd(q, w, dt, J, Jinv, dipole_b, B_o, h0, n_gg, torque_psd, attitude_psd, tach_sigma)
-    return _q_from_dcm(R_pred.T.copy()), w_pred, propagate_cov(P, Phi, Qd), Qd, c
+    return _q_from_dcm(R_pred.T.copy()), w_pred, propagate_cov(P, Phi, Qd), Qd, c, Phi
 
 
 @_jit
 def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1):
-    """The gyro form's ``(q⁻, β⁻, P⁻, Q_d, c)``: prediction and Φ of :func:`gyro_predict`, Farrenkopf's ``Q_d``
+    """The gyro form's ``(q⁻, β⁻, P⁻, Q_d, c, Φ)``: prediction and Φ of :func:`gyro_predict`, Farrenkopf's ``Q_d``
     of :func:`estimators._kernels.mekf_propagate_gyro` (applied to a zero covariance)."""
     c = gyro_constants(dt, g_prev, g_now, A_oi0, A_oi1)
     R_pred, b_pred, Phi = gyro_predict(_dcm(q).T.copy(), beta, c)
     Qd = mekf_propagate_gyro(q, beta, np.zeros((6, 6)), dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)[1]
-    return _q_from_dcm(R_pred.T.copy()), b_pred, propagate_cov(P, Phi, Qd), Qd, c
+    return _q_from_dcm(R_pred.T.copy()), b_pred, propagate_cov(P, Phi, Qd), Qd, c, Phi
 
 
 # --------------------------------------------------------------------------------- one call per step
 # Layout of the output buffer of :func:`dyn_step_predict` / :func:`gyro_step_predict` (shape (STEP_OUT,)):
-#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1)]
+#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1), Φ (36)]
 # (one preallocated buffer instead of returned arrays: numba boxes each returned array at ~1 µs)
 STEP_Q, STEP_X, STEP_P, STEP_QD, STEP_C, STEP_W, STEP_OK = 0, 4, 7, 43, 79, 103, 139
-STEP_OUT = 140
+STEP_PHI = 140
+STEP_OUT = 176
 
 
 @_jit
-def _write_step(out, q_pred, x_pred, P_pred, Qd, c):
+def _write_step(out, q_pred, x_pred, P_pred, Qd, c, Phi):
     for j in range(4):
         out[STEP_Q + j] = q_pred[j]
     for j in range(3):
@@ -531,6 +532,7 @@ def _write_step(out, q_pred, x_pred, P_pred, Qd, c):
         for j in range(6):
             out[STEP_P + 6 * i + j] = P_pred[i, j]
             out[STEP_QD + 6 * i + j] = Qd[i, j]
+            out[STEP_PHI + 6 * i + j] = Phi[i, j]
     for j in range(c.shape[0]):
         out[STEP_C + j] = c[j]
     W, _, ok = process_whitening(Qd)
@@ -545,12 +547,12 @@ def dyn_step_predict(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substep
                      tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H, out):
     """:func:`dyn_time_update`, the whitening of its ``Q_d`` (:func:`process_whitening`) and
     :func:`predicted_innovations` of the step's ``n`` direction measurements against that prediction, in one
-    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok)`` into ``out`` (layout
+    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok, Φ)`` into ``out`` (layout
     ``STEP_*``) and the innovations into ``innov, S3, nis, Y, H`` as :func:`predicted_innovations` does."""
-    q_pred, w_pred, P_pred, Qd, c = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
+    q_pred, w_pred, P_pred, Qd, c, Phi = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                                                     torque_psd, attitude_psd, tach_sigma, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    _write_step(out, q_pred, w_pred, P_pred, Qd, c)
+    _write_step(out, q_pred, w_pred, P_pred, Qd, c, Phi)
 
 
 @_jit
@@ -558,9 +560,9 @@ def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_
                       nis, Y, H, out):
     """:func:`gyro_time_update`, the whitening and :func:`predicted_innovations` in one compiled call (as
     :func:`dyn_step_predict`)."""
-    q_pred, b_pred, P_pred, Qd, c = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
+    q_pred, b_pred, P_pred, Qd, c, Phi = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    _write_step(out, q_pred, b_pred, P_pred, Qd, c)
+    _write_step(out, q_pred, b_pred, P_pred, Qd, c, Phi)
 
 
 @_jit
@@ -728,6 +730,33 @@ def gyro_factor_whitened(R1, b1, R2, b2, c, W, e_out, H_out):
 
 
 # --------------------------------------------------------------------------------- joint prior
+@_jit
+def chain_predict(mode, R1, x1, cs, n, J, Jinv):
+    """The prediction over ``n`` consecutive steps and its Jacobian (keyframed window): the one-step map of
+    the form ``mode`` (0: :func:`dyn_predict`, 1: :func:`gyro_predict`) applied with the constants ``cs[i]``
+    of each step (``cs`` (≥ n, 24), row i the :func:`dyn_constants` / :func:`gyro_constants` of step i), and
+    ``Φ = Φ_n ⋯ Φ_1``. Returns ``(R_pred (3, 3), x_pred (3,), Phi (6, 6))``."""
+    R = R1.copy()
+    x = x1.copy()
+    Phi = np.eye(6)
+    for i in range(n):
+        if mode == 0:
+            R, x, Ph = dyn_predict(R, x, cs[i], J, Jinv)
+        else:
+            R, x, Ph = gyro_predict(R, x, cs[i])
+        Phi = _mm(Ph, Phi)
+    return R, x, Phi
+
+
+@_jit
+def chain_factor_whitened(mode, R1, x1, R2, x2, cs, n, J, Jinv, W, e_out, H_out):
+    """Whitened process residual across ``n`` steps (:func:`chain_predict`, then :func:`between_residual`),
+    into ``e_out`` (6,) and ``H_out`` (4, 6, 3), as :func:`dyn_factor_whitened`."""
+    R_pred, x_pred, Phi = chain_predict(mode, R1, x1, cs, n, J, Jinv)
+    e, H1, H2, H3, H4 = between_residual(R_pred, x_pred, R2, x2, Phi)
+    _whiten_into(W, e, H1, H2, H3, H4, e_out, H_out)
+
+
 @_jit
 def prior_factor(R, x, R0, x0):
     """Joint prior residual ``[Log(R₀ᵀ R), x − x₀]`` (6,) and Jacobians (two (6, 3)) w.r.t. ``(R, x)``."""

@@ -256,6 +256,14 @@ class FactorGraphEstimator(EstimatorBase):
     marginalize_every : int
         Marginalise the states older than ``t_k − lag_s`` every this many steps (iSAM2 solver; 1: every step,
         the window holds ``lag_s`` exactly; M > 1: up to M − 1 more states, and they leave in groups).
+    keyframe_s : float
+        Keyframed window (iSAM2, not GNC): a new graph state only every ``keyframe_s`` seconds (a step at
+        least ``keyframe_s`` after the last keyframe); the process factor between keyframes spans all the
+        steps between them (:func:`~estimators.factor_graph._kernels.chain_factor_whitened`, ``Q_d`` carried
+        through the steps), the measurements of the steps in between are attached to the last keyframe
+        through the predicted rotation from it, and those steps publish the prediction (one iSAM2 update per
+        keyframe). ``keyframe_s`` ≤ the step (default 1 s): the per-step graph. See docs/factor_graph.md
+        "Keyframed window".
     """
 
     def __init__(self, inertia_kg_m2: Any = None, lag_s: float = 20.0, solver: str = "isam2",
@@ -267,7 +275,7 @@ class FactorGraphEstimator(EstimatorBase):
                  model: str = "auto", gyro_sigma_rad_s: float = 1e-4, gyro_bias_walk_rad_s_sqrt_s: float = 1e-6,
                  gyro_bias_sigma0_rad_s: float = 1e-3 / math.sqrt(3.0), batch_max_iterations: int = 10,
                  smoothed_covariance: bool = False, covariance: str = "recursive",
-                 marginalize_every: int = 1) -> None:
+                 marginalize_every: int = 1, keyframe_s: float = 1.0) -> None:
         self.inertia_kg_m2 = inertia_kg_m2
         self.lag_s = lag_s
         self.solver = solver
@@ -291,6 +299,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.smoothed_covariance = smoothed_covariance
         self.covariance = covariance
         self.marginalize_every = marginalize_every
+        self.keyframe_s = keyframe_s
 
     # ------------------------------------------------------------------------------------------ config
     def _validate(self) -> None:
@@ -305,6 +314,9 @@ class FactorGraphEstimator(EstimatorBase):
             return float(v)
 
         positive("lag_s")
+        if positive("keyframe_s") > 1.0 and (self.solver != "isam2" or self.loss == "gnc"):
+            raise ValueError(f"keyframe_s: a keyframed window ({self.keyframe_s!r} s) needs solver='isam2' and a "
+                             f"loss other than 'gnc', got solver={self.solver!r}, loss={self.loss!r}")
         positive("relinearize_threshold")
         positive("wildfire_threshold", strict=False)
         for name in ("torque_psd_Nm2s", "attitude_psd_rad2_s", "tachometer_sigma_Nms", "gyro_sigma_rad_s",
@@ -397,6 +409,17 @@ class FactorGraphEstimator(EstimatorBase):
         self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
         self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
         self.n_marg_ = 0  # steps since the last marginalisation
+        # keyframed window: constants and Q_d of the steps since the newest (key) state, its published R and P,
+        # and the factors of the in-between measurements waiting for the next update
+        self.kf_cs_ = np.zeros((8, _fk.N_DYN_CONST))
+        self.kf_n_ = 0
+        self.kf_Q_ = np.zeros((6, 6))
+        self.key_R_ = np.eye(3)
+        self.key_A_oi_ = np.eye(3)
+        self.key_P_ = self.P_.copy()
+        self.pending_: list[Any] = []
+        self.pending_first_row_ = -1
+        self.exact_now_ = False
 
     def _start(self, meas: Measurements) -> None:
         has_gyro = meas.gyro_rad_s is not None
@@ -448,6 +471,15 @@ class FactorGraphEstimator(EstimatorBase):
                                   self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_, out)
             c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_GYRO_CONST].copy()
         v = self.step_views_
+        if self.keyframe_s <= dt + 1e-9:  # every step a state: the per-step graph
+            return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
+        if self.kf_n_ == self.kf_cs_.shape[0]:
+            self.kf_cs_ = np.vstack([self.kf_cs_, np.zeros_like(self.kf_cs_)])
+        self.kf_cs_[self.kf_n_, :c.shape[0]] = c
+        Phi = out[_fk.STEP_PHI:_fk.STEP_PHI + 36].reshape((6, 6))
+        Qk = Phi @ self.kf_Q_ @ Phi.T + v[3]  # Q_d from the key state to this step (kf_Q_ = 0 after a keyframe)
+        self.kf_Q_ = 0.5 * (Qk + Qk.T)
+        self.kf_n_ += 1
         return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
 
     def _innovations(self, q: np.ndarray, P: np.ndarray, n: int) -> None:
@@ -463,7 +495,7 @@ class FactorGraphEstimator(EstimatorBase):
         ``(R_ob (gtsam.Rot3), x, P)`` of the newest state; the states leaving go to ``smoothed``."""
         sm = self.smoother_
         rows = self.rows_
-        exact = self.covariance == "isam2" or self.exact_next_
+        exact = self.covariance == "isam2" or self.exact_next_ or self.exact_now_
         self.n_marg_ += 1
         leaving: list[_State] = []
         if self.n_marg_ >= self.marginalize_every:
@@ -588,6 +620,84 @@ class FactorGraphEstimator(EstimatorBase):
                 return e_out
 
         return gtsam.CustomFactor(_UNIT6, [kx0, kv0, kx1, kv1], error)
+
+    def _chain_factor(self, prev: _State, new: _State) -> gtsam.CustomFactor:
+        """The process factor of a keyframed window across the ``kf_n_`` steps from ``prev`` to ``new``
+        (:func:`_kernels.chain_factor_whitened`: the one-step maps chained with each step's constants, whitened
+        by the ``Q_d`` carried through the steps, ``kf_Q_``)."""
+        kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
+        J, Jinv, mode = self.J_, self.Jinv_, int(self.mode_)
+        n = self.kf_n_
+        cs = self.kf_cs_[:n].copy()
+        W, _, ok = _fk.process_whitening(self.kf_Q_)
+        nm = _UNIT6
+        if not ok:  # a variance not > 0: GTSAM's (constrained) model on the unwhitened residual
+            W = _EYE6
+            nm = gtsam.noiseModel.Gaussian.Covariance(self.kf_Q_.copy())
+        e_out = np.empty(6)
+        H_out = np.empty((4, 6, 3))
+        fac = _fk.chain_factor_whitened
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            fac(mode, v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), cs, n, J,
+                Jinv, W, e_out, H_out)
+            if H is not None:
+                H[0] = H_out[0]
+                H[1] = H_out[1]
+                H[2] = H_out[2]
+                H[3] = H_out[3]
+            return e_out
+
+        return gtsam.CustomFactor(nm, [kx0, kv0, kx1, kv1], error)
+
+    def _between_rows(self, key: _State, used: list, n: int, star_q: np.ndarray | None, star_sigma: float,
+                      q_pred: np.ndarray, A_oi: np.ndarray, t: float) -> None:
+        """Measurement rows of an in-between step of a keyframed window, attached to the key state ``key``.
+
+        The step's attitude is the prediction from the key, ``R_j = C R_key E`` with the ORC change
+        ``C = A_oi,j A_oi,keyᵀ`` and ``E = R_keyᵀ Cᵀ R_j⁻`` frozen at the published key estimate and the
+        prediction (the rotation integrated from the key's rate, or the gyro). A direction row becomes
+        ``MagFactor1`` on the key with direction ``Cᵀ v_o`` and measurement ``E v_b`` (error
+        ``E (R_jᵀ v_o − v_b)``: the same norm, so the same robust weight); the star tracker a ``PriorFactorRot3``
+        of ``Cᵀ R_m Eᵀ``. σ² grows by ``(tr Q_θθ + τ² tr P_xx)/3``: the process noise from the key (``kf_Q_``)
+        and the key's rate (or bias) uncertainty over ``τ = t − t_key``, which the frozen ``E`` leaves out."""
+        rows = self.rows_
+        R_pred = _tk.dcm_from_quat(q_pred).T
+        C = A_oi @ self.key_A_oi_.T
+        E = self.key_R_.T @ C.T @ R_pred
+        tau = t - key.t
+        Q, Pk = self.kf_Q_, self.key_P_
+        infl = (Q[0, 0] + Q[1, 1] + Q[2, 2] + tau * tau * (Pk[3, 3] + Pk[4, 4] + Pk[5, 5])) / 3.0
+        if not self.pending_:
+            self.pending_first_row_ = rows.tail
+        for i in range(n):
+            nm, v_b, v_o, s = used[i]
+            j = rows.append(key.k, nm, 2, math.sqrt(s * s + infl), 1.0, vb=E @ v_b, vo=C.T @ v_o)
+            self.pending_.append(self._row_factor(j, key.kx, cache=False))
+        if star_q is not None:
+            Rm = C.T @ _tk.dcm_from_quat(star_q).T @ E.T
+            j = rows.append(key.k, "star", 3, math.sqrt(star_sigma**2 + infl), 1.0, Rm=Rm)
+            self.pending_.append(self._row_factor(j, key.kx, cache=False))
+
+    def _publish_between(self, key: _State, meas: Measurements, n_gg: float, A_oi: np.ndarray, g_now: np.ndarray,
+                         q_pred: np.ndarray, x_pred: np.ndarray, P_pred: np.ndarray, first_row: int,
+                         rejected: list, innovations: dict, S: dict, nis: dict) -> Estimate:
+        """The estimate of an in-between step of a keyframed window: the prediction (no update)."""
+        self.q_ = q_pred.copy()
+        self.x_ = x_pred.copy()
+        self.P_ = P_pred.copy()
+        self.t_ = float(meas.t_s)
+        self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
+        self.n_gg_ = n_gg
+        self.A_oi_ = A_oi
+        self.g_prev_ = g_now
+        weights = self._weights(first_row, self.key_R_) if self.robust_ else {}
+        extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics",
+                                 "keyframe": False}
+        if self.mode_ == 1:
+            extra["gyro_bias_rad_s"] = self.x_.copy()
+        omega = self.x_.copy() if self.mode_ == 0 else g_now - self.x_
+        return Estimate(self.q_.copy(), omega, self._common_P(self.P_), innovations, S, nis, weights, extra)
 
     def _process_factor_gtsam_noise(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray
                                     ) -> gtsam.CustomFactor:
@@ -717,22 +827,31 @@ class FactorGraphEstimator(EstimatorBase):
             else:
                 q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
                 self._innovations(q_pred, P_pred, n)
+            # keyframed window: a step less than keyframe_s after the newest state is an in-between step
+            new_state = first or t - self.newest_.t >= float(self.keyframe_s) - 1e-9
+        else:  # a second measurement epoch at the same time: the same state
+            q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
+            self._innovations(q_pred, P_pred, n)
+        between = not new_state and self.kf_n_ > 0  # attach the measurements to the key through the prediction
+        if new_state:
             st = _State(int(k), t, _symbol("x", k), _symbol("w" if self.mode_ == 0 else "b", k),
                         g_now if self.mode_ == 1 else None)
             if first:
                 graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
-            else:
+            elif self.kf_n_ <= 1:
                 graph.add(self._process_factor(self.newest_, st, Qd, c, W, ok))
+            else:
+                graph.add(self._chain_factor(self.newest_, st))
+            for f in self.pending_:
+                graph.add(f)
             values.insert(st.kx, rot3=_R_of_q(q_pred))  # by keyword: pybind11 skips the other overloads
             values.insert(st.kv, vector=np.ascontiguousarray(x_pred))
             stamps[st.kx] = t
             stamps[st.kv] = t
             self.window_.append(st)
             self.newest_ = st
-        else:  # a second measurement epoch at the same time: the same state
+        else:
             st = self.newest_
-            q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
-            self._innovations(q_pred, P_pred, n)
         names = [u[0] for u in used]
         innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
         S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
@@ -751,8 +870,10 @@ class FactorGraphEstimator(EstimatorBase):
             else None
         rows = self.rows_
         first_row = rows.tail
-        meas_graph = gtsam.NonlinearFactorGraph() if isam else None  # the step's measurement factors alone
-        for i in range(n):
+        if between:
+            self._between_rows(st, used, n, star_q, star_sigma, q_pred, A_oi, t)
+        meas_graph = gtsam.NonlinearFactorGraph() if isam and not between else None  # the step's own factors
+        for i in range(0 if between else n):
             nm, v_b, v_o, s = used[i]
             w = 1.0 if w_new is None else float(w_new[i])
             j = rows.append(st.k, nm, 2, s, w, vb=v_b, vo=v_o)
@@ -761,7 +882,7 @@ class FactorGraphEstimator(EstimatorBase):
                 graph.add(f)
                 if isam:
                     meas_graph.add(f)
-        if star_q is not None:
+        if star_q is not None and not between:
             w = 1.0 if w_new is None else float(w_new[n])
             j = rows.append(st.k, "star", 3, star_sigma, w, Rm=_tk.dcm_from_quat(star_q).T.copy())
             if w >= W_MIN:
@@ -769,13 +890,29 @@ class FactorGraphEstimator(EstimatorBase):
                 graph.add(f)
                 if isam:
                     meas_graph.add(f)
+        if between:  # no update: publish the prediction (the measurements enter at the next keyframe)
+            return self._publish_between(st, meas, n_gg, A_oi, g_now, q_pred, x_pred, P_pred, first_row,
+                                         rejected, innovations, S, nis)
         # ---------------------------------------------------------------- update
         cutoff = t - float(self.lag_s)
         smoothed: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]] = []
         sm = self.smoother_
         if isam:
-            R_k, x_k, P_k = self._update_isam2(graph, values, meas_graph, st, new_state, first_row, cutoff,
+            slot_row = first_row
+            if self.pending_ or self.kf_n_ > 1:  # the in-between rows are in the graph after the process factor
+                slot_row = self.pending_first_row_ if self.pending_ else first_row
+                self.exact_now_ = True  # no marginal recursion across a keyframe
+            R_k, x_k, P_k = self._update_isam2(graph, values, meas_graph, st, new_state, slot_row, cutoff,
                                                smoothed)
+            if self.exact_now_:
+                self.pending_ = []
+                self.pending_first_row_ = -1
+                self.kf_n_ = 0
+                self.kf_Q_ = np.zeros((6, 6))
+                self.exact_now_ = False
+            elif self.kf_n_:
+                self.kf_n_ = 0
+                self.kf_Q_ = np.zeros((6, 6))
         else:
             while self.window_ and self.window_[0].t < cutoff:
                 smoothed.append(self._smoothed(self.window_.popleft()))
@@ -787,6 +924,9 @@ class FactorGraphEstimator(EstimatorBase):
         self.q_ = _q_of_R(R_k)
         self.x_ = np.ascontiguousarray(x_k)
         self.P_ = P_k
+        self.key_R_ = R_k.matrix()
+        self.key_P_ = P_k
+        self.key_A_oi_ = A_oi
         self.t_ = t
         self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
         self.n_gg_ = n_gg
@@ -806,11 +946,12 @@ class FactorGraphEstimator(EstimatorBase):
                         weights, extra)
 
     # ------------------------------------------------------------------------------------------ factors
-    def _row_factor(self, i: int, kx: int) -> Any:
+    def _row_factor(self, i: int, kx: int, cache: bool = True) -> Any:
         """The GTSAM factor of measurement row ``i`` on the attitude key ``kx``: a direction row as
         ``MagFactor1`` (error ``R_obᵀ v_o − v_b``, the chordal residual, which grows up to 180° where
         ``AttitudeFactorRot3``'s tangent error returns to zero), or the star tracker's ``PriorFactorRot3``;
-        GNC rows with σ/√w."""
+        GNC rows with σ/√w; ``cache`` False: a new noise model (the in-between rows of a keyframed window, each
+        with its own σ)."""
         rows = self.rows_
         dof = int(rows.dof[i])
         s = float(rows.sig[i])
@@ -818,13 +959,18 @@ class FactorGraphEstimator(EstimatorBase):
             # chordal error R_obᵀ v_o − v_b (3 rows, full sphere): docs/factor_graph.md "Direction factor"
             if self.gnc_:
                 nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(rows.w[i]))
+            elif not cache:
+                nm = direction_noise_model(s, self.mest_[2])
             else:
                 nm = self.noise_.get((s, "direction"))
                 if nm is None:
                     nm = direction_noise_model(s, self.mest_[2])
                     self.noise_[(s, "direction")] = nm
             return gtsam.MagFactor1(kx, rows.vb[i], 1.0, gtsam.Unit3(rows.vo[i]), _ZERO3, nm)
-        nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i])) if self.gnc_ else self._noise(s, dof)
+        if self.gnc_:
+            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i]))
+        else:
+            nm = self._noise(s, dof) if cache else noise_model(s, dof, self.mest_[dof])
         return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
 
     def _weights(self, first_row: int, R: np.ndarray) -> dict[str, float]:
