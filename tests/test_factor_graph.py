@@ -596,3 +596,56 @@ def test_newest_marginal_kernel_against_dense_elimination():
     info[6:, 6:] = B.T @ Qi @ B + Lam
     dense = np.linalg.inv(info)[6:, 6:]
     assert np.allclose(P, dense, rtol=1e-10, atol=1e-10 * np.abs(dense).max())
+
+
+# ----------------------------------------------------------------------------------- keyframed window
+def test_keyframe_of_one_step_is_the_per_step_graph(spikes_tel):
+    """``keyframe_s`` ≤ the 1 s step makes every step a state: the outputs equal the per-step graph's
+    exactly (the same code path; Huber on 30° spikes exercises robust weights and relinearisations)."""
+    ref = run(spikes_tel, FactorGraphEstimator(loss="huber"), np.random.default_rng(4))
+    for kf in (1.0, 0.5):
+        h = run(spikes_tel, FactorGraphEstimator(loss="huber", keyframe_s=kf), np.random.default_rng(4))
+        assert np.array_equal(h.q_bo, ref.q_bo) and np.array_equal(h.P, ref.P), kf
+        for nm, v in ref.nis.items():
+            assert np.array_equal(h.nis[nm], v, equal_nan=True), (kf, nm)
+            assert np.array_equal(h.weights[nm], ref.weights[nm], equal_nan=True), (kf, nm)
+
+
+def _gyro_star_tel(duration_s):
+    s = Scenario()
+    return simulate(scenario(duration_s, star_tracker=dataclasses.replace(s.sensors.star_tracker, enabled=True),
+                             gyro=dataclasses.replace(s.sensors.gyro, enabled=True)))
+
+
+@pytest.mark.parametrize("case", ["dynamics-l2", "dynamics-huber", "gyro-star-huber"])
+def test_keyframed_window_stays_within_its_information_bound(case, nominal_tel):
+    """A keyframed window (5 s and 10 s) against the per-step graph on a nominal run.
+
+    Bound: the keyframed estimate uses a subset of the per-step graph's information (an in-between step
+    publishes the prediction from the key, ≤ keyframe − 1 s of measurements not yet used, and the
+    in-between directions enter with σ inflated by the transport error: process noise from the key — the
+    gyro's angle random walk σ_g² dt τ in the gyro form — plus τ² times the key's rate/bias variance, for τ up
+    to the keyframe length). For nested linear-Gaussian estimators the difference of the estimates has
+    covariance ``P_kf − P_step``, so its mean square is ``tr(P_kf,θθ − P_step,θθ)``; the RMS difference after
+    convergence must stay below 1.5× the root of its mean (the margin: a finite run of time-correlated errors
+    and the frozen transport's linearisation). The keyframed graph must also stay consistent
+    (mean e²/tr P_θθ of the attitude error within [0.5, 1.5], its expectation 1)."""
+    tel = _gyro_star_tel(400.0) if case.startswith("gyro") else nominal_tel
+    loss = "none" if case.endswith("l2") else "huber"
+    ref = run(tel, FactorGraphEstimator(loss=loss), np.random.default_rng(9))
+    trs = np.trace(ref.P[CONVERGED_S:, :3, :3], axis1=1, axis2=2)
+    for kf in (5.0, 10.0):
+        h = run(tel, FactorGraphEstimator(loss=loss, keyframe_s=kf), np.random.default_rng(9))
+        d = np.deg2rad(attitude_error_deg(ref.q_bo, h.q_bo))[CONVERGED_S:]
+        trk = np.trace(h.P[CONVERGED_S:, :3, :3], axis1=1, axis2=2)
+        assert np.mean(trk - trs) > 0.0, (case, kf)  # less information
+        assert np.sqrt(np.mean(d**2)) < 1.5 * np.sqrt(np.mean(trk - trs)), (case, kf)
+        e = np.deg2rad(attitude_error_deg(tel["q_bo"], h.q_bo))[CONVERGED_S:]
+        assert 0.5 < np.mean(e**2 / trk) < 1.5, (case, kf)
+
+
+def test_keyframe_bad_input():
+    for kw in ({"keyframe_s": 0.0}, {"keyframe_s": float("nan")}, {"keyframe_s": 5.0, "loss": "gnc"},
+               {"keyframe_s": 5.0, "solver": "batch"}):
+        with pytest.raises(ValueError, match="keyframe_s"):
+            FactorGraphEstimator(**kw).reset(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
