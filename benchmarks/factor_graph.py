@@ -43,6 +43,7 @@ HEADING = "## Factor graph"
 SKIP = 100  # steps of the initial convergence left out of the statistics
 LAGS = (10.0, 20.0, 30.0)
 TARGET_US = 250.0  # issue 16: iSAM2, lag 20 s, L2 and Huber
+KEYFRAMES = (5.0, 10.0)  # keyframed windows compared with the per-step graph (keyframe_s)
 
 
 def configurations(batch: bool = True) -> list[tuple[str, object]]:
@@ -55,6 +56,10 @@ def configurations(batch: bool = True) -> list[tuple[str, object]]:
         out.append((f"isam2 {name}, lag 20 s, marginalise every 5 steps",
                     FactorGraphEstimator(loss=loss, marginalize_every=5)))
     out.append(("isam2 L2, lag 20 s, iSAM2 marginal every step", FactorGraphEstimator(covariance="isam2")))
+    for loss in ("none", "huber"):
+        for kf in KEYFRAMES:
+            out.append((f"isam2 {'L2' if loss == 'none' else loss}, lag 20 s, keyframe {kf:.0f} s",
+                        FactorGraphEstimator(loss=loss, keyframe_s=kf)))
     if batch:
         for loss in ("none", "huber"):
             out.append((f"batch {'L2' if loss == 'none' else loss}, lag 20 s",
@@ -76,18 +81,27 @@ def bench(steps: int, batch: bool = True) -> tuple[list[dict[str, object]], int,
     for est in (FactorGraphEstimator(loss="gnc"), FactorGraphEstimator(loss="huber", marginalize_every=5), MEKF()):
         run(tel, est, np.random.default_rng(0), stop=30)  # numba / first-call warm-up
     rows = []
+    per_step: dict[str, np.ndarray] = {}  # per-step graph's q_bo by loss, for the keyframed rows
     for label, est in configurations(batch):
         mekf = float(np.median(run(tel, MEKF(), np.random.default_rng(1)).cpu_s[SKIP:]))
         h = run(tel, est, np.random.default_rng(1))
         cpu = h.cpu_s[SKIP:]
         err = attitude_error_deg(tel["q_bo"], h.q_bo)[SKIP:]
         med = float(np.median(cpu))
-        rows.append({"config": label, "median_us": med * 1e6, "p99_us": float(np.percentile(cpu, 99)) * 1e6,
-                     "realtime": tel.dt_s / med, "mekf_us": mekf * 1e6, "ratio": med / mekf,
-                     "rms_deg": float(np.sqrt(np.mean(err**2)))})
+        if label in ("isam2 L2, lag 20 s", "isam2 huber, lag 20 s"):
+            per_step[label.split(",")[0]] = h.q_bo
+        vs = float("nan")
+        if "keyframe" in label:
+            d = attitude_error_deg(per_step[label.split(",")[0]], h.q_bo)[SKIP:]
+            vs = float(np.sqrt(np.mean(d**2)))
+        rows.append({"config": label, "median_us": med * 1e6, "mean_us": float(np.mean(cpu)) * 1e6,
+                     "p99_us": float(np.percentile(cpu, 99)) * 1e6, "realtime": tel.dt_s / float(np.mean(cpu)),
+                     "mekf_us": mekf * 1e6, "ratio": med / mekf, "rms_deg": float(np.sqrt(np.mean(err**2))),
+                     "vs_step_deg": vs})
         r = rows[-1]
-        print(f"{label:50s} median {r['median_us']:8.1f} µs  p99 {r['p99_us']:8.1f} µs  ×{r['realtime']:7.0f} "
-              f"real time  {r['ratio']:5.1f}× MEKF ({r['mekf_us']:.1f} µs)  RMS {r['rms_deg']:.4f}°", flush=True)
+        print(f"{label:50s} median {r['median_us']:7.1f} µs  mean {r['mean_us']:7.1f} µs  p99 {r['p99_us']:7.1f} µs"
+              f"  ×{r['realtime']:6.0f} real time  {r['ratio']:5.1f}× MEKF ({r['mekf_us']:.1f} µs)  "
+              f"RMS {r['rms_deg']:.4f}°  vs per-step {r['vs_step_deg']:.4f}°", flush=True)
     return rows, tel.n_steps, (load0, os.getloadavg()[0])
 
 
@@ -101,13 +115,14 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
         "load; the MEKF runs right before each configuration, and the ratio to it is the figure to compare "
         "between runs.",
         "",
-        "| configuration | median [µs/step] | p99 [µs/step] | real-time factor | × MEKF (its median) | "
-        "RMS after 100 s [deg] |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| configuration | median [µs/step] | mean [µs/step] | p99 [µs/step] | real-time factor (mean) | "
+        "× MEKF (median; MEKF's median) | RMS after 100 s [deg] | RMS vs per-step graph [deg] |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['median_us']:.0f} | {r['p99_us']:.0f} | {r['realtime']:.0f} | "
-                     f"{r['ratio']:.1f} ({r['mekf_us']:.0f} µs) | {r['rms_deg']:.4f} |")
+        vs = "—" if np.isnan(r["vs_step_deg"]) else f"{r['vs_step_deg']:.4f}"
+        lines.append(f"| {r['config']} | {r['median_us']:.0f} | {r['mean_us']:.0f} | {r['p99_us']:.0f} | "
+                     f"{r['realtime']:.0f} | {r['ratio']:.1f} ({r['mekf_us']:.0f} µs) | {r['rms_deg']:.4f} | {vs} |")
     l2 = next(r for r in rows if r["config"] == "isam2 L2, lag 20 s")
     hu = next(r for r in rows if r["config"] == "isam2 huber, lag 20 s")
     verdict = "met" if max(l2["median_us"], hu["median_us"]) <= TARGET_US else "NOT met"

@@ -476,9 +476,8 @@ class FactorGraphEstimator(EstimatorBase):
         if self.kf_n_ == self.kf_cs_.shape[0]:
             self.kf_cs_ = np.vstack([self.kf_cs_, np.zeros_like(self.kf_cs_)])
         self.kf_cs_[self.kf_n_, :c.shape[0]] = c
-        Phi = out[_fk.STEP_PHI:_fk.STEP_PHI + 36].reshape((6, 6))
-        Qk = Phi @ self.kf_Q_ @ Phi.T + v[3]  # Q_d from the key state to this step (kf_Q_ = 0 after a keyframe)
-        self.kf_Q_ = 0.5 * (Qk + Qk.T)
+        # Q_d from the key state to this step, Φ Q Φᵀ + Q_d step by step (kf_Q_ = 0 after a keyframe)
+        self.kf_Q_ = _fk.propagate_cov(self.kf_Q_, out[_fk.STEP_PHI:_fk.STEP_PHI + 36].reshape((6, 6)), v[3])
         self.kf_n_ += 1
         return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
 
