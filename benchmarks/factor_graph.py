@@ -148,16 +148,65 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
     return "\n".join(lines)
 
 
+ISAM2_CALLS = ("update", "calculateEstimateRot3", "calculateEstimateVector", "marginalizeLeaves",
+               "jointMarginalCovariance", "getDelta", "getNewFactorsIndices")
+
+
+def _profiled_run(tel: Telemetry, est: FactorGraphEstimator) -> tuple[pstats.Stats, int]:
+    """cProfile of ``est.step`` alone (the replay harness left out) over a run of ``tel``."""
+    pr = cProfile.Profile()
+    orig = FactorGraphEstimator.step
+
+    def step(self: FactorGraphEstimator, k: int, meas: object, ctrl: object) -> object:
+        pr.enable()
+        try:
+            return orig(self, k, meas, ctrl)
+        finally:
+            pr.disable()
+
+    FactorGraphEstimator.step = step  # a class attribute: estimators.run steps a clone
+    try:
+        run(tel, est, np.random.default_rng(1))
+    finally:
+        FactorGraphEstimator.step = orig
+    return pstats.Stats(pr), tel.n_steps
+
+
+def breakdown(stats: pstats.Stats, n_steps: int) -> dict[str, float]:
+    """Internal time (µs per step, under the profiler) by group: iSAM2's own calls, the numba kernels, the
+    other GTSAM calls (factor, noise-model and value construction, the Jacobian hand-over of the process
+    factor's callback), and the Python of the estimator and its input checks."""
+    out = {"iSAM2": 0.0, "numba kernels": 0.0, "other GTSAM calls": 0.0, "Python": 0.0}
+    for (fname, _, func), (_, _, tt, _, _) in stats.stats.items():
+        if "gtsam" in func:
+            name = func.rsplit(".", 1)[-1].rstrip(">").split("'")[0].split(" ")[0]
+            group = "iSAM2" if name in ISAM2_CALLS else "other GTSAM calls"
+        elif fname.endswith("_kernels.py") or "numba" in fname or "dispatcher" in func:
+            group = "numba kernels"
+        else:
+            group = "Python"
+        out[group] += tt / n_steps * 1e6
+    return out
+
+
+def profile_text(steps: int) -> str:
+    """The measured profile of the per-step graph (iSAM2, L2, lag 20 s) as a sentence for the docs."""
+    tel = telemetry(min(steps, 600))
+    run(tel, FactorGraphEstimator(), np.random.default_rng(0), stop=30)
+    b = breakdown(*_profiled_run(tel, FactorGraphEstimator()))
+    total = sum(b.values())
+    parts = ", ".join(f"{k} {v:.0f} µs ({100.0 * v / total:.0f} %)" for k, v in b.items())
+    return (f"cProfile of `step` (iSAM2, L2, lag 20 s, {tel.n_steps} steps; internal time per step under the "
+            f"profiler, which inflates the Python share): {parts}, total {total:.0f} µs")
+
+
 def profile(steps: int) -> None:
     tel = telemetry(steps)
     run(tel, FactorGraphEstimator(), np.random.default_rng(0), stop=30)
-    pr = cProfile.Profile()
-    pr.enable()
-    h = run(tel, FactorGraphEstimator(), np.random.default_rng(1))
-    pr.disable()
-    print(f"iSAM2 L2 lag 20 s: median {np.median(h.cpu_s[SKIP:]) * 1e6:.0f} µs/step (without the profiler's "
-          "overhead: see the table); cProfile by internal time:")
-    pstats.Stats(pr).sort_stats("tottime").print_stats(30)
+    stats, n = _profiled_run(tel, FactorGraphEstimator())
+    print("iSAM2 L2 lag 20 s, cProfile of step by internal time (without the profiler's overhead: see the "
+          "table); groups (µs/step):", {k: round(v, 1) for k, v in breakdown(stats, n).items()})
+    stats.sort_stats("tottime").print_stats(30)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -34,6 +34,14 @@ quantities of the MEKF's first update, 2 dof per direction sensor); the robust w
 factor at the new estimate (robust losses only); in ``extra["smoothed"]`` the state that left the window at
 this step, ``(k_old, q_bo, ω_bi_b, P or None)``, with its last (smoothed) estimate.
 
+Keyframed window (``keyframe_s`` > the step; iSAM2, not GNC): a state only every ``keyframe_s`` seconds; the
+process factor between keyframes chains the one-step maps of the steps between them
+(:func:`~estimators.factor_graph._kernels.chain_factor_whitened`, whitened by ``Q_d`` carried through the
+steps); an in-between step's measurements become built-in factors on the key state through the rotation
+predicted from it (frozen at the key estimate, σ inflated by the process noise and the key's rate variance over
+the elapsed time), and the step publishes the prediction (one iSAM2 update per keyframe). docs/factor_graph.md,
+"Keyframed window".
+
 GNC (``loss="gnc"``): each step a graduated-non-convexity solve (GNC-GM or GNC-TLS, Yang et al. 2020) of the
 newest state's problem — the prediction (the window marginalised onto the newest state) as a known-inlier
 prior plus the step's measurements — gives the weights with which the new measurement factors enter the graph
