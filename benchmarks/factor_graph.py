@@ -5,11 +5,14 @@
 Replays the same telemetry (the thesis preset from its epoch, ``--steps`` seconds, reference loop) through
 :class:`estimators.factor_graph.FactorGraphEstimator`: iSAM2 with lags of 10, 20 and 30 s, L2 and Huber
 factors, marginalising every step and in groups of 5 steps (``marginalize_every=5``), the batch
-(Levenberg–Marquardt) smoother at 20 s (unless ``--no-batch``), and the other registered configurations at the
-default lag. The MEKF runs right before every configuration on the same telemetry, so each figure has its own
-MEKF reference measured under the same machine load. Per configuration: median and 99th percentile of the
-process CPU time of ``step`` over the steps after the first 100 (the initial convergence from the 5° error),
-the real-time factor ``dt / median``, the ratio of the median to the MEKF's, and the attitude RMS after 100 s.
+(Levenberg–Marquardt) smoother at 20 s (unless ``--no-batch``), keyframed windows of 5 and 10 s
+(``keyframe_s``, L2 and Huber), and the other registered configurations at the default lag. The MEKF runs
+right before every configuration on the same telemetry, so each figure has its own MEKF reference measured
+under the same machine load. Per configuration: median, mean (the throughput figure of a keyframed window, whose
+steps differ in cost) and 99th percentile of the process CPU time of ``step`` over the steps after the first
+100 (the initial convergence from the 5° error), the real-time factor ``dt / mean``, the ratio of the median to
+the MEKF's, the attitude RMS after 100 s and, for the keyframed rows, the RMS of their attitude's difference to
+the per-step graph's. A grouped cProfile of ``step`` (iSAM2, L2, lag 20 s) is summarised under the table.
 Writes the table into ``docs/benchmarks.md`` under the heading "## Factor graph" (every other section
 untouched). Target (issue 16): iSAM2, lag 20 s, L2 and Huber, median ≤ 250 µs per step.
 
@@ -105,7 +108,7 @@ def bench(steps: int, batch: bool = True) -> tuple[list[dict[str, object]], int,
     return rows, tel.n_steps, (load0, os.getloadavg()[0])
 
 
-def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]) -> str:
+def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float], profile: str) -> str:
     lines = [
         f"`python -m benchmarks.factor_graph --steps {n_steps}` — thesis preset, {n_steps} steps (1 s) from the "
         f"epoch (all in sunlight: the eclipse begins at 2882 s), reference loop; process CPU time of "
@@ -126,24 +129,27 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
     l2 = next(r for r in rows if r["config"] == "isam2 L2, lag 20 s")
     hu = next(r for r in rows if r["config"] == "isam2 huber, lag 20 s")
     verdict = "met" if max(l2["median_us"], hu["median_us"]) <= TARGET_US else "NOT met"
+    kf = [r for r in rows if "keyframe" in r["config"]]
+    kf_text = "; ".join(f"{r['config'].replace('isam2 ', '').replace(', lag 20 s', '')}: mean {r['mean_us']:.0f} µs "
+                        f"({r['mean_us'] / r['mekf_us']:.1f}× the MEKF's median), RMS {r['rms_deg']:.4f}°, "
+                        f"{r['vs_step_deg']:.4f}° RMS from the per-step graph" for r in kf)
     lines += [
         "",
         f"Target (issue 16): iSAM2, lag 20 s, L2 and Huber, median ≤ {TARGET_US:.0f} µs per step — {verdict} "
-        f"in this run (L2 {l2['median_us']:.0f} µs = {l2['ratio']:.1f}× the MEKF, Huber {hu['median_us']:.0f} µs "
-        f"= {hu['ratio']:.1f}×). Each step is one iSAM2 update (the new state's factors; the states older than "
-        "the lag are then marginalised with `marginalizeLeaves`), the estimate is read once per key, and the "
-        "newest state's 6×6 marginal is carried from step to step through the linearised factors (equal to "
-        "iSAM2's to round-off; iSAM2's own `jointMarginalCovariance` only after a possible relinearisation) — "
-        "see docs/factor_graph.md. The row \"iSAM2 marginal every step\" is the same graph asking iSAM2 for the "
-        "marginal every step. Where the time goes (iSAM2, L2, lag 20 s; process time around each call, one "
-        "instrumented run at a load average of ~9, measured once): iSAM2 itself ≈ 1/3 (the update ≈ 100 µs "
-        "without the process factor's callback, the back-substitution triggered by the first estimate read "
-        "≈ 15 µs, `marginalizeLeaves` ≈ 16 µs); the numba kernels ≈ 1/5 (prediction with innovations and "
-        "whitening ≈ 43 µs, the process factor's linearisation ≈ 25 µs, the marginal recursion ≈ 11 µs); the "
-        "measurement factors and their input checks ≈ 30 µs; the rest is Python bookkeeping (the "
-        "measurement information for the recursion, `linearize().hessian()`, ≈ 13 µs). Marginalising in groups "
-        "of 5 steps saves the `marginalizeLeaves` calls but the longer window costs about as much in the "
-        "update. `python -m benchmarks.factor_graph --profile` prints a cProfile.",
+        f"for the per-step graph in this run (L2 {l2['median_us']:.0f} µs = {l2['ratio']:.1f}× the MEKF, Huber "
+        f"{hu['median_us']:.0f} µs = {hu['ratio']:.1f}×). Each step is one iSAM2 update (the new state's "
+        "factors; the states older than the lag are then marginalised with `marginalizeLeaves`), the estimate "
+        "is read once per key, and the newest state's 6×6 marginal is carried from step to step through the "
+        "linearised factors (equal to iSAM2's to round-off; iSAM2's own `jointMarginalCovariance` only after a "
+        "possible relinearisation) — see docs/factor_graph.md. The row \"iSAM2 marginal every step\" is the "
+        "same graph asking iSAM2 for the marginal every step.",
+        "",
+        f"Keyframed window (`keyframe_s`, docs/factor_graph.md \"Keyframed window\"): {kf_text}. Its median is an "
+        "in-between step (prediction, innovations, the step's factors built and buffered); a keyframe step costs "
+        "one iSAM2 update with the buffered factors. The mean is the throughput figure; the RMS against the "
+        "per-step graph is that of the published attitudes over the same steps.",
+        "",
+        f"Where the time goes: {profile}. `python -m benchmarks.factor_graph --profile` prints the full cProfile.",
     ]
     return "\n".join(lines)
 
@@ -220,7 +226,7 @@ def main(argv: list[str] | None = None) -> None:
         profile(args.steps)
         return
     rows, n, load = bench(args.steps, batch=not args.no_batch)
-    body = table(rows, n, load)
+    body = table(rows, n, load, profile_text(args.steps))
     print()
     print(body)
     if not args.no_write:
