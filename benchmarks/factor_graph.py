@@ -28,6 +28,7 @@ import dataclasses
 import os
 import platform
 import pstats
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +131,7 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
     hu = next(r for r in rows if r["config"] == "isam2 huber, lag 20 s")
     verdict = "met" if max(l2["median_us"], hu["median_us"]) <= TARGET_US else "NOT met"
     kf = [r for r in rows if "keyframe" in r["config"]]
+    kf_l2 = next(r for r in kf if r["config"] == "isam2 L2, lag 20 s, keyframe 10 s")
     kf_text = "; ".join(f"{r['config'].replace('isam2 ', '').replace(', lag 20 s', '')}: mean {r['mean_us']:.0f} µs "
                         f"({r['mean_us'] / r['mekf_us']:.1f}× the MEKF's median), RMS {r['rms_deg']:.4f}°, "
                         f"{r['vs_step_deg']:.4f}° RMS from the per-step graph" for r in kf)
@@ -149,7 +151,16 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
         "one iSAM2 update with the buffered factors. The mean is the throughput figure; the RMS against the "
         "per-step graph is that of the published attitudes over the same steps.",
         "",
-        f"Where the time goes: {profile}. `python -m benchmarks.factor_graph --profile` prints the full cProfile.",
+        f"Where the time goes: {profile}. `python -m benchmarks.factor_graph --profile` prints the full cProfile. "
+        f"Without the profiler: an in-between step of a keyframed run does everything of a step except the iSAM2 "
+        f"update, the estimate reads, the marginal and the marginalisation, and costs {kf_l2['median_us']:.0f} µs "
+        f"(L2, keyframe 10 s, median), so those cost ≈ {l2['median_us'] - kf_l2['median_us']:.0f} µs of the "
+        f"per-step graph's {l2['median_us']:.0f} µs; the rest is ~60 calls of 1–5 µs each (measured in "
+        "isolation: `MagFactor1` 4.6 µs, `Unit3` 1.8 µs, a noise model 0.8–1.6 µs, a numpy 3×3 product 1.6–2.0 µs, "
+        "the prediction kernel 17 µs, the input checks of `estimators._base` ≈ 15 µs). Next step for the per-step "
+        "graph: one compiled kernel per step for the input checks, innovations, row bookkeeping and the "
+        "estimate's arrays, and the process factor as a C++ GTSAM factor instead of a `CustomFactor` callback; "
+        "the keyframed window is the configuration that reaches the target's throughput now.",
     ]
     return "\n".join(lines)
 
@@ -159,8 +170,9 @@ ISAM2_CALLS = ("update", "calculateEstimateRot3", "calculateEstimateVector", "ma
 
 
 def _profiled_run(tel: Telemetry, est: FactorGraphEstimator) -> tuple[pstats.Stats, int]:
-    """cProfile of ``est.step`` alone (the replay harness left out) over a run of ``tel``."""
-    pr = cProfile.Profile()
+    """cProfile of ``est.step`` alone (the replay harness left out) over a run of ``tel``, on the process CPU
+    clock (cProfile's default wall clock counts the time other jobs hold the CPU)."""
+    pr = cProfile.Profile(time.process_time)
     orig = FactorGraphEstimator.step
 
     def step(self: FactorGraphEstimator, k: int, meas: object, ctrl: object) -> object:
@@ -203,7 +215,8 @@ def profile_text(steps: int) -> str:
     total = sum(b.values())
     parts = ", ".join(f"{k} {v:.0f} µs ({100.0 * v / total:.0f} %)" for k, v in b.items())
     return (f"cProfile of `step` (iSAM2, L2, lag 20 s, {tel.n_steps} steps; internal time per step under the "
-            f"profiler, which inflates the Python share): {parts}, total {total:.0f} µs")
+            f"profiler's process-time clock, which inflates the Python share by its per-call overhead): {parts}, "
+            f"total {total:.0f} µs")
 
 
 def profile(steps: int) -> None:
