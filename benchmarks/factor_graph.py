@@ -132,6 +132,7 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
     verdict = "met" if max(l2["median_us"], hu["median_us"]) <= TARGET_US else "NOT met"
     kf = [r for r in rows if "keyframe" in r["config"]]
     kf_l2 = next(r for r in kf if r["config"] == "isam2 L2, lag 20 s, keyframe 10 s")
+    kf_met = [r["config"].replace("isam2 ", "").replace(", lag 20 s", "") for r in kf if r["mean_us"] <= TARGET_US]
     kf_text = "; ".join(f"{r['config'].replace('isam2 ', '').replace(', lag 20 s', '')}: mean {r['mean_us']:.0f} µs "
                         f"({r['mean_us'] / r['mekf_us']:.1f}× the MEKF's median), RMS {r['rms_deg']:.4f}°, "
                         f"{r['vs_step_deg']:.4f}° RMS from the per-step graph" for r in kf)
@@ -159,8 +160,9 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
         "isolation: `MagFactor1` 4.6 µs, `Unit3` 1.8 µs, a noise model 0.8–1.6 µs, a numpy 3×3 product 1.6–2.0 µs, "
         "the prediction kernel 17 µs, the input checks of `estimators._base` ≈ 15 µs). Next step for the per-step "
         "graph: one compiled kernel per step for the input checks, innovations, row bookkeeping and the "
-        "estimate's arrays, and the process factor as a C++ GTSAM factor instead of a `CustomFactor` callback; "
-        "the keyframed window is the configuration that reaches the target's throughput now.",
+        "estimate's arrays, and the process factor as a C++ GTSAM factor instead of a `CustomFactor` callback. "
+        f"The keyframed window reaches ≤ {TARGET_US:.0f} µs per step in mean CPU now in {len(kf_met)} of its "
+        f"{len(kf)} rows ({', '.join(kf_met) if kf_met else 'none'}).",
     ]
     return "\n".join(lines)
 
