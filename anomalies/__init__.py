@@ -5,6 +5,7 @@ build them from keyword parameters or a scenario's ``[[anomalies]]`` tables (unk
 rejected by name). See ``docs/anomalies.md``.
 """
 
+import testbed  # noqa: F401  (first: it points numba's compile cache at this source version)
 from anomalies.base import Anomaly, AnomalyError
 from anomalies.registry import ANOMALIES, from_scenario, from_spec, make
 

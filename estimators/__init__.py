@@ -44,6 +44,7 @@ import types
 from collections.abc import Callable
 from typing import Any
 
+import testbed  # noqa: F401  (first: it points numba's compile cache at this source version)
 from testbed.plugins import GROUPS, Registry, load_entry_points
 
 __all__ = [

@@ -15,6 +15,7 @@
 See ``docs/fdir.md``.
 """
 
+import testbed  # noqa: F401  (first: it points numba's compile cache at this source version)
 from fdir.features import FeatureExtractor, FeatureMismatchError, RunData, StepInputs
 from fdir.labels import step_labels
 from fdir.pipeline import FdirHistory, Pipeline, run
