@@ -86,10 +86,10 @@ def family_of_case(cell_or_specs: Any) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- models
-def _base_scenario(start_s: float) -> Scenario:
+def _base_scenario(start_s: float, base: Scenario | None = None) -> Scenario:
     from testbed.scenario import Scenario
 
-    base = Scenario()
+    base = Scenario() if base is None else base
     if start_s:
         from testbed.environment import start_time
 
@@ -101,7 +101,7 @@ def _base_scenario(start_s: float) -> Scenario:
 def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detectors: Sequence[str],
                  isolators: Sequence[str], seeds: Sequence[int] = (0,), n_orbits: float = 1.0,
                  duration_s: float | None = None, start_s: float = 0.0, max_rows: int = 20_000,
-                 n_jobs: int = 2) -> dict[str, Path]:
+                 n_jobs: int = 2, base: Scenario | None = None) -> dict[str, Path]:
     """Build (or reuse) the training database and fit the named components on each run subset.
 
     Parameters
@@ -121,11 +121,20 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         Training rows per model at most (class-stratified subsample).
     n_jobs : int
         Workers for the database build.
+    base : Scenario or None
+        The scenario the training runs vary (the study's loaded scenario). ``None``: the thesis scenario, as
+        before. A base with an enabled ``[dispersions]`` table is drawn per run in the **training** stream
+        (:func:`fdir.dataset.build`, :data:`testbed.dispersions.STREAMS`), so no training run shares its
+        geometry (epoch, orbit, orbit phase, anomaly onset) with a tuning or evaluation run; ``start_s`` must
+        then be 0 (a fixed start would undo the drawn epoch). The base's content hash is part of the model
+        cache key and names the database folder (``dataset-<hash>``), so a changed scenario never reuses
+        old runs or models.
 
     Returns
     -------
     dict
-        Tag -> path of the ``joblib`` file holding ``{"detector:<name>": model, "isolator:<name>": model}``.
+        Tag -> path of the ``joblib`` file holding ``{"detector:<name>": model, "isolator:<name>": model}`` and
+        ``"training_runs"``: the geometry of every run the models learned from (:func:`_training_runs`).
     """
     import joblib
 
@@ -134,7 +143,12 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
     from fdir.train import fit_component
 
     out_dir = Path(out_dir)
-    data_dir = out_dir / "dataset"
+    dispersed = base is not None and base.dispersions is not None and base.dispersions.enabled
+    if dispersed and start_s:
+        raise StudyError(f"start_s: {start_s:g} s with a dispersed base scenario; the start is drawn with the "
+                         "epoch and orbit phase (use 0)")
+    base_hash = base.content_hash() if base is not None else None
+    data_dir = out_dir / ("dataset" if base_hash is None else f"dataset-{base_hash[:10]}")
     wanted: set[str] | None = set()
     for names in subsets.values():
         if names is None:
@@ -147,7 +161,8 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
     for tag, names in subsets.items():
         key = json.dumps({"names": sorted(names) if names is not None else None, "det": list(detectors),
                           "iso": list(isolators), "seeds": list(seeds), "orbits": n_orbits, "dur": duration_s,
-                          "start": start_s, "rows": max_rows}, sort_keys=True)
+                          "start": start_s, "rows": max_rows, **({"base": base_hash} if base_hash else {})},
+                         sort_keys=True)
         import hashlib
 
         h = hashlib.sha256(key.encode()).hexdigest()[:10]
@@ -159,8 +174,9 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         return paths
     # the estimator-independent thesis features (raw vectors, DMD, LOF): any estimator can run them
     build(data_dir, seeds=seeds, n_orbits=n_orbits, names=names_arg, extractor=thesis_extractor(innovations=False),
-          base=_base_scenario(start_s), n_jobs=n_jobs, duration_s=duration_s)
+          base=(base_run := _base_scenario(start_s, base)), n_jobs=n_jobs, duration_s=duration_s)
     ds = load(data_dir, seeds=[10_000 + int(s) for s in seeds])
+    geometry = _training_runs(ds.manifest, base_run, n_orbits, duration_s)
     run_anom = {r["run_id"]: r["anomaly"] for r in ds.manifest["runs"]}
     frame_anom = ds.frame["run_id"].map(run_anom).to_numpy(dtype=object)
     for tag, names in todo.items():
@@ -169,7 +185,9 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         if not rows.any():
             raise StudyError(f"training subset {tag!r}: no runs of {sorted(allowed)} in the database")
         models: dict[str, Any] = {"extractor": ds.extractor, "names": sorted(allowed),
-                                  "n_rows": int(rows.sum()), "fit_s": {}}
+                                  "n_rows": int(rows.sum()), "fit_s": {},
+                                  "training_runs": [g for g in geometry
+                                                    if g["set"] == "fit" or g["anomaly"] in allowed]}
         for d in detectors:
             m, dt = fit_component("detector", d, ds, rows, "independent", max_rows, 0, n_jobs)
             models[f"detector:{d}"], models["fit_s"][f"detector:{d}"] = m, dt
@@ -181,6 +199,45 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         joblib.dump(models, tmp)
         tmp.replace(paths[tag])
     return paths
+
+
+def _training_runs(manifest: dict[str, Any], base: Scenario, n_orbits: float,
+                   duration_s: float | None) -> list[dict[str, Any]]:
+    """The geometry of every run of a training database: its scenario (TOML), TLE, start and anomaly onset.
+
+    The scenario of each run is drawn again by :func:`fdir.dataset.simulate_run`'s own rule and must hash to
+    the ``scenario_hash`` its telemetry recorded in the manifest (an error otherwise), so the record is the
+    scenario that was simulated. The feature-fit runs (nominal, seeds 20,000 + i: the DMD and LOF blocks learn
+    from them) are recorded too (``set = "fit"``, onset NaN), without a stored hash to check against.
+    """
+    from fdir.dataset import FIT_SEED_OFFSET, _scenario
+    from testbed.environment import start_time
+    from testbed.scenario import dumps
+
+    def scenario_of(seed: int) -> Scenario:
+        s = _scenario(base, seed, n_orbits)
+        if duration_s is not None:
+            s = s.replace(time=dataclasses.replace(s.time, n_orbits=None, duration_s=float(duration_s)))
+        return s
+
+    def record(s: Scenario, **kw: Any) -> dict[str, Any]:
+        jd, fr = start_time(s)
+        return {**kw, "scenario_hash": s.content_hash(), "tle_line1": s.orbit.tle_line1,
+                "tle_line2": s.orbit.tle_line2, "start_jd": jd + fr, "scenario_toml": dumps(s)}
+
+    out = []
+    for r in manifest["runs"]:
+        s = scenario_of(int(r["seed"]))
+        if s.content_hash() != r["scenario_hash"]:
+            raise StudyError(f"training run {r['run_id']}: its scenario does not reproduce the simulated one "
+                             f"(hash {s.content_hash()} against {r['scenario_hash']}); rebuild the database")
+        out.append(record(s, set="training", run_id=r["run_id"], seed=int(r["seed"]), anomaly=r["anomaly"],
+                          target=r["target"], onset_s=float(r["onset_s"]),
+                          duration_s=float("nan") if r["duration_s"] is None else float(r["duration_s"])))
+    for seed in manifest.get("fit_seeds", [FIT_SEED_OFFSET]):
+        out.append(record(scenario_of(int(seed)), set="fit", run_id=f"fit{seed}", seed=int(seed),
+                          anomaly="nominal", target="nominal", onset_s=float("nan"), duration_s=float("nan")))
+    return out
 
 
 _MODEL_CACHE: dict[str, dict[str, Any]] = {}
