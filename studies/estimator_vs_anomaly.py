@@ -114,6 +114,14 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
         s = metrics.summary(err, after)
         row["after_rms_deg"] = s["rms"]
         row["window_start_s"], row["window_end_s"] = win
+    # the anomaly's end (window end, or the last active step of an anomaly acting from the first step) and how
+    # long the run goes on after it: what time to recover and lock-out are judged on (after the study)
+    if active.any():
+        end_s = win[1] if win is not None else float(t[np.flatnonzero(active)[-1]]) + tel.dt_s
+        row["anomaly_end_s"] = float(end_s)
+        row["observed_after_s"] = float(t[-1] + tel.dt_s - end_s)
+    else:
+        row["anomaly_end_s"] = row["observed_after_s"] = float("nan")
     if series_dir is not None:
         save_series(series_dir, cell, pipeline, t, err, tel["eclipse"], active)
     return row
@@ -141,6 +149,12 @@ TABLES = [
     ("after_rms_deg", "Attitude error RMS after a windowed anomaly ends (deg)", 2),
     ("anees", "ANEES (1 = consistent; 6-dof NEES / 6)", 2),
     ("estimation_metric_mean_deg", "Thesis estimation metric, mean over the run (deg)", 2),
+    ("n_events", "Anomaly events per run after the burn-in (maximal runs of active steps; the per-event RMS "
+                 "above is over these)", 0),
+    ("time_to_recover_s", "Time to recover (s): from the anomaly's end until the error stays below 3× the "
+                          "pipeline's median nominal RMS for 60 s (inf: locked out)", 0),
+    ("under_two_vectors_fraction", "Share of steps after the burn-in with fewer than two independent measured "
+                                   "directions (telemetry: the same for every estimator)", 3),
     ("reinit_per_run", "Re-initialisations per run (lock-out / divergence monitor)", 0),
     ("locked_out_s", "Time locked out [s] (every robust weight below 0.1 while measurements are valid)", 0),
     ("cpu_us_per_step", "CPU per step, median (µs)", 0),
@@ -152,30 +166,69 @@ TABLES = [
 #: 2/2¹⁰ ≈ 0.002, so a family of m cells can reach p < 0.05 only if m ≤ 25 (11 cases: yes, when (nearly) every run
 #: agrees); ``--seeds 50`` is the publication setting.
 PAIRS = (("mekf-huber", "mekf"), ("fg-huber", "fg-l2"), ("fg-gnc", "fg-l2"), ("fg-l2", "mekf"))
-NOT_RECOVERED_FACTOR = 3.0  # a run is not recovered when its error after the anomaly stays above 3× nominal
+#: A run's lock-out is judged only when the run goes on at least this long after the anomaly's end (the burn-in:
+#: the time an estimator takes to converge from its initial error); an earlier end is censored (NaN, not counted).
+JUDGE_AFTER_S = BURN_IN_S
 
 
-def recovery_table(df: pd.DataFrame, cases: list[str], pipelines: list[str]) -> pd.DataFrame:
-    """Share of runs not recovered after a windowed anomaly: RMS after it above ``NOT_RECOVERED_FACTOR`` × the
-    same pipeline's median nominal RMS (DESIGN.md "Metrics", divergence and lock-out rates), ``k/n``."""
+def add_recovery(df: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """Add ``time_to_recover_s`` (:func:`studies._fdir_common.add_time_to_recover`: from the anomaly's end until
+    the error stays below 3× the pipeline's median nominal RMS for 60 s, read from the saved error series),
+    ``locked_out`` (1.0: the error never again stays below that threshold, i.e. time to recover = inf; 0.0:
+    recovered) and ``diverged_run`` (``diverged`` as 1.0 / 0.0).
+
+    A run that has not recovered but was observed less than :data:`JUDGE_AFTER_S` after the anomaly's end is
+    censored: its time to recover and lock-out are NaN; so is a run whose anomaly ended inside the burn-in (its
+    error is still the convergence from the initial error). Runs without an active anomaly step have NaN.
+    """
+    import pandas as pd
+
+    from studies import _fdir_common as fc
+
+    df = fc.add_time_to_recover(df, out)
+    ttr = df["time_to_recover_s"].astype(float)
+    obs = df["observed_after_s"].astype(float) if "observed_after_s" in df else pd.Series(np.nan, index=df.index)
+    end = df["anomaly_end_s"].astype(float) if "anomaly_end_s" in df else pd.Series(np.nan, index=df.index)
+    censored = (np.isinf(ttr) & ~(obs >= JUDGE_AFTER_S)) | (end < BURN_IN_S)
+    ttr = ttr.mask(censored)
+    df["time_to_recover_s"] = ttr
+    df["locked_out"] = np.where(ttr.isna(), np.nan, np.isinf(ttr).astype(float))
+    if "diverged" in df:
+        d = df["diverged"]
+        df["diverged_run"] = np.where(d.isna() | (df["status"] != "ok"), np.nan, d.astype(bool).astype(float))
+    return df
+
+
+def rate_table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str]) -> pd.DataFrame:
+    """Case × pipeline ``k/n (share)`` of a 0/1 column over the finished runs where it is defined (rows without
+    any judged run dropped)."""
     import pandas as pd
 
     ok = df[df["status"] == "ok"]
     out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
-    if "rms_deg" not in ok or ok.empty:
+    if column not in ok:
         return out.iloc[:0]
-    for p in pipelines:
-        nom = ok[(ok["case"] == "nominal") & (ok["pipeline"] == p)]["rms_deg"].astype(float)
-        ref = float(np.median(nom)) if len(nom) else float("nan")
-        for c in cases:
-            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
-            after = sel["after_rms_deg"].astype(float) if "after_rms_deg" in sel else pd.Series(dtype=float)
-            after = after.dropna()
-            if after.empty or not np.isfinite(ref):
-                out.loc[c, p] = "–"
-            else:
-                out.loc[c, p] = f"{int((after > NOT_RECOVERED_FACTOR * ref).sum())}/{len(after)}"
+    for c in cases:
+        for p in pipelines:
+            x = ok[(ok["case"] == c) & (ok["pipeline"] == p)][column].astype(float).dropna()
+            out.loc[c, p] = "–" if x.empty else f"{int(x.sum())}/{len(x)} ({x.mean():.2f})"
     return out.loc[[c for c in cases if (out.loc[c] != "–").any()]]
+
+
+def rates_frame(df: pd.DataFrame) -> pd.DataFrame:
+    """Per (case, pipeline): judged runs and the share of diverged and locked-out runs (``rates.csv``)."""
+    import pandas as pd
+
+    ok = df[df["status"] == "ok"]
+    rows = []
+    for (c, p), g in ok.groupby(["case", "pipeline"], sort=False):
+        r: dict[str, Any] = {"case": c, "pipeline": p}
+        for col, name in (("diverged_run", "diverged"), ("locked_out", "locked_out")):
+            x = g[col].astype(float).dropna() if col in g else pd.Series(dtype=float)
+            r[f"n_{name}"] = int(x.size)
+            r[f"{name}_share"] = float(x.mean()) if x.size else float("nan")
+        rows.append(r)
+    return pd.DataFrame(rows)
 
 
 def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], header: str,
@@ -185,10 +238,15 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
         if col not in df.columns:
             continue
         parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, pipelines, digits)))
-    rec = recovery_table(df, cases, pipelines)
-    if not rec.empty:
-        parts.append(f"\n### Runs not recovered after the anomaly (RMS after it > {NOT_RECOVERED_FACTOR:g}× the "
-                     "pipeline's median nominal RMS), k/n\n\n" + to_markdown(rec))
+    for col, title in (("diverged_run", "Divergence rate: runs whose error exceeds 30° for more than 60 s, or "
+                                        "non-finite (`testbed.metrics.diverged`)"),
+                       ("locked_out", "Lock-out rate: runs whose error after the anomaly never again stays below "
+                                      "3× the pipeline's median nominal RMS for 60 s (time to recover = inf; runs "
+                                      f"observed less than {JUDGE_AFTER_S:g} s after the anomaly's end, or whose "
+                                      "anomaly ended in the burn-in, are not judged)")):
+        rt = rate_table(df, col, cases, pipelines)
+        if not rt.empty:
+            parts.append(f"\n### {title}, k/n (share)\n\n" + to_markdown(rt))
     for a, b in pairs:
         parts.append(sc.paired_section(df, "rms_deg", cases, [(a, b)],
                                        f"Paired verdicts, RMS error after the burn-in: {a} − {b}"))
@@ -254,6 +312,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     df = run_study(cells, pipelines, simulate_cell, _Evaluate(args.out / "series"), args.out,
                    warm=sc.warm_up(cells, pipelines, simulate_cell, evaluate), **sc.runner_kwargs(args))
     wall = time.perf_counter() - t0
+    df = add_recovery(df, args.out)  # from the saved series: no replay
+    rates_frame(df).to_csv(args.out / "rates.csv", index=False)
     dispersed = base.dispersions is not None and base.dispersions.enabled
     what = ("dispersed runs (a seed draws the orbit, epoch, initial state, inertia, aerodynamics, sensor and actuator "
             "errors and the anomaly's onset, duration and size: docs/dispersions.md)" if dispersed
