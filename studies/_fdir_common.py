@@ -464,18 +464,20 @@ def add_time_to_recover(df: pd.DataFrame, out: Path) -> pd.DataFrame:
         return df
     ok = df["status"] == "ok"
     nominal = df[ok & (df["case"] == "nominal")].groupby("pipeline")["rms_deg"].median()
-    for i in df.index[ok]:
-        r = df.loc[i]
-        end = r.get("anomaly_end_s")
-        if r["case"] == "nominal" or r["pipeline"] not in nominal or not np.isfinite(end if end is not None
-                                                                                      else np.nan):
+    # column arrays, not row Series: a row of a wide frame costs milliseconds, and the main study has ~900
+    ends = (df["anomaly_end_s"].to_numpy(dtype=float) if "anomaly_end_s" in df
+            else np.full(len(df), np.nan))
+    cases, pipes, keys = (df[c].to_numpy() for c in ("case", "pipeline", "cell_key"))
+    ttr = np.full(len(df), np.nan)
+    for k in np.flatnonzero(ok.to_numpy()):
+        if cases[k] == "nominal" or pipes[k] not in nominal or not np.isfinite(ends[k]):
             continue
-        f = out / "series" / f"{r['cell_key']}__{r['pipeline']}.npz"
+        f = out / "series" / f"{keys[k]}__{pipes[k]}.npz"
         if not f.exists():
             continue
         d = np.load(f)
-        df.loc[i, "time_to_recover_s"] = metrics.time_to_recover_s(d["err_deg"], d["t_s"], float(end),
-                                                                   float(nominal[r["pipeline"]]))
+        ttr[k] = metrics.time_to_recover_s(d["err_deg"], d["t_s"], float(ends[k]), float(nominal[pipes[k]]))
+    df["time_to_recover_s"] = ttr
     return df
 
 
