@@ -283,6 +283,10 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     seeds, orbits = sc.sizes(args, DEFAULT_SEEDS, DEFAULT_ORBITS)
     sc.check_out(ap, args.out)
     base = sc.load_scenario(ap, args)
+    if base.dispersions is not None and base.dispersions.enabled and args.start_s:
+        # build_cells would fix every run's start at the preset's epoch + start_s and so undo the drawn epoch
+        ap.error(f"--start-s: {args.start_s:g} with the dispersed scenario {base.name!r}; its runs draw their epoch "
+                 "and orbit phase (use --scenario thesis for a fixed start)")
     sc.load_plugins(ap, args)  # before the names are checked: plug-ins add names
     import estimators
 

@@ -65,6 +65,7 @@ def test_resume_does_no_rework(result, monkeypatch):
     (["--anomalies", "glare"], "unknown anomalies"),
     (["--seeds", "0"], "--seeds"),
     (["--orbits", "-1"], "--orbits"),
+    (["--start-s", "4700"], "--start-s"),  # the dispersed default draws the start; a fixed one would undo it
 ])
 def test_bad_arguments_named(tmp_path, capsys, args, message):
     with pytest.raises(SystemExit):
