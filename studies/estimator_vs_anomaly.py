@@ -16,7 +16,8 @@ Cells are medians with a 95 % CI of the median over the n runs, with paired verd
 ``--scenario dispersed`` (the default) draws each seed's run from ``scenarios/dispersed.toml``; ``--scenario
 thesis`` reproduces the thesis preset with dispersions off. Written to ``--out``: ``tables.md`` (also printed),
 ``runs.csv`` and ``runs.parquet`` (one row per run, with the configuration, scenario hash, seed, versions and the
-drawn dispersions as ``disp_*`` columns), ``series/`` (the
+drawn dispersions as ``disp_*`` columns, and the time to recover and lock-out flag computed after the study from
+the series), ``rates.csv`` (per case and pipeline the share of diverged and of locked-out runs), ``series/`` (the
 error history of each run), ``figures/`` (error versus time per anomaly, eclipse shaded; a heat map of the main
 table). An interrupted study resumes where it stopped (``runs/`` holds one file per finished run).
 """
