@@ -67,7 +67,8 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
     anomaly onset, duration and size replace the middle-third window) and ``Cell.extra`` the drawn values.
 
     ``start_s`` moves the start of the runs that many seconds after the TLE epoch (e.g. 4700 s puts the
-    thesis orbit's sunrise, and with it the reflection, into a short run). ``table`` is the case table
+    thesis orbit's sunrise, and with it the reflection, into a short run); with a dispersed base, after each
+    run's drawn epoch. ``table`` is the case table
     (default :data:`CASES`).
     """
     from anomalies.registry import size_parameter
@@ -78,8 +79,9 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
 
     table = CASES if table is None else table
     base = base or Scenario()
-    start_jd = None
-    if start_s:
+    start_jd = base.time.start_jd
+    dispersed_base = base.dispersions is not None and base.dispersions.enabled
+    if start_s and not dispersed_base:
         jd, fr = start_time(base)
         start_jd = jd + fr + start_s / 86400.0
     base = base.replace(time=dataclasses.replace(base.time, n_orbits=orbits, duration_s=None, start_jd=start_jd))
@@ -101,6 +103,10 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
                 # the run's draw (testbed.dispersions): the same geometry for every case of a seed, so cases and
                 # pipelines compare on paired runs; the drawn values travel with the cell into its result rows
                 concrete, record = disperse(sc.replace(seed=seed), size_parameter)
+                if start_s:  # relative to the run's drawn epoch, not the preset's (which would undo the draw)
+                    jd, fr = start_time(concrete)
+                    concrete = concrete.replace(time=dataclasses.replace(
+                        concrete.time, start_jd=jd + fr + start_s / 86400.0))
                 cells.append(Cell(case, concrete, seed, extra=tuple(sorted(record.items()))))
             else:
                 cells.append(Cell(case, sc, seed))

@@ -15,7 +15,7 @@ from sgp4.api import Satrec
 
 from anomalies.registry import size_parameter
 from testbed import scenario as sc
-from testbed.dispersions import disperse, quantity_rng, shifted_tle
+from testbed.dispersions import disperse, dispersed, quantity_rng, shifted_tle
 from testbed.environment.orbit import parse_tle
 from testbed.scenario import AnomalySpec, DispersionsConfig, Scenario, ScenarioError
 
@@ -254,3 +254,21 @@ def test_estimators_are_given_the_onboard_inertia_not_the_truth():
                                                     onboard_inertia_kg_m2=base.spacecraft.inertia_kg_m2))
     hist = estimators.run(simulate(s), estimators.make("mekf"), rng=np.random.default_rng(0))
     np.testing.assert_array_equal(np.asarray(hist.params["inertia_kg_m2"]), base.spacecraft.inertia)
+
+
+def test_build_cells_start_offset_is_relative_to_each_runs_drawn_epoch():
+    """A start offset on a dispersed base must not undo the epoch draw (it is added to each run's own epoch)."""
+    from studies._common import build_cells
+    from testbed.environment import start_time
+
+    plain = build_cells(["nominal"], 3, 0.05, base=dispersed())
+    moved = build_cells(["nominal"], 3, 0.05, base=dispersed(), start_s=1000.0)
+    starts = []
+    for a, b in zip(plain, moved, strict=True):
+        assert a.scenario.orbit.tle_line1 == b.scenario.orbit.tle_line1  # the same drawn orbit
+        ja, fa = start_time(a.scenario)
+        jb, fb = start_time(b.scenario)
+        # 1000 s to float64 precision of a Julian date (~1e-5 s per ulp at 2.46e6 days: 1e-3 s is generous)
+        assert abs(((jb - ja) + (fb - fa)) * 86400.0 - 1000.0) < 1e-3
+        starts.append(jb + fb)
+    assert len({round(s, 6) for s in starts}) == 3  # the epochs stay dispersed
