@@ -18,8 +18,13 @@ name               effect on the measured unit vector ``m`` (renormalised afterw
 =================  =========================================================================================
 
 The data-link faults quantise each component to a signed 16-bit word (full scale ±1) as a telemetry
-frame would, corrupt it, and decode it. Per-step faults (spikes and the data-link faults) are labelled only on
-the steps they corrupt. ``inverted_polarity`` (magnetorquer coils) acts on the plant.
+frame would, corrupt it, and decode it. ``inverted_polarity`` (magnetorquer coils) acts on the plant.
+
+Labels (:mod:`anomalies.base`): the target sensor's channel is active on the steps where the corrupted
+measurement is more than ``label_fraction`` σ from the one the sensor gave (a lost measurement always
+counts), so a bias in eclipse, a flipped low-order bit or the first step of ``stuck`` is not labelled, and
+``noise`` is labelled where its extra deviation of that step exceeds the threshold. ``inverted_polarity``
+labels ``magnetorquers`` where the coil torque error ``|2 m × B|`` exceeds ``label_fraction`` τ_ref.
 """
 
 from __future__ import annotations
@@ -69,7 +74,6 @@ class SensorFault(Anomaly, abc.ABC):
         vec, valid = out
         meas.vectors_b[self.target] = vec
         meas.valid[self.target] = valid
-        self.labels_[k] = True
 
     def observe(self, k: int, meas: Any) -> None:
         """Called on the steps outside the schedule (a fault with memory records what it needs)."""
@@ -313,4 +317,3 @@ class InvertedPolarity(Anomaly):
             return
         d[list(self.coils)] *= -1.0
         plant.coil_dipole_b_Am2 = d
-        self.labels_[k] = True

@@ -1,17 +1,19 @@
 """The thesis's physical anomalies (Ch. 5) as simulator hooks; the geometry lives in its own modules.
 
 * ``reflection`` — sun-sensor reflection from the solar panels (:mod:`anomalies.reflection`, Eq 5.1–5.3):
-  while the reflected sun reaches the sensor, it reports the reflected ray (worst case). Label: that
-  condition, in sunlight. Targets ``sun_fine`` (default), ``sun_coarse`` or ``sun_both``.
+  while the reflected sun reaches the sensor, it reports the reflected ray (worst case). Channels
+  ``sun_fine`` and/or ``sun_coarse`` (target ``sun_fine`` (default), ``sun_coarse`` or ``sun_both``).
 * ``moon_horizon`` — the moon on the IR earth sensor's horizon (:mod:`anomalies.moon_horizon`, §5.2 with the
-  tangent-cone limb): the sensor reports the circle-fit centre of the limb it sees. Label: the moon changes
-  the edge-point set inside the field of view.
+  tangent-cone limb): the sensor reports the circle-fit centre of the limb it sees. Channel ``nadir``.
 * ``panel_dipole`` — the solar panels' current loops (:mod:`anomalies.dipole`, Eq 5.13–5.16): their field is
   added (tesla, SI) to the Earth field at the magnetometer, and their dipole to the magnetorquers' on the
-  plant (torque ``m × B``). Label: the panels carry current (lit). ``current_scale`` scales the loop current
-  for stress studies (1 = the physical I_max of the scenario's panels).
+  plant (torque ``m × B``). Channels ``mag`` (the field at the magnetometer) and ``torque``.
+  ``current_scale`` scales the loop current for stress studies (1 = the physical I_max of the scenario's panels).
 
-All act on the noise-free truth (``truth_side``), before the sensor's own noise.
+All act on the noise-free truth (``truth_side``), before the sensor's own noise. Their labels are
+effect-based (:mod:`anomalies.base`): a channel is active only where the anomaly's effect on it exceeds
+``label_fraction`` of the channel's noise σ or of the modelled disturbance torque — not wherever the geometric
+condition holds.
 """
 
 from __future__ import annotations
@@ -50,13 +52,10 @@ class Reflection(Anomaly):
     def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
         if state.eclipse or not self.scheduled_[k]:
             return
-        hit = False
         for name in self._state["names"]:
             r = reflection(state.sun_b, self._state["sensors"][name], self._state["panels"], self._state["body"])
             if bool(r.active[0]):
                 truth_b[name] = r.reflected_dir_b[0]
-                hit = True
-        self.labels_[k] = hit
 
 
 @dataclass
@@ -100,7 +99,6 @@ class MoonOnHorizon(Anomaly):
                                        self._state["fov"], n_limb=self.n_limb)
         if bool(res.active) and bool(res.valid):
             truth_b["nadir"] = np.asarray(res.nadir_b, dtype=float).reshape(3)
-            self.labels_[k] = True
 
 
 @dataclass
@@ -126,8 +124,8 @@ class PanelDipole(Anomaly):
                                      for p in s.spacecraft.panels])
         self._state["m"] = np.zeros(3)
 
-    def _dipoles(self, k: int, state: Any) -> np.ndarray:
-        """Per-panel dipoles (P, 3) of step ``k`` (A·m²), computed once per step."""
+    def _dipoles(self, k: int, state: Any) -> tuple[np.ndarray, bool]:
+        """Per-panel dipoles (P, 3) of step ``k`` (A·m²), computed once per step, and whether any is non-zero."""
         if self._state.get("k") != k:
             if state.eclipse or not self.scheduled_[k]:
                 m = np.zeros((len(self._state["panels"]), 3))
@@ -136,15 +134,15 @@ class PanelDipole(Anomaly):
                                                            sun_fraction=state.sunlit_fraction)[0]
             self._state["k"] = k
             self._state["m"] = m
-            self.labels_[k] = bool(np.any(m != 0.0))
-        return self._state["m"]
+            self._state["on"] = bool(np.any(m != 0.0))
+        return self._state["m"], self._state["on"]
 
     def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
-        m = self._dipoles(k, state)
-        if self.labels_[k]:
+        m, on = self._dipoles(k, state)
+        if on:
             truth_b["mag"] = truth_b["mag"] + dipole_field_T(self._state["r"], m).sum(axis=0)
 
     def plant_side(self, k: int, state: Any, plant: Any) -> None:
-        m = self._dipoles(k, state)
-        if self.labels_[k]:
+        m, on = self._dipoles(k, state)
+        if on:
             plant.extra_dipole_b_Am2 = plant.extra_dipole_b_Am2 + m.sum(axis=0)

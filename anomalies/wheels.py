@@ -4,13 +4,15 @@ The commands continue unchanged — the onboard dynamics model keeps using the c
 the wheel does something else:
 
 * ``wheel_failure``: the wheel stops responding: applied motor torque 0 (``mode = "zero"``) or held at
-  ``stuck_torque_Nm`` (``mode = "stuck"``). Active (labelled) on every scheduled step, as the thesis does
-  (its run switched it on from the first step). The thesis author failed the y wheel.
+  ``stuck_torque_Nm`` (``mode = "stuck"``). The thesis author failed the y wheel.
 * ``wheel_ramp``: a spurious constant motor torque ``torque_Nm`` on top of the command: the wheel momentum
   increases (``> 0``) or decreases (``< 0``) against the controller.
 * ``wheel_oscillation``: a spurious sinusoidal torque of ``amplitude_Nm`` and ``period_s``.
 
-Targets are ``wheel_x``, ``wheel_y``, ``wheel_z`` (wheel index 0, 1, 2 of the scenario's assembly).
+Targets are ``wheel_x``, ``wheel_y``, ``wheel_z`` (wheel index 0, 1, 2 of the scenario's assembly). The label
+is the wheel's channel (:mod:`anomalies.base`), active where the applied motor torque differs from what the
+wheel was given by more than ``label_fraction`` of the modelled disturbance torque τ_ref (a failed wheel that is
+commanded ~0 changes nothing and is not labelled there).
 """
 
 from __future__ import annotations
@@ -60,7 +62,6 @@ class WheelFailure(_WheelAnomaly):
         if not self.scheduled_[k]:
             return
         plant.wheel_torque_Nm[self.index] = 0.0 if self.mode == "zero" else self.stuck_torque_Nm
-        self.labels_[k] = True
 
 
 @dataclass
@@ -80,7 +81,6 @@ class WheelRamp(_WheelAnomaly):
         if not self.scheduled_[k]:
             return
         plant.wheel_torque_Nm[self.index] += self.torque_Nm
-        self.labels_[k] = True
 
 
 @dataclass
@@ -101,6 +101,5 @@ class WheelOscillation(_WheelAnomaly):
             return
         t = k * self.dt_s_ - self.onset_s
         plant.wheel_torque_Nm[self.index] += self.amplitude_Nm * math.sin(2.0 * math.pi * t / self.period_s)
-        self.labels_[k] = True
 
 

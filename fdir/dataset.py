@@ -21,7 +21,12 @@ innovations). Output directory::
                             scenario hash), data hash, options
     DIR/extractor.joblib    the fitted FeatureExtractor
     DIR/runs/<run_id>.parquet  one row per step: run_id, seed, k, t_s, scenario_hash, anomaly, target, label,
-                            then the feature columns (float32)
+                            chan_<channel> (int8, one per :data:`fdir.labels.CHANNELS`), then the feature
+                            columns (float32)
+
+Labels are effect-based (:mod:`fdir.labels`): ``target`` is the step's active channel set as one class name
+(``"torque"``, ``"mag+torque"``, ``"nominal"``), the ``chan_*`` columns the same set as a multi-label
+indicator, ``label`` whether the set is non-empty.
 
 The *data hash* is the SHA-256 (16 hex) of the sorted ``(run_id, file SHA-256)`` pairs and the feature
 hash; a trained model records it.
@@ -42,11 +47,12 @@ import numpy as np
 import pandas as pd
 
 from fdir.features import FeatureExtractor, Innovations, RunData, thesis_extractor
-from fdir.labels import step_labels
+from fdir.labels import CHANNELS, step_channels, step_labels
 from testbed.scenario import Scenario
 from testbed.telemetry import Telemetry
 
 __all__ = [
+    "CHANNEL_COLUMNS",
     "FIT_SEED_OFFSET",
     "META_COLUMNS",
     "TRAIN_SEED_OFFSET",
@@ -64,9 +70,11 @@ FIT_SEED_OFFSET = 20_000
 #: Window of the generic faults, as fractions of the run: onset uniform in ONSET_RANGE, duration fixed.
 ONSET_RANGE = (0.1, 0.6)
 DURATION_FRACTION = 0.25
+#: The multi-label indicator columns: ``chan_<channel>`` for every channel of :data:`fdir.labels.CHANNELS`.
+CHANNEL_COLUMNS = tuple(f"chan_{c}" for c in CHANNELS)
 #: Bookkeeping columns of every dataset file (everything else is a feature).
-META_COLUMNS = ("run_id", "seed", "k", "t_s", "scenario_hash", "anomaly", "target", "label")
-DATASET_VERSION = 1
+META_COLUMNS = ("run_id", "seed", "k", "t_s", "scenario_hash", "anomaly", "target", "label", *CHANNEL_COLUMNS)
+DATASET_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -182,12 +190,14 @@ def run_frame(spec: RunSpec, telemetry: Telemetry, extractor: FeatureExtractor, 
         hist = run_estimator(telemetry, make_estimator(estimator), np.random.default_rng(spec.seed))
     X = extractor.transform(RunData(telemetry, hist))
     lab, tgt, anom = step_labels(telemetry)
+    active, names = step_channels(telemetry)
     N = telemetry.n_steps
     meta = pd.DataFrame({
         "run_id": np.full(N, spec.run_id, dtype=object), "seed": np.full(N, spec.seed, dtype=np.int64),
         "k": np.arange(N, dtype=np.int64), "t_s": np.asarray(telemetry["t_s"], dtype=float),
         "scenario_hash": np.full(N, telemetry.meta["scenario_hash"], dtype=object),
         "anomaly": anom, "target": tgt, "label": lab.astype(np.int8),
+        **{f"chan_{c}": active[:, names.index(c)].astype(np.int8) for c in CHANNELS},
     })
     feats = pd.DataFrame(X.astype(np.float32), columns=extractor.names_)
     return pd.concat([meta, feats], axis=1)
@@ -337,6 +347,11 @@ class Dataset:
     @property
     def feature_hash(self) -> str:
         return str(self.manifest["feature_hash"])
+
+    def channels(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Multi-label targets (n, C) bool over :data:`fdir.labels.CHANNELS`, optionally of a row mask."""
+        f = self.frame if rows is None else self.frame[rows]
+        return f[list(CHANNEL_COLUMNS)].to_numpy(dtype=bool)
 
     def X(self, rows: np.ndarray | None = None) -> pd.DataFrame:
         """Feature columns (DataFrame, float32), optionally of a row mask."""

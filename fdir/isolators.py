@@ -1,9 +1,13 @@
-"""Isolators: which sensor or actuator is faulty (scikit-learn API; classes are target names).
+"""Isolators: which channels are faulty (scikit-learn API; classes are channel sets' names).
 
-Every isolator has ``fit(X, y)`` (``y`` the per-step target class, :func:`fdir.labels.step_labels`),
-``predict(X)`` -> array of target names and the online ``update(x, k) -> str | None``. A pipeline asks an
-isolator only on the steps its detector flags. Learned isolators train on the anomalous rows only (a
-detector decides whether something is wrong; the isolator, which).
+Every isolator has ``fit(X, y)``, ``predict(X)`` -> array of class names, ``predict_channels(X)`` -> the
+same as a multi-label indicator (n, C) over :data:`fdir.labels.CHANNELS`, and the online
+``update(x, k) -> str | None``. A class is a channel set (:mod:`fdir.labels`: ``"mag"``, ``"torque"``,
+``"mag+torque"``; ``y`` of :func:`fdir.labels.step_labels`), so the single-target API carries multi-label
+targets as their label powerset; a learned isolator also takes ``y`` as an indicator (n, C) (a DataFrame of
+``chan_<channel>`` columns, or an array over :data:`fdir.labels.CHANNELS`). A pipeline asks an isolator only on
+the steps its detector flags. Learned isolators train on the anomalous rows only (a detector decides whether
+something is wrong; the isolator, which).
 
 ==========================  ===========================================================================
 isolator                    method
@@ -23,8 +27,8 @@ isolator                    method
 ``PerfectIsolator``         reads the true target (oracle; reference cases only)
 ==========================  ===========================================================================
 
-The model-based isolators see direction sensors only; an actuator fault (a failed wheel) is isolated by the
-learned or reference isolators.
+The model-based isolators see direction sensors only; an actuator fault (a failed wheel) or an unmodelled
+torque (the ``torque`` channel) is isolated by the learned or reference isolators.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from fdir._base import FdirComponent, SupervisedMeta, compiled_forest, final_ste
 from fdir._chi2 import chi2_logsf, chi2_logsf_scalar
 from fdir.detectors import ReferenceMixin, WindowedNIS, _subsample, check_accuracy
 from fdir.features import FeatureMismatchError
-from fdir.labels import NOMINAL
+from fdir.labels import CHANNELS, NOMINAL, channel_indicator, set_name
 from testbed.interfaces import DIRECTION_SENSORS
 
 __all__ = [
@@ -59,7 +63,11 @@ class Isolator(FdirComponent):
 
     @abc.abstractmethod
     def predict(self, X: Any) -> np.ndarray:
-        """Target name per row, shape (n,) of object."""
+        """Class name (a channel set's) per row, shape (n,) of object."""
+
+    def predict_channels(self, X: Any) -> np.ndarray:
+        """The predicted channel sets as a multi-label indicator (n, C) bool over :data:`fdir.labels.CHANNELS`."""
+        return channel_indicator(list(self.predict(X)), CHANNELS)
 
     def update(self, x: np.ndarray, k: int) -> str | None:
         t = self.predict(np.asarray(x, dtype=float)[None])[0]
@@ -93,7 +101,10 @@ class ClassifierIsolator(SupervisedMeta, Isolator):
     """
 
     def fit(self, X: Any, y: Any = None) -> ClassifierIsolator:
+        """Fit on the anomalous rows; ``y`` (n,) class names, or a multi-label indicator (n, C) (a DataFrame of
+        ``chan_<channel>`` columns, or an array over :data:`fdir.labels.CHANNELS`) turned into class names."""
         who = type(self).__name__
+        y = _as_classes(y, who)
         model, Z, yy = self._fit_inputs(X, y, str, "needs target classes y")
         keep = yy != NOMINAL
         if not keep.any():
@@ -135,6 +146,30 @@ class ClassifierIsolator(SupervisedMeta, Isolator):
             p = self.compiled_.proba(np.asarray(x, dtype=float)[self.columns_idx_])
             return str(self.compiled_.classes[int(np.argmax(p))])
         return super().update(x, k)
+
+
+def _as_classes(y: Any, who: str) -> Any:
+    """Class names (n,) of ``y``: unchanged if one-dimensional, else a multi-label indicator's set names."""
+    if y is None:
+        return None
+    import pandas as pd
+
+    if isinstance(y, pd.DataFrame):
+        names = [str(c)[5:] if str(c).startswith("chan_") else str(c) for c in y.columns]
+        Y = y.to_numpy(dtype=bool)
+    else:
+        Y = np.asarray(y)
+        if Y.ndim < 2:
+            return y
+        if Y.shape[1] != len(CHANNELS):
+            raise ValueError(f"{who}.fit: an indicator y needs {len(CHANNELS)} columns ({', '.join(CHANNELS)}), "
+                             f"got {Y.shape[1]}")
+        names = list(CHANNELS)
+        Y = Y.astype(bool)
+    unknown = [n for n in names if n not in CHANNELS]
+    if unknown:
+        raise ValueError(f"{who}.fit: unknown channel columns {unknown}")
+    return np.array([set_name(n for n, on in zip(names, row, strict=True) if on) for row in Y], dtype=object)
 
 
 # ============================================================================================== model-based
@@ -297,7 +332,7 @@ class SimulatedIsolator(_ReferenceIsolator):
     """
 
     def __init__(self, targets: Any, accuracy: float = 0.9,
-                 candidates: tuple[str, ...] = (*DIRECTION_SENSORS, "wheel_x", "wheel_y", "wheel_z"),
+                 candidates: tuple[str, ...] = (*DIRECTION_SENSORS, "torque", "wheel_x", "wheel_y", "wheel_z"),
                  random_state: int = 0) -> None:
         self.targets = targets
         self.accuracy = accuracy

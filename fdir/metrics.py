@@ -26,10 +26,19 @@ detection delay            per detected event: time from its first step to its f
 false alarms per hour      predicted events overlapping no true event, per hour of nominal time (on a
                            fault-free run: alarm events per hour of run)
 confusion matrix           isolation: rows true target, columns predicted target, over labelled steps
-time to isolate            per event: from its first step to the first step isolated as its true target
-wrong-exclusion rate       steps where a recovery excluded something healthy / steps with any exclusion
+isolation accuracy         steps whose isolated channel set is a non-empty subset of the true one (it names
+                           only faulty channels) / steps
+channel scores             multi-label: per channel P/R/F1 over steps; exact-match ratio (predicted set =
+                           true set), mean Jaccard ``|T ∩ P|/|T ∪ P|`` (1 where both are empty), Hamming loss
+                           (wrong channel decisions / (steps × channels))
+time to isolate            per event: from its first step to the first step isolated correctly (as above)
+wrong-exclusion rate       steps where a recovery excluded something healthy (outside the true channel set)
+                           / steps with any exclusion
 robust-weight score        ``1 − w`` of a robust-cost estimator (max over sensors): its detector score
 =========================  =============================================================================
+
+Isolation targets are channel sets written as class names (:mod:`fdir.labels`: ``"mag"``, ``"torque"``,
+``"mag+torque"``, legacy ``"sun_both"``; ``None``/``"nominal"`` the empty set).
 
 Undefined ratios (a zero denominator) are NaN, except MCC (0, the convention of Chicco & Jurman 2020) and
 F-scores (0 when either term is 0 — e.g. a detector that never fires has undefined precision and zero
@@ -45,9 +54,12 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
+from fdir.labels import channel_indicator, channel_set
+
 __all__ = [
     "SUN_BOTH",
     "auc_pr",
+    "channel_scores",
     "confusion_matrix",
     "detection_delays_s",
     "detection_report",
@@ -63,7 +75,7 @@ __all__ = [
     "wrong_exclusion_rate",
 ]
 
-#: The reflection anomaly may target both sun sensors at once: excluding either of them is then correct.
+#: The reflection anomaly may target both sun sensors at once (legacy target ``sun_both``).
 SUN_BOTH = ("sun_fine", "sun_coarse")
 
 
@@ -279,15 +291,14 @@ def confusion_matrix(target_true: Sequence[Any], target_pred: Sequence[Any],
 
 
 def _correct(true: str, pred: str | None) -> bool:
-    if pred is None:
-        return False
-    if true == "sun_both":
-        return pred in (*SUN_BOTH, "sun_both")
-    return pred == true
+    """The predicted channel set is non-empty and names only faulty channels (``sun_both``: either counts)."""
+    p = set(channel_set(pred))
+    return bool(p) and p <= set(channel_set(true))
 
 
 def isolation_accuracy(target_true: Sequence[Any], target_pred: Sequence[Any]) -> float:
-    """Fraction of steps whose isolated target is the true one (``sun_both``: either sun sensor counts)."""
+    """Fraction of steps whose isolated channel set is a non-empty subset of the true one (``sun_both``:
+    either sun sensor counts; ``"mag+torque"``: ``mag``, ``torque`` or both)."""
     pairs = list(zip(target_true, target_pred, strict=True))
     if not pairs:
         return float("nan")
@@ -325,10 +336,50 @@ def wrong_exclusion_rate(excluded: Sequence[Sequence[str]], target_true: Sequenc
         if not ex:
             continue
         n_excl += 1
-        faulty = set(SUN_BOTH) if tt == "sun_both" else {str(tt)}
+        faulty = set(channel_set(None if tt is None else str(tt)))
         if any(e not in faulty for e in ex):
             n_wrong += 1
     return _ratio(n_wrong, n_excl)
+
+
+def channel_scores(target_true: Sequence[Any], target_pred: Sequence[Any],
+                   channels: Sequence[str] | None = None) -> dict[str, Any]:
+    """Multi-label isolation scores of channel sets (module docstring, "channel scores").
+
+    Parameters
+    ----------
+    target_true, target_pred : sequence (N,) of class names or None
+    channels : sequence of str or None
+        Channels scored (default: every channel that occurs in either, in canonical order).
+
+    Returns
+    -------
+    dict with ``exact_match``, ``jaccard``, ``hamming_loss`` (floats) and ``per_channel`` (DataFrame indexed by
+    channel: ``precision``, ``recall``, ``f1``, ``support`` = true steps)
+    """
+    tt = [None if v is None else str(v) for v in target_true]
+    tp = [None if v is None else str(v) for v in target_pred]
+    _same_length(target_true=np.empty(len(tt)), target_pred=np.empty(len(tp)))
+    if channels is None:
+        seen = {c for v in (*tt, *tp) for c in channel_set(v)}
+        channels = list(channel_set("+".join(sorted(seen)))) if seen else []
+    T = channel_indicator(tt, channels)
+    P = channel_indicator(tp, channels)
+    n = len(tt)
+    inter = (T & P).sum(axis=1)
+    union = (T | P).sum(axis=1)
+    rows = []
+    for j, c in enumerate(channels):
+        pw = pointwise(T[:, j], P[:, j])
+        rows.append({"channel": c, "precision": pw["precision"], "recall": pw["recall"], "f1": pw["f1"],
+                     "support": int(T[:, j].sum())})
+    per = pd.DataFrame(rows, columns=["channel", "precision", "recall", "f1", "support"]).set_index("channel")
+    return {
+        "exact_match": float(np.mean((T == P).all(axis=1))) if n else float("nan"),
+        "jaccard": float(np.mean(np.where(union > 0, inter / np.maximum(union, 1), 1.0))) if n else float("nan"),
+        "hamming_loss": float(np.mean(T != P)) if n and len(channels) else float("nan"),
+        "per_channel": per,
+    }
 
 
 def robust_weight_score(weights: Mapping[str, ArrayLike]) -> NDArray[np.float64]:

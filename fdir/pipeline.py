@@ -9,10 +9,15 @@
 2. the detector decides (bool); if it flags, the isolator names the target;
 3. the recovery policy edits a copy of the measurements/controls and may ask for a re-initialisation (from the
    previous estimate, covariance ``P_reset``);
-4. the estimator steps on what the policy passed.
+4. the estimator steps on what the policy passed. A policy with a fallback estimator
+   (:meth:`fdir.recovery.RecoveryPolicy.make_fallback`, e.g. :class:`fdir.recovery.Inflate` for the
+   ``torque`` channel) has it stepped on the same inputs every step; on the steps its action says
+   ``fallback``, the fallback's estimate is published, and when that ends the main estimator is
+   re-initialised from the last published estimate if the policy's ``resync`` is set.
 
-The decision is recorded in ``Estimate.extra["fdir"]`` (``detected``, ``score``, ``target``, ``excluded``,
-``reset``) and in :meth:`Pipeline.history` (:class:`FdirHistory`).
+The target is a channel set's class name (:mod:`fdir.labels`). The decision is recorded in
+``Estimate.extra["fdir"]`` (``detected``, ``score``, ``target``, ``excluded``, ``reset``, ``fallback``) and in
+:meth:`Pipeline.history` (:class:`FdirHistory`).
 
 Replay shortcut (DESIGN.md "Budget"): :meth:`Pipeline.prepare` computes the estimator-independent features of
 a recorded run in one batch call and, for a detector or isolator that uses only those, its decisions in one
@@ -63,6 +68,8 @@ class FdirHistory:
         Re-initialisations.
     fdir_s : ndarray (N,)
         Wall time of the FDIR part of each step (features, detection, isolation, recovery; s).
+    fallback : ndarray (N,) of bool
+        Steps whose published estimate is the recovery's fallback estimator's.
     """
 
     k: np.ndarray
@@ -72,6 +79,7 @@ class FdirHistory:
     excluded: list[tuple[str, ...]] = field(default_factory=list)
     reset: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     fdir_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fallback: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def n_steps(self) -> int:
@@ -82,10 +90,13 @@ class FdirHistory:
         return np.array([name in e for e in self.excluded], dtype=bool)
 
     def to_dataframe(self) -> pd.DataFrame:
-        """One row per step: ``k, detected, score, target, reset, fdir_s`` and ``excluded_<name>`` columns."""
+        """One row per step: ``k, detected, score, target, reset, fdir_s``, ``fallback`` (when recorded) and
+        ``excluded_<name>`` columns."""
         df = pd.DataFrame({"k": self.k, "detected": self.detected, "score": self.score,
                            "target": [t if t is not None else "" for t in self.target], "reset": self.reset,
                            "fdir_s": self.fdir_s})
+        if len(self.fallback) == len(df):
+            df["fallback"] = self.fallback
         names = sorted({n for e in self.excluded for n in e})
         for n in names:
             df[f"excluded_{n}"] = self.excluded_mask(n)
@@ -234,6 +245,10 @@ class Pipeline:
                 used += [str(n) for n in c.columns_in_]
         self.active_ = self.features_.blocks_for(used)
         self.estimator.reset(t_s, q_bo, omega_bi_b, P0)
+        self.fallback_ = self.recovery_.make_fallback(self.estimator)
+        if self.fallback_ is not None:
+            self.fallback_.reset(t_s, q_bo, omega_bi_b, P0)
+        self.fb_on_ = False
         self.last_: Estimate | None = None
         self.last_t_: float | None = None
         self._k: list[int] = []
@@ -243,6 +258,7 @@ class Pipeline:
         self._exc: list[tuple[str, ...]] = []
         self._rst: list[bool] = []
         self._cost: list[float] = []
+        self._fb: list[bool] = []
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         """FDIR then the estimator's step ``k`` (see the module docstring)."""
@@ -274,11 +290,24 @@ class Pipeline:
                 target = self.iso_(x, k)
         act = self.recovery_.apply(k, meas, ctrl, detected, target, prev)
         if act.reset and prev is not None:
-            self.estimator.reset(self.last_t_, prev.q_bo, prev.omega_bi_b, self.recovery_.reset_covariance())
+            P_reset = self.recovery_.reset_covariance()
+            self.estimator.reset(self.last_t_, prev.q_bo, prev.omega_bi_b, P_reset)
+            if self.fallback_ is not None:
+                self.fallback_.reset(self.last_t_, prev.q_bo, prev.omega_bi_b, P_reset)
+        fb = self.fallback_ is not None and bool(act.fallback)
+        if (self.fb_on_ and not fb and prev is not None and not act.reset
+                and bool(getattr(self.recovery_, "resync", False))):
+            # the torque mode ended: the main estimator restarts from the fallback's (published) estimate
+            self.estimator.reset(self.last_t_, prev.q_bo, prev.omega_bi_b, prev.P)
         cost = clock() - t0
         est = self.estimator.step(k, act.meas, act.ctrl)
+        if self.fallback_ is not None:
+            est_fb = self.fallback_.step(k, act.meas, act.ctrl)
+            if fb:
+                est = est_fb
+        self.fb_on_ = fb
         est.extra["fdir"] = {"detected": detected, "score": score, "target": target, "excluded": act.excluded,
-                             "reset": bool(act.reset)}
+                             "reset": bool(act.reset), "fallback": fb}
         self._k.append(k)
         self._det.append(detected)
         self._score.append(score)
@@ -286,6 +315,7 @@ class Pipeline:
         self._exc.append(act.excluded)
         self._rst.append(bool(act.reset))
         self._cost.append(cost)
+        self._fb.append(fb)
         self.last_ = est
         self.last_t_ = meas.t_s
         return est
@@ -294,7 +324,8 @@ class Pipeline:
         """The decisions recorded since the last :meth:`reset`."""
         return FdirHistory(np.asarray(self._k, dtype=np.int64), np.asarray(self._det, dtype=bool),
                            np.asarray(self._score, dtype=float), np.asarray(self._tgt, dtype=object),
-                           list(self._exc), np.asarray(self._rst, dtype=bool), np.asarray(self._cost, dtype=float))
+                           list(self._exc), np.asarray(self._rst, dtype=bool), np.asarray(self._cost, dtype=float),
+                           np.asarray(self._fb, dtype=bool))
 
 
 def _fill_inertia(estimator: Any, telemetry: Telemetry) -> None:

@@ -18,7 +18,28 @@ policy           per step, after detection (``detected``) and isolation (``targe
 ``reset``        ignore, and re-initialise the estimator whenever the isolated target changes
 ``top2``         on detection, score each valid direction sensor by ``mean((A_est v_o − v_meas)⁴)`` with the
                  previous estimate's attitude and drop the worst until ``keep`` (2) remain
+``inflate``      the ``torque`` channel's recovery: while ``torque`` is in the isolated channel set (and for
+                 ``hold_s`` after), publish a *fallback* estimator's estimate — by default a clone of the
+                 pipeline's estimator with its white torque-noise PSD ×``scale`` (process-noise inflation),
+                 or a given one (e.g. the disturbance-state ``mekf-gm`` or the adaptive ``mekf-adaptive``);
+                 every other channel of the set is ignored as by ``ignore``
 ===============  ===========================================================================================
+
+*Channel sets.* The isolated target is a channel set's class name (:mod:`fdir.labels`: ``"mag"``,
+``"torque"``, ``"mag+torque"``, legacy ``"sun_both"``). A policy excludes every sensor channel of the set and
+models every actuator channel as dead; the ``torque`` channel is never an exclusion (no sensor is to blame for
+an unmodelled torque): only ``inflate`` acts on it.
+
+*Process-noise inflation* (``inflate``). An unmodelled torque τ_u that the filter's white torque noise (PSD q,
+per axis) does not cover biases the rate and then the attitude; covering a torque of RMS σ_u per axis over
+the filter memory T_f needs q ≈ σ_u² T_f (:func:`estimators.mekf.torque_psd_for`), so a torque c times the
+modelled level needs the PSD scaled by ≈ c². The default ``scale = 100`` covers up to 10× the modelled
+disturbance (2e-6 N·m per axis for the thesis tuning; the panel dipole of the thesis preset reaches ~8× τ_ref).
+The fallback runs on the same (policy-edited) measurements every step, so it is converged when it is switched
+in (a bank of two filters: Maybeck, *Stochastic models, estimation and control* vol. 2, 1982, §10.8, multiple
+model adaptive estimation with hard switching); when the torque mode ends, the main estimator is
+re-initialised from the fallback's estimate and covariance (``resync``), so the unmodelled torque it
+integrated meanwhile does not come back.
 
 *Change of the isolated target*: the isolated target of a step (``None`` when nothing is detected or isolated)
 differs from the previous step's, so an isolation episode starts and ends with a change. *Re-initialise*: the
@@ -36,12 +57,14 @@ from typing import Any, ClassVar
 import numpy as np
 from sklearn.base import BaseEstimator
 
+from fdir.labels import TORQUE, channel_set
 from testbed.interfaces import DIRECTION_SENSORS, Controls, Estimate, Measurements
 
 __all__ = [
     "WHEELS",
     "Combination",
     "Ignore",
+    "Inflate",
     "NoRecovery",
     "RecoveryAction",
     "RecoveryPolicy",
@@ -69,21 +92,21 @@ class RecoveryAction:
         Re-initialise the estimator before this step.
     excluded : tuple of str
         Sensors and actuators removed this step.
+    fallback : bool
+        Publish the policy's fallback estimator (:meth:`RecoveryPolicy.make_fallback`) this step.
     """
 
     meas: Measurements
     ctrl: Controls
     reset: bool = False
     excluded: tuple[str, ...] = ()
+    fallback: bool = False
 
 
 def exclusion_of(target: str | None) -> tuple[str, ...]:
-    """Sensors/actuators an isolated ``target`` removes (``sun_both`` → both sun sensors)."""
-    if target is None or target == "nominal":
-        return ()
-    if target == "sun_both":
-        return ("sun_fine", "sun_coarse")
-    return (target,)
+    """Sensors/actuators an isolated channel set removes (``"mag+torque"`` → ``("mag",)``, ``sun_both`` → both
+    sun sensors); the ``torque`` channel removes nothing."""
+    return tuple(c for c in channel_set(target) if c != TORQUE)
 
 
 def exclude_sensors(meas: Measurements, names: tuple[str, ...]) -> Measurements:
@@ -133,6 +156,10 @@ class RecoveryPolicy(BaseEstimator, abc.ABC):
         if P.shape != (6, 6):
             raise ValueError(f"{type(self).__name__}.P0: must have shape (6, 6), got {P.shape}")
         return P
+
+    def make_fallback(self, estimator: Any) -> Any:
+        """The estimator the pipeline runs beside ``estimator`` for this policy (None: none), built at reset."""
+        return None
 
     def _ignore(self, meas: Measurements, ctrl: Controls, target: str | None) -> RecoveryAction:
         names = exclusion_of(target)
@@ -273,3 +300,68 @@ class Top2(RecoveryPolicy):
             return RecoveryAction(meas, ctrl)
         worst = tuple(sorted(sc, key=lambda s: (-sc[s], s))[:n_drop])
         return RecoveryAction(exclude_sensors(meas, worst), ctrl, False, worst)
+
+
+class Inflate(RecoveryPolicy):
+    """The ``torque`` channel's recovery: a process-noise-inflated (or given) fallback estimator while ``torque``
+    is isolated; other channels ignored (module docstring, "Process-noise inflation").
+
+    Parameters
+    ----------
+    scale : float
+        Factor (> 1) on the main estimator's ``torque_psd_Nm2s`` for the default fallback.
+    hold_s : float
+        The torque mode lasts this long (s) after the last step with ``torque`` isolated (bridges a detector's
+        gaps; 0: only the flagged steps).
+    fallback : Estimator or None
+        The fallback estimator (unfitted, cloned at each reset; an ``inertia_kg_m2`` of None takes the main
+        estimator's). None: the main estimator with ``torque_psd_Nm2s × scale``.
+    resync : bool
+        Re-initialise the main estimator from the fallback's estimate when the torque mode ends.
+    """
+
+    name: ClassVar[str] = "inflate"
+
+    def __init__(self, scale: float = 100.0, hold_s: float = 30.0, fallback: Any = None,
+                 resync: bool = True) -> None:
+        self.scale = scale
+        self.hold_s = hold_s
+        self.fallback = fallback
+        self.resync = resync
+
+    def reset(self, P0: np.ndarray | None = None, wheel_axes_b: np.ndarray | None = None) -> None:
+        super().reset(P0, wheel_axes_b)
+        if not (isinstance(self.scale, int | float) and np.isfinite(self.scale) and self.scale > 1.0):
+            raise ValueError(f"Inflate.scale: must be a finite number > 1, got {self.scale!r}")
+        if not (isinstance(self.hold_s, int | float) and np.isfinite(self.hold_s) and self.hold_s >= 0.0):
+            raise ValueError(f"Inflate.hold_s: must be a finite number >= 0, got {self.hold_s!r}")
+        self.until_t_ = -np.inf
+
+    def make_fallback(self, estimator: Any) -> Any:
+        """A clone of ``fallback`` (its inertia filled from ``estimator``), or ``estimator`` with the torque PSD
+        × ``scale``; ``ValueError`` if neither applies."""
+        from estimators._base import clone
+
+        if self.fallback is not None:
+            fb = clone(self.fallback)
+            p = fb.get_params() if hasattr(fb, "get_params") else {}
+            main = estimator.get_params() if hasattr(estimator, "get_params") else {}
+            if "inertia_kg_m2" in p and p["inertia_kg_m2"] is None and main.get("inertia_kg_m2") is not None:
+                fb.set_params(inertia_kg_m2=main["inertia_kg_m2"])
+            return fb
+        params = estimator.get_params() if hasattr(estimator, "get_params") else {}
+        if "torque_psd_Nm2s" not in params:
+            raise ValueError(f"Inflate.fallback: {type(estimator).__name__} has no torque_psd_Nm2s to inflate; "
+                             "give a fallback estimator (e.g. estimators.make('mekf-gm'))")
+        fb = clone(estimator)
+        fb.set_params(torque_psd_Nm2s=float(params["torque_psd_Nm2s"]) * float(self.scale))
+        return fb
+
+    def apply(self, k: int, meas: Measurements, ctrl: Controls, detected: bool, target: str | None,
+              prev: Estimate | None) -> RecoveryAction:
+        t = target if detected else None
+        act = self._ignore(meas, ctrl, t)
+        if TORQUE in channel_set(t):
+            self.until_t_ = meas.t_s + float(self.hold_s)
+        act.fallback = bool(meas.t_s <= self.until_t_)
+        return act

@@ -440,6 +440,13 @@ def _telemetry(plan: Plan, a: dict[str, np.ndarray], hooks: list[Any], labels: l
         a[f"label_{lab}"] = labels[i]
         label_meta[lab] = {"target": getattr(hk, "target", ""), "kind": getattr(hk, "kind", ""),
                            "name": hk.name}
+        # effect-based channel labels (anomalies.base): the effect ratio of every channel the anomaly touched
+        effects = getattr(hk, "effects_", None) or {}
+        for ch, ratio in effects.items():
+            a[f"effect_{lab}__{ch}"] = np.asarray(ratio, dtype=float)
+        if effects:
+            label_meta[lab]["channels"] = list(effects)
+            label_meta[lab]["label_fraction"] = float(hk.label_fraction)
     st = scenario.sensors.star_tracker
     meta = {
         "format": TELEMETRY_FORMAT,

@@ -43,6 +43,7 @@ gg_torque_b            (N, 3)       gravity-gradient torque at the step start (N
 mode                   (N,)         controller mode (0 nadir, 1 sun following)
 q_c                    (N, 4)       commanded q_bo
 label_<anomaly>        (N,)         ground-truth label of each injected anomaly
+effect_<anomaly>__<c>  (N,)         effect ratio of that anomaly on channel ``c`` (``anomalies.base``)
 =====================  ===========  =====================================================================
 """
 

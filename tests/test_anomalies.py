@@ -125,7 +125,7 @@ def test_generic_fault_before_and_after_onset(sunlit, name, target, kw):
     assert lab[k0:].any()
     # before the onset nothing differs; after it only the target's measurement does
     for arr in tel.arrays:
-        if arr.startswith("label_"):
+        if arr.startswith(("label_", "effect_")):
             continue
         np.testing.assert_array_equal(tel[arr][:k0], nominal[arr][:k0], err_msg=arr)
     for other in DIRECTION_SENSORS:
@@ -134,8 +134,23 @@ def test_generic_fault_before_and_after_onset(sunlit, name, target, kw):
     np.testing.assert_array_equal(tel["q_bo"], nominal["q_bo"])  # reference loop: the truth does not see it
     changed = ~np.all((tel[f"meas_{target}"] == nominal[f"meas_{target}"]) |
                       (np.isnan(tel[f"meas_{target}"]) & np.isnan(nominal[f"meas_{target}"])), axis=1)
-    np.testing.assert_array_equal(changed[k0:], lab[k0:])  # labelled exactly where the data changed
     assert not changed[:k0].any()
+    # effect-based label (anomalies.base): labelled exactly where the faulty measurement is more than
+    # label_fraction (1) σ from the fault-free one of the same noise draw, a lost measurement counting as ∞
+    ratio = effect_ratio(nominal, tel, target)
+    near = np.abs(ratio - 1.0) < 1e-9  # round-off of two angle formulas at the threshold itself
+    np.testing.assert_array_equal(lab[~near], (ratio > 1.0)[~near])
+    assert not (lab & ~changed).any()
+
+
+def effect_ratio(nominal, tel, sensor):
+    """Angle between the faulty and the fault-free measurement ÷ σ (∞ where the fault lost a valid one, 0 where
+    neither is valid)."""
+    a, b = nominal[f"meas_{sensor}"], tel[f"meas_{sensor}"]
+    ang = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1))
+    lost = nominal[f"valid_{sensor}"] & ~tel[f"valid_{sensor}"]
+    both = nominal[f"valid_{sensor}"] & tel[f"valid_{sensor}"]
+    return np.where(lost, np.inf, np.where(both, ang, 0.0)) / tel.meta["sigma"][sensor]
 
 
 def test_bias_statistics(sunlit):
@@ -201,7 +216,13 @@ def test_wheel_failure_plant_side(sunlit):
     assert np.abs(tel["wheel_torque_cmd"][k0:, 1]).max() > 1e-6
     np.testing.assert_array_equal(tel["q_bo"][: k0 + 1], nominal["q_bo"][: k0 + 1])
     assert np.abs(tel["q_bo"][-1] - nominal["q_bo"][-1]).max() > 1e-4  # the truth now differs
-    assert tel["label_wheel_failure"][k0:].all() and not tel["label_wheel_failure"][:k0].any()
+    # the wheel_y channel is active where the lost motor torque exceeds τ_ref = √3 · 2e-7 N·m (anomalies.base)
+    lab = tel["label_wheel_failure"]
+    sat = s.actuators.wheels.torque_max_Nm
+    lost = np.abs(np.clip(tel["wheel_torque_cmd"][:, 1], -sat, sat) - tel["wheel_torque_applied"][:, 1])
+    np.testing.assert_array_equal(lab, lost / (np.sqrt(3.0) * 2e-7) > 1.0)
+    assert lab[k0:].any() and not lab[:k0].any()
+    assert tel.meta["labels"]["wheel_failure"]["channels"] == ["wheel_y"]
 
 
 @pytest.mark.parametrize(("name", "kw", "expected"), [
@@ -226,7 +247,17 @@ def test_inverted_polarity(eclipse_run):
     assert on.any()
     np.testing.assert_array_equal(tel["dipole_applied_b"][on, 2], -tel["dipole_cmd_b"][on, 2])
     np.testing.assert_array_equal(tel["dipole_applied_b"][:, :2], tel["dipole_cmd_b"][:, :2])
-    np.testing.assert_array_equal(tel["label_inverted_polarity"], on)
+    # the magnetorquers channel: where the coil torque error |Δm × B| exceeds τ_ref (anomalies.base)
+    err = np.linalg.norm(np.cross(tel["dipole_applied_b"] - tel["dipole_cmd_b"], tel["mag_true_b_T"]), axis=1)
+    lab = tel["label_inverted_polarity"]
+    np.testing.assert_array_equal(lab, err / (np.sqrt(3.0) * 2e-7) > 1.0)
+    assert not (lab & ~on).any()
+    # all three coils (dipoles up to ~7e-3 A·m² in ~3e-5 T: errors up to ~4e-7 N·m) cross τ_ref on some steps
+    tel = simulate(s, env=env, anomalies=[an.make("inverted_polarity")])
+    err = np.linalg.norm(np.cross(tel["dipole_applied_b"] - tel["dipole_cmd_b"], tel["mag_true_b_T"]), axis=1)
+    lab = tel["label_inverted_polarity"]
+    np.testing.assert_array_equal(lab, err / (np.sqrt(3.0) * 2e-7) > 1.0)
+    assert lab.any()
 
 
 # ----------------------------------------------------------------------------------------------- physical
@@ -256,11 +287,16 @@ def test_moon_horizon_over_an_orbit(orbit):
     lab = tel["label_moon_horizon"]
     assert lab.mean() < 0.05  # the thesis: a rare event with no visible effect
     nominal = simulate(s, env=env)
-    off = ~lab
-    np.testing.assert_array_equal(tel["meas_nadir"][off], nominal["meas_nadir"][off])
-    if lab.any():
-        shift = np.degrees(np.arccos(np.clip(np.sum(tel["meas_nadir"][lab] * nominal["nadir_true_b"][lab], 1), -1, 1)))
-        assert shift.max() < 5.0  # a small bias: the moon covers < 0.3° of a 68° limb
+    # effect-based label: the nadir channel where the shift of the fitted centre exceeds 1 σ (anomalies.base)
+    eff = tel["effect_moon_horizon__nadir"] if "effect_moon_horizon__nadir" in tel.arrays else np.zeros(len(lab))
+    np.testing.assert_array_equal(lab, eff > 1.0)
+    touched = eff > 0
+    np.testing.assert_array_equal(tel["meas_nadir"][~touched], nominal["meas_nadir"][~touched])
+    if touched.any():
+        # the same noise draw on both: the measured shift is the effect up to the noise's distortion (|n| ≲ 4√3σ)
+        shift = effect_ratio(nominal, tel, "nadir")[touched]
+        np.testing.assert_allclose(shift, eff[touched], rtol=0.1, atol=1e-3)
+        assert np.degrees(shift.max() * tel.meta["sigma"]["nadir"]) < 5.0  # the moon covers < 0.3° of the limb
 
 
 def test_moon_bias_in_a_constructed_geometry():
@@ -282,12 +318,10 @@ def test_panel_dipole_over_an_orbit(orbit):
     nominal = simulate(s, env=env)
     tel = simulate(s, env=env, anomalies=[an.make("panel_dipole")])
     lab = tel["label_panel_dipole"]
-    # lit panels (author's runs ~63 % of steps): a subset of the sunlit steps
     assert not lab[tel["eclipse"]].any()
-    assert 0.4 < lab.mean() <= (~tel["eclipse"]).mean()
     m = np.linalg.norm(tel["dipole_extra_b"], axis=1)
-    assert m[lab].max() <= 2 * 0.09 * 0.45 + 1e-12  # two panels of A·I_max = 0.0405 A·m²
-    assert np.all(m[~lab] == 0)
+    assert m.max() <= 2 * 0.09 * 0.45 + 1e-12  # two panels of A·I_max = 0.0405 A·m²
+    assert np.all(m[tel["eclipse"]] == 0)
     # SI units: the loops' field at the magnetometer is ~1e-7 T (≈ 95 nT, SCENARIO.md), Earth's ~3e-5 T
     from anomalies.dipole import magnetometer_disturbance_T
 
@@ -302,6 +336,18 @@ def test_panel_dipole_over_an_orbit(orbit):
     assert np.median(torque[lab]) > 3 * np.median(np.linalg.norm(nominal["gg_torque_b"], axis=1))
     moved = np.degrees(np.arccos(np.clip(np.abs(np.sum(tel["q_bo"] * nominal["q_bo"], 1)), 0, 1)) * 2)
     assert moved.max() > 0.1
+    # effect-based labels (anomalies.base): torque channel where |m × B| > τ_ref = √3 · 2e-7 N·m; mag channel
+    # where the loops' field turns the measured field by more than σ_mag = 0.01 rad — never here: ≲ 400 nT on
+    # ≥ 18 µT is ≲ 0.022 rad only where the field is weakest and the loops strongest; the label is their union
+    B = tel["mag_true_b_T"]
+    B_all = magnetometer_disturbance_T(tel["sun_true_b"], s.spacecraft.panels, s.sensors.magnetometer.position_m,
+                                       s.spacecraft.body_size_m, eclipse=tel["eclipse"],
+                                       sun_fraction=env.sunlit_fraction)
+    ang = np.arctan2(np.linalg.norm(np.cross(B, B + B_all), axis=1), np.sum(B * (B + B_all), axis=1))
+    torque_all = np.linalg.norm(np.cross(tel["dipole_extra_b"], B), axis=1) / (np.sqrt(3.0) * 2e-7)
+    np.testing.assert_allclose(tel["effect_panel_dipole__torque"], torque_all, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tel["effect_panel_dipole__mag"], ang / 0.01, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(lab, (torque_all > 1.0) | (ang / 0.01 > 1.0))
 
 
 def test_panel_dipole_hook_adds_the_loop_field(orbit):
@@ -323,7 +369,11 @@ def test_panel_dipole_hook_adds_the_loop_field(orbit):
     m = panel_dipoles_Am2(sun_b, s.spacecraft.panels, s.spacecraft.body_size_m)[0]
     r = np.array([np.asarray(s.sensors.magnetometer.position_m) - np.asarray(p.center_m) for p in s.spacecraft.panels])
     np.testing.assert_allclose(truth["mag"] - B, dipole_field_T(r, m).sum(axis=0), rtol=1e-12)
-    assert a.active(0)
+    # the mag channel's effect: the angle the loop field turns the measured field by, in σ_mag
+    B1 = truth["mag"]
+    ang = math.atan2(np.linalg.norm(np.cross(B, B1)), B @ B1)
+    assert a.effects_["mag"][0] == pytest.approx(ang / s.sensors.magnetometer.sigma, rel=1e-9)
+    assert a.active(0) == (ang / s.sensors.magnetometer.sigma > 1.0)
 
 
 def test_deterministic_for_a_fixed_seed(sunlit):
