@@ -32,7 +32,7 @@ from fdir.isolators import (
     SimulatedIsolator,
     SolutionSeparation,
 )
-from fdir.recovery import Combination, Ignore, NoRecovery, Reset, Top2
+from fdir.recovery import Combination, Ignore, Inflate, NoRecovery, Reset, Top2
 from testbed.plugins import GROUPS, Registry, load_entry_points
 
 __all__ = ["DETECTORS", "FEATURE_BLOCKS", "ISOLATORS", "RECOVERY_POLICIES", "REFERENCE", "make"]
@@ -83,6 +83,7 @@ RECOVERY_POLICIES: dict[str, Callable[..., Any]] = {
     "combination": Combination,
     "reset": Reset,
     "top2": Top2,
+    "inflate": Inflate,
 }
 
 #: Entries that read ground truth (need ``labels=`` or ``targets=``; a pipeline needs ``reference=True``).

@@ -57,6 +57,12 @@ def test_database_layout(db):
     assert all(s >= fds.TRAIN_SEED_OFFSET for s in ds.frame["seed"].unique())  # disjoint from evaluation seeds
     assert len(m["runs"]) == 1 + 4 + 4  # nominal, bias and spikes on each direction sensor
     assert ds.frame["label"].sum() > 0 and set(ds.frame["target"]) >= {"nominal", "mag"}
+    # every row carries its channel set twice: as the target class and as the chan_<channel> indicator
+    from fdir.labels import channel_indicator
+
+    np.testing.assert_array_equal(ds.channels(), channel_indicator(list(ds.frame["target"])))
+    np.testing.assert_array_equal(ds.channels().any(axis=1), ds.frame["label"].to_numpy(dtype=bool))
+    assert ds.manifest["version"] == fds.DATASET_VERSION == 2
     assert ds.extractor.definition_hash == m["feature_hash"] and ds.data_hash == m["data_hash"]
     assert len(ds.frame) == len(m["runs"]) * DURATION_S
     # a changed file is refused

@@ -46,7 +46,7 @@ def _valid(m: Measurements) -> dict[str, bool]:
 
 
 def test_registry_names():
-    assert set(RECOVERY_POLICIES) == {"none", "ignore", "combination", "reset", "top2"}
+    assert set(RECOVERY_POLICIES) == {"none", "ignore", "combination", "reset", "top2", "inflate"}
 
 
 @pytest.mark.parametrize("name", sorted(RECOVERY_POLICIES))
