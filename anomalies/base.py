@@ -83,7 +83,7 @@ def torque_reference_Nm(sigma_per_axis_Nm: float) -> float:
     return math.sqrt(3.0) * float(sigma_per_axis_Nm)
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
+def _angle(a: Any, b: Any) -> float:
     """Angle (rad) between two non-zero 3-vectors, ``atan2(|a × b|, a·b)`` (exact near 0 and π); ∞ if either
     is not finite or zero."""
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
@@ -102,7 +102,7 @@ def _norm3(v: np.ndarray) -> float:
     return math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2)
 
 
-def _cross_norm(d: np.ndarray, B: np.ndarray, t: np.ndarray | None = None) -> float:
+def _cross_norm(d: Any, B: Any, t: Any = None) -> float:
     """``|d × B + t|`` (N·m for a dipole A·m², a field T and a torque N·m)."""
     x = d[1] * B[2] - d[2] * B[1]
     y = d[2] * B[0] - d[0] * B[2]
@@ -261,7 +261,13 @@ class Anomaly:
             arr = self.effects_[channel] = np.zeros(self.n_steps_)
         if ratio > arr[k] or math.isnan(ratio):
             arr[k] = math.inf if math.isnan(ratio) else ratio
-        self.labels_[k] = any(a[k] > self.label_fraction for a in self.effects_.values())
+        f = self.label_fraction
+        on = False
+        for a in self.effects_.values():
+            if a[k] > f:
+                on = True
+                break
+        self.labels_[k] = on
 
     def channel_labels(self) -> dict[str, np.ndarray]:
         """Per channel the steps (N,) bool where its effect exceeds ``label_fraction`` (after a run)."""
@@ -287,15 +293,21 @@ def seconds_to_steps(seconds: float, dt_s: float) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- hook wrappers
+# Snapshots are plain-float lists (``tolist``) and compared element by element: ~1 µs per vector, where
+# ``np.array`` + ``np.array_equal`` cost ~10 µs (DESIGN.md, hot per-step code).
+def _differs(a: list[float], b: Any) -> bool:
+    return a[0] != b[0] or a[1] != b[1] or a[2] != b[2]
+
+
 def _wrap_truth(fn: Any) -> Any:
     """``truth_side``: compare each noise-free body vector before and after the hook (angle ÷ σ)."""
 
     def truth_side(self: Anomaly, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
-        before = {s: np.array(v, dtype=float) for s, v in truth_b.items()}
+        before = [(s, np.asarray(v, dtype=float).tolist()) for s, v in truth_b.items()]
         fn(self, k, state, truth_b)
-        for s, v0 in before.items():
-            v1 = np.asarray(truth_b[s], dtype=float)
-            if not np.array_equal(v0, v1):
+        for s, v0 in before:
+            v1 = np.asarray(truth_b[s], dtype=float).tolist()
+            if _differs(v0, v1):
                 self.record_effect(k, s, _angle(v0, v1) / self.sigma_[s])
 
     truth_side._records_effects = True  # type: ignore[attr-defined]
@@ -308,17 +320,16 @@ def _wrap_measurement(fn: Any) -> Any:
     """``measurement_side``: compare each valid measurement before and after the hook (lost: ∞)."""
 
     def measurement_side(self: Anomaly, k: int, meas: Any) -> None:
-        valid0 = {s: bool(v) for s, v in meas.valid.items()}
-        vec0 = {s: np.array(meas.vectors_b[s], dtype=float) for s in valid0 if valid0[s]}
+        vec0 = [(s, np.asarray(meas.vectors_b[s], dtype=float).tolist()) for s, ok in meas.valid.items() if ok]
         star0 = None if meas.star_q_bi is None or not meas.star_valid else np.array(meas.star_q_bi, dtype=float)
         gyro0 = None if meas.gyro_rad_s is None else np.array(meas.gyro_rad_s, dtype=float)
         fn(self, k, meas)
-        for s, v0 in vec0.items():
+        for s, v0 in vec0:
             if not meas.valid[s]:
                 self.record_effect(k, s, math.inf)
                 continue
-            v1 = np.asarray(meas.vectors_b[s], dtype=float)
-            if not np.array_equal(v0, v1):
+            v1 = np.asarray(meas.vectors_b[s], dtype=float).tolist()
+            if _differs(v0, v1):
                 self.record_effect(k, s, _angle(v0, v1) / meas.sigma[s])
         if star0 is not None:
             if not meas.star_valid or meas.star_q_bi is None:
@@ -343,24 +354,26 @@ def _wrap_plant(fn: Any) -> Any:
     """``plant_side``: the torque the hook adds (dipole in the true field, torque) and the actuator errors."""
 
     def plant_side(self: Anomaly, k: int, state: Any, plant: Any) -> None:
-        w0 = np.array(plant.wheel_torque_Nm, dtype=float)
-        c0 = np.array(plant.coil_dipole_b_Am2, dtype=float)
-        e0 = np.array(plant.extra_dipole_b_Am2, dtype=float)
-        t0 = np.array(plant.extra_torque_b_Nm, dtype=float)
+        w0 = np.asarray(plant.wheel_torque_Nm, dtype=float).tolist()
+        c0 = np.asarray(plant.coil_dipole_b_Am2, dtype=float).tolist()
+        e0 = np.asarray(plant.extra_dipole_b_Am2, dtype=float).tolist()
+        t0 = np.asarray(plant.extra_torque_b_Nm, dtype=float).tolist()
         fn(self, k, state, plant)
         ref = self.torque_ref_Nm_
-        B = np.asarray(state.mag_b_T, dtype=float)
-        w1 = np.asarray(plant.wheel_torque_Nm, dtype=float)
+        w1 = np.asarray(plant.wheel_torque_Nm, dtype=float).tolist()
         for i in range(min(3, len(w0))):
             if w1[i] != w0[i]:
-                self.record_effect(k, ACTUATOR_CHANNELS[i], abs(float(w1[i] - w0[i])) / ref)
-        dc = np.asarray(plant.coil_dipole_b_Am2, dtype=float) - c0
-        if np.any(dc != 0.0):
-            self.record_effect(k, "magnetorquers", _cross_norm(dc, B) / ref)
-        de = np.asarray(plant.extra_dipole_b_Am2, dtype=float) - e0
-        dt = np.asarray(plant.extra_torque_b_Nm, dtype=float) - t0
-        if np.any(de != 0.0) or np.any(dt != 0.0):
-            self.record_effect(k, TORQUE, _cross_norm(de, B, dt) / ref)
+                self.record_effect(k, ACTUATOR_CHANNELS[i], abs(w1[i] - w0[i]) / ref)
+        c1 = np.asarray(plant.coil_dipole_b_Am2, dtype=float).tolist()
+        e1 = np.asarray(plant.extra_dipole_b_Am2, dtype=float).tolist()
+        t1 = np.asarray(plant.extra_torque_b_Nm, dtype=float).tolist()
+        B = np.asarray(state.mag_b_T, dtype=float).tolist() if (_differs(c0, c1) or _differs(e0, e1)) else None
+        if _differs(c0, c1):
+            self.record_effect(k, "magnetorquers", _cross_norm([c1[i] - c0[i] for i in range(3)], B) / ref)
+        if _differs(e0, e1) or _differs(t0, t1):
+            de = [e1[i] - e0[i] for i in range(3)]
+            dt = [t1[i] - t0[i] for i in range(3)]
+            self.record_effect(k, TORQUE, _cross_norm(de, B if B is not None else [0.0, 0.0, 0.0], dt) / ref)
 
     plant_side._records_effects = True  # type: ignore[attr-defined]
     plant_side.__doc__ = fn.__doc__

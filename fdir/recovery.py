@@ -34,7 +34,8 @@ an unmodelled torque): only ``inflate`` acts on it.
 per axis) does not cover biases the rate and then the attitude; covering a torque of RMS σ_u per axis over
 the filter memory T_f needs q ≈ σ_u² T_f (:func:`estimators.mekf.torque_psd_for`), so a torque c times the
 modelled level needs the PSD scaled by ≈ c². The default ``scale = 100`` covers up to 10× the modelled
-disturbance (2e-6 N·m per axis for the thesis tuning; the panel dipole of the thesis preset reaches ~8× τ_ref).
+disturbance (2e-6 N·m per axis for the thesis tuning; the panel dipole of the thesis preset: median 4.7 τ_ref,
+at most 11 τ_ref over an orbit).
 The fallback runs on the same (policy-edited) measurements every step, so it is converged when it is switched
 in (a bank of two filters: Maybeck, *Stochastic models, estimation and control* vol. 2, 1982, §10.8, multiple
 model adaptive estimation with hard switching); when the torque mode ends, the main estimator is
