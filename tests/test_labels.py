@@ -232,12 +232,13 @@ def test_torque_recovery_on_a_panel_dipole_run(dipole_run):
     magnetometer and its error stays at the bare MEKF's level, where the legacy label ("mag") made the same
     oracle pipeline exclude the healthy magnetometer and leave one vector in sun following (issue 15: 16.8°).
 
-    Bound on the error: the fallback filter has the torque PSD ×``scale``. For a Kalman filter of a double
-    integrator (white torque → attitude, measured with white noise) the steady-state attitude variance is
-    ``√2 q^(1/4) r^(3/4)`` (continuous white-noise acceleration model; Bar-Shalom, Li & Kirubarajan 2001, §6.2),
-    so the noise-driven error grows as ``scale^(1/8)`` (1.78 for ×100); the unmodelled torque only adds error to
-    the bare MEKF. So RMS(pipeline) ≤ scale^(1/8) · RMS(MEKF); and the inflated filter, whose process noise
-    covers the torque, is more consistent than the bare MEKF (lower ANEES)."""
+    Bound on the error (docs/fdir.md, "Torque recovery"): the fallback filter has the torque PSD ×``scale``. For
+    the steady-state Kalman filter of a double integrator (white torque of PSD q → attitude, measured with noise
+    PSD r) the Riccati equation gives the attitude variance ``√2 q^(1/4) r^(3/4)``, so the noise-driven error
+    grows as ``scale^(1/8)`` (1.78 for ×100); the unmodelled torque only adds error to the bare MEKF. So
+    RMS(pipeline) ≤ scale^(1/8) · RMS(MEKF) — the issue's "not by excluding a healthy sensor" with the price of
+    the inflation bounded; and the inflated filter, whose process noise covers the torque, is more consistent
+    than the bare MEKF (lower ANEES)."""
     tel = dipole_run
     lab, tgt, _ = step_labels(tel)
     burn = 300  # DESIGN.md: metrics after the 300 s burn-in of the initial 5° error

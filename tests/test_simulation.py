@@ -306,8 +306,10 @@ def test_reproduces_reference_telemetry(case):
         np.testing.assert_allclose(getattr(env, f), stored, rtol=0.0, atol=1e-9, err_msg=f)  # 1 nT
     env = dataclasses.replace(env, **fields)
     tel = simulate(sc, anomalies=anomalies.from_scenario(sc), env=env)
+    # the stored labels are the geometric ones of the time; labels are effect-based since issue 15 (checked against
+    # their effects in tests/test_labels.py and tests/test_anomalies.py), so only the physical arrays are compared
     keys = [f.split("__", 1)[1] for f in d.files if f.startswith(case + "__")
-            and not f.endswith("scenario_toml") and "__env_" not in f]
+            and not f.endswith("scenario_toml") and "__env_" not in f and "__label_" not in f]
     assert len(keys) >= 25
     assert_same_telemetry(tel, {k: d[f"{case}__{k}"] for k in keys}, keys, what=case)
     if case != "preset":
