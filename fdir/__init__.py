@@ -5,7 +5,8 @@
   ``OutlierDetector`` and ``ClassifierDetector`` around any outlier model or classifier: isolation forests, LOF,
   one-class SVM, trees, forests, SVM presets; simulated and perfect references) and isolators (the meta-isolator
   ``ClassifierIsolator``, largest NIS, leave-one-out solution separation, references).
-* :mod:`fdir.recovery` — none, ignore, combination, reset, top-2.
+* :mod:`fdir.recovery` — none, ignore, combination, reset, top-2, inflate (the ``torque`` channel: a fallback filter).
+* :mod:`fdir.labels` — effect-based ground truth: per-step channel sets and their class names.
 * :mod:`fdir.pipeline` — :class:`Pipeline` (an Estimator-like wrapper) and :func:`run`.
 * :mod:`fdir.onboard` — :class:`~fdir.onboard.OnboardPipeline`: FDIR + estimator + controller for the closed loop.
 * :mod:`fdir.dataset`, :mod:`fdir.train`, :mod:`fdir.persistence` — the labelled training database

@@ -86,8 +86,8 @@ def _anomaly_channels(telemetry: Telemetry, name: str, fraction: float | None) -
     if eff:
         f = float(info.get("label_fraction", 1.0)) if fraction is None else float(fraction)
         return {c: r > f for c, r in eff.items()}
-    tgt = info.get("target", name) or name
-    cs = channel_set(tgt) or (str(tgt),)
+    tgt = info.get("target", name)
+    cs = channel_set(tgt) or (str(tgt),)  # an empty or unknown target names itself, as before channel labels
     return {c: lab.copy() for c in cs}
 
 
