@@ -265,3 +265,44 @@ def test_torque_recovery_on_a_panel_dipole_run(dipole_run):
     np.testing.assert_array_equal(fd_old.excluded_mask("mag"), lab)
     rms_old, _ = scores(h_old)
     assert rms_old > 10.0 * rms  # one vector left: the attitude about the sun line is unobservable
+
+
+class _Spy:
+    """An estimator that publishes its own torque PSD in ω[0] and records its resets."""
+
+    def __init__(self, torque_psd_Nm2s: float = 1.0, inertia_kg_m2=None) -> None:
+        self.torque_psd_Nm2s = torque_psd_Nm2s
+        self.inertia_kg_m2 = inertia_kg_m2
+
+    def get_params(self, deep: bool = True):
+        return {"torque_psd_Nm2s": self.torque_psd_Nm2s, "inertia_kg_m2": self.inertia_kg_m2}
+
+    def set_params(self, **p):
+        for k, v in p.items():
+            setattr(self, k, v)
+        return self
+
+    def reset(self, t_s, q_bo, omega_bi_b, P0):
+        self.resets_ = [*getattr(self, "resets_", []), (t_s, np.asarray(P0).copy())]
+
+    def step(self, k, meas, ctrl):
+        P = np.eye(6) * (k + 1.0)
+        return Estimate(np.array([0, 0, 0, 1.0]), np.array([self.torque_psd_Nm2s, 0, 0]), P)
+
+
+def test_pipeline_switches_to_the_fallback_and_resyncs():
+    """While the torque channel is isolated the fallback's estimate is published; when the mode ends the main
+    estimator restarts from the last published estimate (its covariance included)."""
+    lab = np.array([False, True, True, False, False])
+    tgt = np.where(lab, "torque", "nominal").astype(object)
+    main = _Spy(1.0)
+    pipe = fdir.Pipeline(PerfectDetector(lab), PerfectIsolator(tgt), Inflate(scale=100.0, hold_s=0.0), main,
+                         reference=True)
+    pipe.reset(0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6))
+    ctrl = Controls(np.zeros(3), np.zeros(3), np.zeros(3))
+    out = [pipe.step(k, _meas(float(k)), ctrl) for k in range(5)]
+    np.testing.assert_array_equal([e.omega_bi_b[0] for e in out], [1.0, 100.0, 100.0, 1.0, 1.0])
+    np.testing.assert_array_equal(pipe.history().fallback, lab)
+    assert [t for t, _ in main.resets_] == [0.0, 2.0]  # the initial reset, then the resync at the end of the mode
+    np.testing.assert_array_equal(main.resets_[1][1], out[2].P)  # from the fallback's published covariance
+    assert pipe.fallback_.torque_psd_Nm2s == 100.0 and len(pipe.fallback_.resets_) == 1
