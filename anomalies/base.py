@@ -32,7 +32,7 @@ set). A channel is **active** at step ``k`` where its ratio exceeds ``label_frac
 :data:`LABEL_FRACTION`), and ``active(k)`` is True where any channel is. One σ is the size at which a
 persistent effect becomes visible to the project's windowed consistency tests: an offset of ``f σ`` held over
 the 20-step NIS window adds a non-centrality ``λ = 20 f²`` to its χ²(40) statistic — at ``f = 1`` the mean
-rises from 40 to 60, about 1.6 standard deviations of the nominal statistic; at ``f = 0.5`` by 0.4, lost in
+rises from 40 to 60, 2.2 standard deviations (√80 = 8.9) of the nominal statistic; at ``f = 0.5`` by 0.56, lost in
 its noise. Below 1σ an effect is not a fault any detector of the project can be scored on; the same
 fraction of the modelled disturbance is where an unmodelled torque stops being covered by the filters'
 process noise. The ratios are kept (``effects_``, and ``effect_<label>__<channel>`` in the telemetry), so a
