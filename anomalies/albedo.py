@@ -7,13 +7,13 @@ deep convective cloud, sea ice and snow reach 0.6–0.8, against the 0.30 global
 (:func:`testbed.sensors.albedo_offset`, linear in the albedo): with the scenario's albedo ``a₀`` on, the hook
 adds the part ``albedo − a₀`` so the sensor sees ``albedo`` in total; with it off, the whole of ``albedo``.
 
-Label (effect-based): the sensor sees the sun (sunlit, inside its field of view) and the anomaly turns its
+Label (effect-based, recorded by the hook wrapper of :mod:`anomalies.base`): the sensor sees the sun (sunlit,
+inside its field of view) and the anomaly turns its
 sensed direction by more than the sensor's 1σ noise (``sensors.coarse_sun.sigma``, rad).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -52,7 +52,7 @@ class BrightAlbedo(Anomaly):
             normals=normals, solve=solve, face=face, sensor=DirectionSensor("sun_coarse", cs, face),
             extra=max(0.0, self.albedo - (alb.albedo if alb.enabled else 0.0)), n_rings=int(alb.n_rings),
             n_azimuth=int(alb.n_azimuth), r=np.linalg.norm(np.asarray(context.env.r_i_m), axis=1),
-            cos_sigma=math.cos(cs.sigma), currents=np.empty(len(normals)), dv=np.empty(3))
+            currents=np.empty(len(normals)), dv=np.empty(3))
 
     def truth_side(self, k: int, state: Any, truth_b: dict[str, np.ndarray]) -> None:
         st = self._state
@@ -65,6 +65,4 @@ class BrightAlbedo(Anomaly):
                       st["n_azimuth"], st["currents"], st["dv"])
         v = np.asarray(truth_b["sun_coarse"], dtype=float)
         w = v + st["dv"]
-        truth_b["sun_coarse"] = w
-        c = float(v @ w) / (float(np.linalg.norm(v)) * float(np.linalg.norm(w)))
-        self.labels_[k] = c < st["cos_sigma"]
+        truth_b["sun_coarse"] = w  # the label: effect-based, by the hook wrapper (anomalies.base)
