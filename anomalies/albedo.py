@@ -31,6 +31,7 @@ class BrightAlbedo(Anomaly):
     """A bright Earth (high albedo) on the coarse sun sensor's photodiodes."""
 
     name: ClassVar[str] = "albedo"
+    geometric: ClassVar[bool] = True
     kind: ClassVar[str] = "physical"
     size_parameter: ClassVar[str | None] = "albedo"
     targets: ClassVar[tuple[str, ...]] = ("sun_coarse",)

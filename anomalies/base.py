@@ -141,6 +141,8 @@ class Anomaly:
     default_target: ClassVar[str] = ""
     #: The parameter that sets the anomaly's size (scaled by ``dispersions.anomaly_size_scale``), or None.
     size_parameter: ClassVar[str | None] = None
+    #: active where a physical geometry holds (the dispersions then leave its schedule alone)
+    geometric: ClassVar[bool] = False
 
     target: str = ""
     onset_s: float = 0.0

@@ -52,6 +52,7 @@ class Reflection(Anomaly):
     """
 
     name: ClassVar[str] = "reflection"
+    geometric: ClassVar[bool] = True
     kind: ClassVar[str] = "physical"
     targets: ClassVar[tuple[str, ...]] = ("sun_fine", "sun_coarse", "sun_both")
     default_target: ClassVar[str] = "sun_fine"
@@ -122,6 +123,7 @@ class MoonOnHorizon(Anomaly):
     """The moon on the IR earth sensor's horizon (thesis §5.2)."""
 
     name: ClassVar[str] = "moon_horizon"
+    geometric: ClassVar[bool] = True
     kind: ClassVar[str] = "physical"
     targets: ClassVar[tuple[str, ...]] = ("nadir",)
     default_target: ClassVar[str] = "nadir"
@@ -165,6 +167,7 @@ class PanelDipole(Anomaly):
     """The solar panels' current loops as a magnetic dipole (thesis §5.3): field at the magnetometer and torque."""
 
     name: ClassVar[str] = "panel_dipole"
+    geometric: ClassVar[bool] = True
     size_parameter: ClassVar[str | None] = "current_scale"
     kind: ClassVar[str] = "physical"
     targets: ClassVar[tuple[str, ...]] = ("mag",)

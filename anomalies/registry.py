@@ -26,7 +26,8 @@ from anomalies.wheels import WheelFailure, WheelOscillation, WheelRamp
 from testbed.plugins import GROUPS, Registry, load_entry_points
 from testbed.scenario import AnomalySpec, Scenario, ScenarioError, register_anomaly_validator
 
-__all__ = ["ANOMALIES", "check_params", "from_scenario", "from_spec", "make", "size_parameter", "validate_spec"]
+__all__ = ["ANOMALIES", "check_params", "from_scenario", "from_spec", "geometric", "make", "size_parameter",
+           "validate_spec"]
 
 ANOMALIES: dict[str, type[Anomaly]] = {
     cls.name: cls
@@ -146,6 +147,14 @@ def from_scenario(scenario: Scenario) -> list[Anomaly]:
     return out
 
 
+
+
+def geometric(name: str) -> bool:
+    """Is anomaly ``name`` active where its physical geometry holds (class attribute ``geometric``), so that
+    :func:`testbed.dispersions.disperse` leaves its schedule alone?"""
+    if name not in ANOMALIES:
+        raise AnomalyError(f"anomalies.name: unknown anomaly {name!r} (known: {', '.join(sorted(ANOMALIES))})")
+    return bool(getattr(ANOMALIES[name], "geometric", False))
 
 
 def size_parameter(name: str) -> tuple[str, float] | None:

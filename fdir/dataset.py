@@ -106,11 +106,11 @@ def _scenario(base: Scenario, seed: int, n_orbits: float) -> Scenario:
     s = base.replace(seed=int(seed), time=dataclasses.replace(base.time, n_orbits=float(n_orbits),
                                                                duration_s=None))
     if s.dispersions is not None and s.dispersions.enabled:
-        from anomalies.registry import size_parameter
+        from anomalies.registry import geometric, size_parameter
         from testbed.dispersions import disperse
 
         s, _ = disperse(s.replace(dispersions=dataclasses.replace(s.dispersions, stream="training")),
-                        size_parameter)
+                        size_parameter, geometric)
     return s
 
 

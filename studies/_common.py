@@ -71,7 +71,7 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
     run's drawn epoch. ``table`` is the case table
     (default :data:`CASES`).
     """
-    from anomalies.registry import size_parameter
+    from anomalies.registry import geometric, size_parameter
     from testbed.dispersions import disperse
     from testbed.environment import n_steps, start_time
     from testbed.runner import Cell
@@ -102,7 +102,7 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
             if sc.dispersions is not None and sc.dispersions.enabled:
                 # the run's draw (testbed.dispersions): the same geometry for every case of a seed, so cases and
                 # pipelines compare on paired runs; the drawn values travel with the cell into its result rows
-                concrete, record = disperse(sc.replace(seed=seed), size_parameter)
+                concrete, record = disperse(sc.replace(seed=seed), size_parameter, geometric)
                 if start_s:  # relative to the run's drawn epoch, not the preset's (which would undo the draw)
                     jd, fr = start_time(concrete)
                     concrete = concrete.replace(time=dataclasses.replace(

@@ -148,7 +148,7 @@ def _sym(J: np.ndarray) -> tuple[tuple[float, float, float], ...]:
 
 # ------------------------------------------------------------------------------------------------ draw
 def disperse(scenario: Scenario, size_parameter: SizeParameter | None = None,
-             ) -> tuple[Scenario, dict[str, float]]:
+             geometric: Callable[[str], bool] | None = None) -> tuple[Scenario, dict[str, float]]:
     """Draw the run's dispersions and apply them.
 
     Parameters
@@ -158,6 +158,11 @@ def disperse(scenario: Scenario, size_parameter: SizeParameter | None = None,
     size_parameter : callable or None
         Names each anomaly's size parameter and its default (``anomalies.registry.size_parameter``); needed
         only when ``dispersions.anomaly_size_scale`` is set.
+    geometric : callable or None
+        Whether anomaly ``name`` is active where its physical geometry holds (``anomalies.registry.geometric``:
+        reflection, moon on the horizon, panel dipole, bright albedo). Such an anomaly keeps its schedule (by
+        default the whole run): when it acts is decided by the drawn orbit, epoch and attitude, and a drawn
+        window would only cut its geometric window short. ``None``: every anomaly's onset and duration drawn.
 
     Returns
     -------
@@ -316,12 +321,18 @@ def disperse(scenario: Scenario, size_parameter: SizeParameter | None = None,
         for i, spec in enumerate(s.anomalies):
             p = spec.as_dict()
             g = rng(f"anomalies.{i}.{spec.name}")
+            # the draws happen for every anomaly (the size draw below keeps its place in the stream); a
+            # geometric one discards its window
+            timed = geometric is None or not geometric(spec.name)
+            window: dict[str, float] = {}
             if d.anomaly_duration_frac is not None:
-                p["duration_s"] = float(round(g.uniform(*d.anomaly_duration_frac) * T))
+                window["duration_s"] = float(round(g.uniform(*d.anomaly_duration_frac) * T))
             if d.anomaly_onset:
-                dur = p.get("duration_s")
+                dur = window.get("duration_s", p.get("duration_s"))
                 span = T - (dur if dur is not None else 0.0)
-                p["onset_s"] = float(round(g.uniform(0.0, max(span, 0.0))))
+                window["onset_s"] = float(round(g.uniform(0.0, max(span, 0.0))))
+            if timed:
+                p.update(window)
             if d.anomaly_size_scale is not None:
                 if size_parameter is None:
                     raise ScenarioError("dispersions.anomaly_size_scale: needs the anomalies' size parameters "

@@ -775,7 +775,9 @@ class DispersionsConfig:
       ``wheel_misalignment_deg`` / ``coil_misalignment_deg``: σ per component of each axis' rotation;
     - ``anomaly_onset``: onset U over the run (sunlit, eclipse and transitions all occur);
       ``anomaly_duration_frac``: duration U(min, max) × run length; ``anomaly_size_scale``: the anomaly's size
-      parameter × U(min, max) (for anomalies with an onset / a size parameter; geometric anomalies keep theirs);
+      parameter × U(min, max) (onset and duration only for anomalies scheduled in time: geometric ones —
+      reflection, moon on the horizon, panel dipole, bright albedo — keep their schedule, since the drawn orbit,
+      epoch and attitude decide when they act; ``anomalies.registry.geometric``);
     - ``albedo``: [min, max] of U for the Earth's albedo (``environment.albedo.albedo``; drawn only when the
       scenario's albedo is on).
 

@@ -272,3 +272,23 @@ def test_build_cells_start_offset_is_relative_to_each_runs_drawn_epoch():
         assert abs(((jb - ja) + (fb - fa)) * 86400.0 - 1000.0) < 1e-3
         starts.append(jb + fb)
     assert len({round(s, 6) for s in starts}) == 3  # the epochs stay dispersed
+
+
+def test_geometric_anomalies_keep_their_schedule_and_the_size_draw_its_place():
+    """A reflection acts where its geometry holds: the dispersions draw the run's geometry, not a window that
+    would cut the geometric window short; the draw sequence of the other quantities is unchanged."""
+    from anomalies.registry import geometric
+
+    spec = (AnomalySpec.from_mapping({"name": "reflection", "target": "sun_fine"}),
+            AnomalySpec.from_mapping({"name": "bias", "target": "mag", "magnitude": 0.05}))
+    assert geometric("reflection") and geometric("panel_dipole") and not geometric("bias")
+    assert not geometric("wheel_failure")  # an actuator fault happens at a time, not in a geometry
+    for seed in range(5):
+        s, rec = disperse(_scn(seed, anomalies=spec), size_parameter, geometric)
+        all_timed, _ = disperse(_scn(seed, anomalies=spec), size_parameter)
+        r, b = s.anomalies[0].as_dict(), s.anomalies[1].as_dict()
+        assert r.get("onset_s", 0.0) == 0.0 and r.get("duration_s") is None  # the whole run
+        assert "anomaly0_reflection_onset_s" not in rec
+        # the size draw and the timed anomaly's window are the same as without the predicate
+        assert r["reflectance_scale"] == all_timed.anomalies[0].as_dict()["reflectance_scale"]
+        assert b == all_timed.anomalies[1].as_dict()
