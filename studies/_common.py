@@ -55,8 +55,8 @@ CODE = ("studies._common", "studies._fdir_common")
 
 
 def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | None = None,
-                start_s: float = 0.0, table: dict[str, tuple[list[dict[str, Any]], bool]] | None = None
-                ) -> list[Cell]:
+                start_s: float = 0.0, table: dict[str, tuple[list[dict[str, Any]], bool]] | None = None,
+                seed_offset: int = 0) -> list[Cell]:
     """Truth cells: one per (case, seed); generic faults scheduled over the middle third of the run.
 
     A ``base`` with a ``[dispersions]`` table (e.g. ``scenarios/dispersed.toml``) is drawn per seed in the
@@ -65,7 +65,8 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
 
     ``start_s`` moves the start of the runs that many seconds after the TLE epoch (e.g. 4700 s puts the
     thesis orbit's sunrise, and with it the reflection, into a short run). ``table`` is the case table
-    (default :data:`CASES`).
+    (default :data:`CASES`). ``seed_offset`` is added to the seeds ``SEED_OFFSET + 0 … seeds − 1`` (a run set of its
+    own seeds, e.g. a tuning set).
     """
     from anomalies.registry import size_parameter
     from testbed.dispersions import disperse
@@ -93,7 +94,7 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
             tables.append(AnomalySpec.from_mapping(spec))
         sc = base.replace(anomalies=tuple(tables))
         for s in range(seeds):
-            seed = SEED_OFFSET + s
+            seed = SEED_OFFSET + seed_offset + s
             if sc.dispersions is not None and sc.dispersions.enabled:
                 # the run's draw (testbed.dispersions): the same geometry for every case of a seed, so cases and
                 # pipelines compare on paired runs; the drawn values travel with the cell into its result rows

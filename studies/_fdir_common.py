@@ -101,7 +101,7 @@ def _base_scenario(start_s: float) -> Scenario:
 def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detectors: Sequence[str],
                  isolators: Sequence[str], seeds: Sequence[int] = (0,), n_orbits: float = 1.0,
                  duration_s: float | None = None, start_s: float = 0.0, max_rows: int = 20_000,
-                 n_jobs: int = 2) -> dict[str, Path]:
+                 n_jobs: int = 2, base: Scenario | None = None) -> dict[str, Path]:
     """Build (or reuse) the training database and fit the named components on each run subset.
 
     Parameters
@@ -121,6 +121,9 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         Training rows per model at most (class-stratified subsample).
     n_jobs : int
         Workers for the database build.
+    base : Scenario or None
+        Base scenario of the training runs (a ``[dispersions]`` table is drawn in the training stream,
+        :func:`fdir.dataset.build`); ``None``: the thesis scenario started ``start_s`` after the epoch.
 
     Returns
     -------
@@ -147,7 +150,8 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
     for tag, names in subsets.items():
         key = json.dumps({"names": sorted(names) if names is not None else None, "det": list(detectors),
                           "iso": list(isolators), "seeds": list(seeds), "orbits": n_orbits, "dur": duration_s,
-                          "start": start_s, "rows": max_rows}, sort_keys=True)
+                          "start": start_s, "rows": max_rows,
+                          **({"base": base.content_hash()} if base is not None else {})}, sort_keys=True)
         import hashlib
 
         h = hashlib.sha256(key.encode()).hexdigest()[:10]
@@ -159,7 +163,7 @@ def train_models(out_dir: Path, subsets: dict[str, Sequence[str] | None], detect
         return paths
     # the estimator-independent thesis features (raw vectors, DMD, LOF): any estimator can run them
     build(data_dir, seeds=seeds, n_orbits=n_orbits, names=names_arg, extractor=thesis_extractor(innovations=False),
-          base=_base_scenario(start_s), n_jobs=n_jobs, duration_s=duration_s)
+          base=base if base is not None else _base_scenario(start_s), n_jobs=n_jobs, duration_s=duration_s)
     ds = load(data_dir, seeds=[10_000 + int(s) for s in seeds])
     run_anom = {r["run_id"]: r["anomaly"] for r in ds.manifest["runs"]}
     frame_anom = ds.frame["run_id"].map(run_anom).to_numpy(dtype=object)
@@ -246,7 +250,7 @@ def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) ->
     from fdir.features import default_extractor
     from fdir.registry import DETECTORS, ISOLATORS, RECOVERY_POLICIES, REFERENCE
 
-    est = estimators.make(params["estimator"])
+    est = estimators.make(params["estimator"], **(params.get("estimator_overrides") or {}))
     det_name, iso_name = params.get("detector"), params.get("isolator")
     if det_name is None:
         return est
@@ -271,7 +275,7 @@ def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) ->
             features = features or default_extractor()
             fx = features
             X = pd.DataFrame(np.zeros((1, len(fx.names_))), columns=fx.names_)
-            return reg[name]().fit(X)
+            return reg[name](**(params.get(f"{kind}_overrides") or {})).fit(X)
         key = f"{kind}:{name}"
         if key not in models:
             raise StudyError(f"pipeline: {kind} {name!r} is not among the trained models {params.get('models')}")

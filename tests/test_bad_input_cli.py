@@ -76,7 +76,7 @@ def test_fdir_study_options_checked_before_training(tmp_path, capsys):
     """The FDIR studies share the checks (and train nothing before them)."""
     assert "--jobs" in usage_error(evr.main, ["--jobs", "0"], tmp_path / "a", capsys)
     assert "--train-seeds" in usage_error(evr.main, ["--train-seeds", "0"], tmp_path / "b", capsys)
-    assert "named twice" in usage_error(evr.main, ["--pipelines", "mekf,mekf"], tmp_path / "c", capsys)
+    assert "named twice" in usage_error(evr.main, ["--pipelines", "mekf.l2,mekf.l2"], tmp_path / "c", capsys)
     assert "--orbits" in usage_error(evr.main, ["--orbits", "inf"], tmp_path / "d", capsys)
 
 
