@@ -83,11 +83,12 @@ DEFAULT_CASES = ("nominal", "reflection", "wheel_failure", "bias_mag_0.05", "spi
 #: The table's columns: ``<base>.<form>``.
 FAMILIES = tuple(f"{b}.{f}" for b in tu.BASES for f in tu.FORMS)
 
-#: Default sizes (measured cost: docs/studies.md): 0.3-orbit runs of the dispersed preset, n = 10 evaluation runs
-#: per cell (the paired tests need n >= 6 to reach p < 0.05 at all), 4 tuning runs per case, 4 trials per family.
+#: Default sizes (cost: docs/studies.md, about 14 min on an idle 2-core machine): 0.3-orbit runs of the dispersed
+#: preset, n = 10 evaluation runs per cell (the paired tests need n >= 6 to reach p < 0.05 at all), 3 tuning runs
+#: per case, 4 trials per family.
 #: ``--full``: 1-orbit runs, 50 evaluation runs, 20 tuning runs, 12 trials, 5 training seeds.
 DEFAULT_SCENARIO = "dispersed"
-DEFAULT_SEEDS, DEFAULT_ORBITS, DEFAULT_TUNING_SEEDS, DEFAULT_TRIALS = 10, 0.3, 4, 4
+DEFAULT_SEEDS, DEFAULT_ORBITS, DEFAULT_TUNING_SEEDS, DEFAULT_TRIALS = 10, 0.3, 3, 4
 FULL = {"seeds": 50, "orbits": 1.0, "tuning_seeds": 20, "trials": 12, "train_seeds": 5}
 #: Tuning seeds are 1000 + i (evaluation 0 … n − 1, training 10,000 + i): no seed is shared between the sets.
 TUNING_SEED_OFFSET = 1000
