@@ -196,10 +196,11 @@ def chosen_table(tuning: pd.DataFrame, trial_of: dict[str, tu.Config]) -> pd.Dat
 
 
 def trial_table(tuning: pd.DataFrame, cases: list[str]) -> pd.DataFrame:
-    """Every trial: configuration, median RMS per tuning case, score, chosen."""
+    """Every trial: configuration, median RMS per tuning case, failed runs (not eligible), score, chosen."""
     t = tuning.copy()
     out = pd.DataFrame({"family": t["family"], "trial": t["trial"], "configuration": t["config"],
                         **{c: t[f"median_{c}"].map(lambda x: f"{x:.3g}") for c in cases},
+                        "failed runs": t["failed"],
                         "score (deg)": t["score_deg"].map(lambda x: f"{x:.3g}"),
                         "chosen": t["chosen"].map({True: "**yes**", False: ""})})
     return out.set_index("family")
@@ -224,8 +225,9 @@ def headline(df: pd.DataFrame, cases: list[str], pipes: list[str], header: str, 
     if not div.empty:
         parts.append("\n### Divergence rate (`testbed.metrics.diverged`), k/n\n\n" + to_markdown(div))
     parts.append(fc.sections(df, cases, pipes, TABLES[6:]).rstrip())
-    parts.append("\n### Tuning trials (median RMS over the tuning runs per case, deg; score = geometric mean over "
-                 "the cases)\n\n" + trials_md)
+    # (no "RMS" in this title: studies.report would bold a "lowest" cell across unlike columns)
+    parts.append("\n### Tuning trials: per case the median over the tuning runs (deg), score = their geometric "
+                 "mean over the cases\n\n" + trials_md)
     return "\n".join(parts) + "\n"
 
 
