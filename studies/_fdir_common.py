@@ -303,7 +303,7 @@ def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) ->
     from fdir.features import default_extractor
     from fdir.registry import DETECTORS, ISOLATORS, RECOVERY_POLICIES, REFERENCE
 
-    est = estimators.make(params["estimator"])
+    est = estimators.make(params["estimator"], **(params.get("estimator_overrides") or {}))
     det_name, iso_name = params.get("detector"), params.get("isolator")
     if det_name is None:
         return est
@@ -328,7 +328,7 @@ def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) ->
             features = features or default_extractor()
             fx = features
             X = pd.DataFrame(np.zeros((1, len(fx.names_))), columns=fx.names_)
-            return reg[name]().fit(X)
+            return reg[name](**(params.get(f"{kind}_overrides") or {})).fit(X)
         key = f"{kind}:{name}"
         if key not in models:
             raise StudyError(f"pipeline: {kind} {name!r} is not among the trained models {params.get('models')}")
