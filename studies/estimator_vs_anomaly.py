@@ -52,7 +52,9 @@ if TYPE_CHECKING:
     from testbed.runner import Cell, PipelineSpec
     from testbed.telemetry import Telemetry
 
-DEFAULT_ESTIMATORS = ("ekf-thesis", "ekf-matched", "mekf", "mekf-huber", "fg-l2", "fg-huber", "fg-cauchy", "fg-gnc")
+#: ``fg-cauchy`` (no verdict pair) is left out of the default to keep the 13 cases within 10 minutes;
+#: ``--estimators`` adds it or any registered name.
+DEFAULT_ESTIMATORS = ("ekf-thesis", "ekf-matched", "mekf", "mekf-huber", "fg-l2", "fg-huber", "fg-gnc")
 #: The default size: the dispersed preset, 10 runs per cell (the paired tests need n >= 6 to reach p < 0.05 at
 #: all; 10 gives them power, tests/test_statistics.py), 0.3 orbit each (what fits the README's 10 minutes on
 #: 2 cores: docs/studies.md). ``--seeds 50`` is the publication setting.
@@ -164,7 +166,7 @@ TABLES = [
 #: Paired comparisons (``--pairs`` declares others): each robust form against its own base estimator with the L2
 #: cost, and the factor graph against the MEKF (difference of the first minus the second). One verdict table per
 #: pair, Holm-corrected over its cells (the anomaly cases): at n = 10 runs the exact Wilcoxon test's smallest p is
-#: 2/2¹⁰ ≈ 0.002, so a family of m cells can reach p < 0.05 only if m ≤ 25 (11 cases: yes, when (nearly) every run
+#: 2/2¹⁰ ≈ 0.002, so a family of m cells can reach p < 0.05 only if m ≤ 25 (13 cases: yes, when (nearly) every run
 #: agrees); ``--seeds 50`` is the publication setting.
 PAIRS = (("mekf-huber", "mekf"), ("fg-huber", "fg-l2"), ("fg-gnc", "fg-l2"), ("fg-l2", "mekf"))
 #: A run's lock-out is judged only when the run goes on at least this long after the anomaly's end (the burn-in:

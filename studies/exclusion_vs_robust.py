@@ -60,6 +60,8 @@ from testbed.runner import PipelineSpec, run_study
 CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
     "nominal": EVA_CASES["nominal"],
     "reflection": EVA_CASES["reflection"],
+    "reflection_graded": EVA_CASES["reflection_graded"],
+    "albedo": EVA_CASES["albedo"],
     "moon_horizon": EVA_CASES["moon_horizon"],
     "panel_dipole": EVA_CASES["panel_dipole"],
     "wheel_failure": EVA_CASES["wheel_failure"],
@@ -79,7 +81,8 @@ CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
 }
 #: The default cases: the fault-free runs (false alarms, the nominal RMS that time to recover and lock-out refer
 #: to), a practical anomaly, an actuator failure and four generic faults of different kinds.
-DEFAULT_CASES = ("nominal", "reflection", "wheel_failure", "bias_mag_0.05", "spikes_30deg_sun_fine", "stuck_mag")
+DEFAULT_CASES = ("nominal", "reflection", "reflection_graded", "panel_dipole", "wheel_failure", "bias_mag_0.05",
+                 "spikes_30deg_sun_fine", "stuck_mag")
 #: The table's columns: ``<base>.<form>``.
 FAMILIES = tuple(f"{b}.{f}" for b in tu.BASES for f in tu.FORMS)
 
