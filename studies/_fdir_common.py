@@ -343,11 +343,17 @@ def build_pipeline(params: dict[str, Any], tel: Telemetry, rng_seed: int = 0) ->
 
 # ---------------------------------------------------------------------------------------------- evaluation
 def _target_of_run(tel: Telemetry) -> str | None:
-    info = tel.meta.get("labels", {})
-    for name in tel.label_names:
-        t = info.get(name, {}).get("target")
-        if t:
-            return str(t)
+    """The direction sensor the run's anomaly affects, from its effect-based channel labels (fdir.labels):
+    one sensor, ``"sun_both"`` for the two sun sensors, None for none or others (e.g. a ``torque`` fault: a
+    robust estimator is then scored by its lowest weight over all sensors)."""
+    from fdir.labels import step_channels
+
+    active, channels = step_channels(tel)
+    touched = [c for c, on in zip(channels, active.any(axis=0), strict=True) if on and c in DIRECTION_SENSORS]
+    if len(touched) == 1:
+        return touched[0]
+    if sorted(touched) == ["sun_coarse", "sun_fine"]:
+        return "sun_both"
     return None
 
 
