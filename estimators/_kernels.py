@@ -1161,6 +1161,128 @@ def mekf_step(q, x2, P, iprm, prm, J, Jinv, dt, dipole_b, B_o, N_w, h0, n_gg, A_
     return q, x2, P, bad, status, innov, S3, nis, wts, iters
 
 
+@_jit
+def _finite_state(q, P):
+    """The MEKF's divergence check (``MEKF.step``): attitude and three covariance diagonals finite."""
+    return math.isfinite(q[0] + q[1] + q[2] + q[3] + P[0, 0] + P[2, 2] + P[4, 4])
+
+
+@_jit
+def mekf_replay(q, x2, P, iprm, prm, J, Jinv, t_prev, B_o, n_gg, A_oi0, g_prev, sig4, star_sigma, gyro_s2,
+                t, n_gg_all, mag_ref, A_oi, tau_w, dipole, h_w, ok, vb_mag, vo_mag, vb_nad, vo_nad, vb_sf, vo_sf,
+                vb_sc, vo_sc, gyro, star_on, star_q, star_ok, out_q, out_w, out_P, status, innov, S3, nis, wts,
+                gyro_rejected):
+    """:func:`mekf_step` over the ``m`` steps of a block of a replay (``MEKF.replay_batch``), writing the
+    published outputs into preallocated arrays; the same operations in the same order as ``m`` calls of
+    ``MEKF.step`` (bit-identical state, covariance and per-row outputs).
+
+    Parameters
+    ----------
+    q, x2, P, iprm, prm, J, Jinv
+        State and configuration as :func:`mekf_step` (not modified: new arrays are returned).
+    t_prev, B_o (3,), n_gg, A_oi0 (3, 3), g_prev (3,)
+        The previous step's time (s), onboard field (T, ORC), gravity-gradient rate (rad/s), EIC → ORC matrix
+        and gyro reading (rad/s; the held one in the gyro form). ``B_o``, ``A_oi0`` and ``g_prev`` are
+        overwritten with those of the last step done.
+    sig4 (4,), star_sigma, gyro_s2
+        σ of the direction sensors in the update order (mag, nadir, sun_fine, sun_coarse), of the star tracker
+        (rad) and the squared gyro white noise (rad²/s², gyro form's published rate covariance).
+    t (m,), n_gg_all (m,), mag_ref (m, 3), A_oi (m, 3, 3)
+        Per step: time (s), gravity-gradient rate (NaN where the orbit radius is not a finite positive
+        number), onboard field, EIC → ORC matrix.
+    tau_w, dipole, h_w : (m, 3)
+        The controls each step receives (those of the previous step), body frame.
+    ok (m, 4) bool; vb_*, vo_* (m, 3)
+        Valid flags (update order), measured and reference vectors per direction sensor.
+    gyro (m, 3); star_on : bool; star_q (m, 4); star_ok (m,) bool
+        Gyro readings (read in the gyro form only), whether the telemetry has a star tracker, its ``q_bi``
+        and flag.
+    out_q (m, 4), out_w (m, 3), out_P (m, 6, 6), status (m, 5), innov (m, 5, 3), S3 (m, 5, 3, 3), nis (m, 5),
+    wts (m, 5), gyro_rejected (m,) bool
+        Written for the steps done: the published ``q_bo``, ``ω_bi_b``, 6×6 covariance (``MEKF._estimate``)
+        and the rows of :func:`mekf_step`; ``gyro_rejected`` where a gyro-form step held the last good reading.
+
+    Returns
+    -------
+    n_done : int
+        Steps done. Fewer than ``m`` where ``MEKF.step`` would raise at step ``n_done`` (time going back, a
+        bad orbit radius or onboard input, a bad reference or σ, a non-finite state); that step is not done
+        (the caller repeats it with ``MEKF.step``, which raises the error naming the field).
+    q, x2, P, t_prev, n_gg
+        The state after the steps done, the last step's time and gravity-gradient rate.
+    """
+    mode = iprm[0]
+    m = t.shape[0]
+    g_now = np.empty(3)
+    qs = np.zeros(4)
+    for i in range(m):
+        dt = t[i] - t_prev
+        if not dt >= 0.0:
+            return i, q, x2, P, t_prev, n_gg
+        ngg = n_gg_all[i]
+        if not math.isfinite(ngg):
+            return i, q, x2, P, t_prev, n_gg
+        gyro_rejected[i] = False
+        for j in range(3):
+            g_now[j] = g_prev[j]
+        if mode == 1:
+            if math.isfinite(gyro[i, 0]) and math.isfinite(gyro[i, 1]) and math.isfinite(gyro[i, 2]):
+                for j in range(3):
+                    g_now[j] = gyro[i, j]
+            else:
+                gyro_rejected[i] = True  # propagate with the last good reading
+        s_on = star_on and star_ok[i]
+        if s_on:
+            for j in range(4):
+                qs[j] = star_q[i, j]
+        else:
+            qs[0], qs[1], qs[2], qs[3] = 0.0, 0.0, 0.0, 1.0
+        (q1, x21, P1, bad, st, inn, S, ni, w, _) = mekf_step(
+            q, x2, P, iprm, prm, J, Jinv, dt, dipole[i], B_o, tau_w[i], h_w[i], n_gg, A_oi0, A_oi[i], g_prev,
+            g_now, mag_ref[i], ngg, ok[i, 0], vb_mag[i], vo_mag[i], sig4[0], ok[i, 1], vb_nad[i], vo_nad[i],
+            sig4[1], ok[i, 2], vb_sf[i], vo_sf[i], sig4[2], ok[i, 3], vb_sc[i], vo_sc[i], sig4[3], s_on, qs,
+            star_sigma)
+        if bad != INPUT_OK:
+            return i, q, x2, P, t_prev, n_gg
+        for r in range(5):
+            if st[r] >= ROW_BAD_REFERENCE:
+                return i, q, x2, P, t_prev, n_gg
+        if not _finite_state(q1, P1):
+            return i, q, x2, P, t_prev, n_gg
+        q, x2, P = q1, x21, P1
+        t_prev = t[i]
+        n_gg = ngg
+        for j in range(3):
+            B_o[j] = mag_ref[i, j]
+            g_prev[j] = g_now[j]
+            for c in range(3):
+                A_oi0[j, c] = A_oi[i, j, c]
+        for j in range(4):
+            out_q[i, j] = q[j]
+        for a in range(6):
+            for b in range(6):
+                out_P[i, a, b] = P[a, b]
+        if mode == 1:  # published [δθ, δω] of [δθ, δβ]: δω = −δβ − η_v (MEKF._estimate)
+            for a in range(3):
+                out_w[i, a] = g_prev[a] - x2[a]
+                for b in range(3):
+                    out_P[i, a, 3 + b] = -P[a, 3 + b]
+                    out_P[i, 3 + a, b] = -P[3 + a, b]
+                out_P[i, 3 + a, 3 + a] = P[3 + a, 3 + a] + gyro_s2
+        else:
+            for a in range(3):
+                out_w[i, a] = x2[a]
+        for r in range(5):
+            status[i, r] = st[r]
+            nis[i, r] = ni[r]
+            wts[i, r] = w[r]
+            for a in range(3):
+                innov[i, r, a] = inn[r, a]
+                for b in range(3):
+                    S3[i, r, a, b] = S[r, a, b]
+    return m, q, x2, P, t_prev, n_gg
+
+
 # --------------------------------------------------------------------------------- the pure-Python twin
 _PURE_MODULE: ModuleType | None = None
 

@@ -38,13 +38,17 @@ preset.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
 
 from estimators import _kernels
 from estimators._base import UPDATE_ORDER, EstimatorBase, check_reset, gravity_gradient_rate_of, inertia_of
-from testbed.interfaces import Controls, Estimate, Measurements
+from testbed.disturbances import gravity_gradient_rate
+from testbed.interfaces import DIRECTION_SENSORS, Controls, Estimate, Measurements
+from testbed.replay import ReplayInputs, read_only_copy
+from testbed.telemetry import Telemetry
 
 __all__ = ["FILTER_MEMORY_S", "LOSSES", "MEKF", "THESIS_DISTURBANCE_RMS_NM", "TORQUE_PSD_NM2S", "torque_psd_for"]
 
@@ -76,6 +80,20 @@ MODES = ("auto", "dynamics", "gyro")
 _ROW_NAMES = (*UPDATE_ORDER, "star")  # kernel rows: the update order (mag, nadir, sun_fine, sun_coarse), then star
 _NAN3 = np.full(3, np.nan)
 _Q_ID = np.array([0.0, 0.0, 0.0, 1.0])
+# stand-ins for a telemetry without gyro or star tracker (read-only like the replay's arrays: one compiled type)
+_NO_ROWS3 = read_only_copy(np.zeros((0, 3)))
+_NO_ROWS4 = read_only_copy(np.zeros((0, 4)))
+
+
+def _n_gg(r: float) -> float:
+    """The gravity-gradient rate of a finite orbit radius > 0 (:func:`testbed.disturbances.gravity_gradient_rate`,
+    the scalar path ``MEKF.step`` takes), else NaN (``MEKF.step`` raises naming ``meas.orbit_radius_m``)."""
+    if not (math.isfinite(r) and r > 0.0):
+        return math.nan
+    try:
+        return float(gravity_gradient_rate(r))
+    except (ZeroDivisionError, OverflowError, ValueError):
+        return math.nan
 
 
 def _finite3(v: Any) -> bool:
@@ -283,6 +301,113 @@ class MEKF(EstimatorBase):
         self.A_oi_ = meas.A_oi
         self.g_prev_ = g_now
         return self._estimate(names, rows, innov, S3, nis, wts, iters, rejected)
+
+    # ------------------------------------------------------------------------------------------ batch replay
+    def replay_batch(self, telemetry: Telemetry, start: int, stop: int, record: Any) -> np.ndarray | None:
+        """Replay steps ``start … stop − 1`` of ``telemetry`` in compiled blocks (``estimators.run``'s fast path).
+
+        The same as calling :meth:`step` on every step of :func:`testbed.replay.replay` (the same kernel,
+        :func:`estimators._kernels.mekf_step`, with the same inputs: bit-identical outputs, tested), but one
+        call of :func:`estimators._kernels.mekf_replay` per chunk of :class:`testbed.replay.ReplayInputs`
+        writes the published outputs into preallocated arrays, and ``record.block`` (the
+        :class:`estimators.run.HistoryRecorder`) copies them: no per-step ``Measurements``, ``Estimate`` or
+        dict. A step at which :meth:`step` would raise (bad input, divergence) is repeated with :meth:`step`,
+        which raises the error naming the field.
+
+        Parameters
+        ----------
+        telemetry : Telemetry
+        start, stop : int
+            Step range (``stop`` exclusive); the estimator has been ``reset`` at step ``start``.
+        record : HistoryRecorder
+            ``record(i, Estimate)`` and ``record.block(i0, …)`` (``i = k − start``).
+
+        Returns
+        -------
+        cpu_s : ndarray (stop − start,) or None
+            Process CPU time per step (each block's kernel time spread evenly over its steps); ``None`` if
+            this instance cannot replay in blocks (a subclass with its own ``step`` or ``_estimate``, e.g.
+            the adaptive MEKF): the caller then replays step by step.
+        """
+        cls = type(self)
+        if cls.step is not MEKF.step or cls._estimate is not MEKF._estimate or cls._start is not MEKF._start:
+            return None
+        if not hasattr(self, "q_"):
+            raise RuntimeError("MEKF.step: call reset() first")
+        n = max(stop - start, 0)
+        cpu = np.zeros(n)
+        if n == 0:
+            return cpu
+        inputs = ReplayInputs(telemetry, start, stop)
+        if self.mode_ is None:
+            self._start(inputs.measurements(start))
+        ctrl = inputs.initial_controls()
+        prev = (np.array(ctrl.wheel_torque_b, dtype=float), np.array(ctrl.dipole_b, dtype=float),
+                np.array(ctrl.wheel_h_b, dtype=float))
+        sig = inputs.sigma
+        sig4 = np.array([float(sig.get(nm, 0.0)) for nm in UPDATE_ORDER])
+        star_sigma = float(inputs.star_sigma)
+        gyro_s2 = self.gyro_sigma_**2
+        B_o = np.array(self.B_o_, dtype=float)
+        A_oi0 = np.array(self.A_oi_, dtype=float)
+        g_prev = np.array(self.g_prev_, dtype=float)
+        robust = self.loss_id_ != _kernels.LOSS_NONE
+        clock = time.process_time
+        k = start
+        while k < stop:
+            b = inputs.block(k)
+            i0, i1 = k - b.c0, min(b.c1, stop) - b.c0
+            m = i1 - i0
+            ctrl3 = []
+            for c, arr in zip(prev, (b.wheel_torque_b, b.dipole_b, b.wheel_h_b), strict=True):
+                x = np.empty((m, 3))  # step k receives the commands of step k − 1
+                x[0] = c
+                x[1:] = arr[i0:i1 - 1]
+                ctrl3.append(x)
+            sl = slice(i0, i1)
+            ngg = np.array([_n_gg(r) for r in b.orbit_radius_m[sl].tolist()])
+            cols = [DIRECTION_SENSORS.index(nm) for nm in UPDATE_ORDER]
+            vecs = []
+            for nm in UPDATE_ORDER:
+                vecs += [b.vectors_b[nm][sl], b.refs_o[nm][sl]]
+            out = (np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 6, 6)), np.zeros((m, 5), dtype=np.int64),
+                   np.empty((m, 5, 3)), np.empty((m, 5, 3, 3)), np.empty((m, 5)), np.empty((m, 5)),
+                   np.zeros(m, dtype=bool))
+            star_on = b.star_q_bi is not None
+            t0 = clock()
+            done, q, x2, P, t_prev, n_gg = self.kern_.mekf_replay(
+                self.q_, self.x2_, self.P_, self.iprm_, self.prm_, self.J_, self.Jinv_, float(self.t_), B_o,
+                float(self.n_gg_), A_oi0, g_prev, sig4, star_sigma, gyro_s2, b.t_s[sl], ngg, b.mag_ref_o_T[sl],
+                b.A_oi[sl], *ctrl3, np.ascontiguousarray(b.valid[sl][:, cols]), *vecs,
+                b.gyro_rad_s[sl] if b.gyro_rad_s is not None else _NO_ROWS3, star_on,
+                b.star_q_bi[sl] if star_on else _NO_ROWS4, b.star_valid[sl], *out)
+            dt_cpu = clock() - t0
+            if done:
+                self.q_, self.x2_, self.P_, self.t_, self.n_gg_ = q, x2, P, t_prev, n_gg
+                last = i0 + done - 1
+                self.B_o_ = b.mag_ref_o_T[last]
+                self.A_oi_ = b.A_oi[last]
+                self.g_prev_ = g_prev.copy()
+                cpu[k - start:k - start + done] = dt_cpu / done
+                record.block(k - start, out[0][:done], out[1][:done], out[2][:done], _ROW_NAMES,
+                             out[3][:done] == _kernels.ROW_USED, out[3][:done] == _kernels.ROW_REJECTED,
+                             out[6][:done], out[4][:done], out[5][:done], out[7][:done] if robust else None,
+                             {"gyro": out[8][:done]} if self.mode_ == 1 else {})
+            k += done
+            if done < m:  # MEKF.step raises here (if not, this one step is recorded and the blocks resume)
+                i = i0 + done
+                t0 = clock()
+                e = self.step(k, inputs.measurements(k), Controls(ctrl3[0][done], ctrl3[1][done], ctrl3[2][done]))
+                cpu[k - start] = clock() - t0
+                record(k - start, e)
+                B_o = np.array(self.B_o_, dtype=float)
+                A_oi0 = np.array(self.A_oi_, dtype=float)
+                g_prev = np.array(self.g_prev_, dtype=float)
+                k += 1
+            else:
+                i = i1 - 1
+            prev = (b.wheel_torque_b[i], b.dipole_b[i], b.wheel_h_b[i])  # the commands step k receives
+        return cpu
 
     # ------------------------------------------------------------------------------------------ output
     def _estimate(self, names: list[str], rows: list[int], innov: np.ndarray, S3: np.ndarray, nis: np.ndarray,

@@ -204,6 +204,62 @@ class HistoryRecorder:
         if len(self._q) >= self.chunk:
             self.flush()
 
+    def block(self, i0: int, q: np.ndarray, omega: np.ndarray, P: np.ndarray, names: tuple[str, ...],
+              used: np.ndarray, rejected: np.ndarray, nis: np.ndarray, innov: np.ndarray, S: np.ndarray,
+              weights: np.ndarray | None, rejected_other: dict[str, np.ndarray]) -> None:
+        """Record steps ``i0 … i0 + m − 1`` at once from arrays (a pipeline that replays in blocks,
+        ``MEKF.replay_batch``): the same history as ``m`` calls with the equivalent estimates.
+
+        Parameters
+        ----------
+        q (m, 4), omega (m, 3), P (m, 6, 6)
+            Published attitude, rate and covariance.
+        names : tuple of str (r,)
+            Sensor name of each row (the order of ``Estimate.nis`` within a step).
+        used, rejected : ndarray (m, r) of bool
+            Rows used (their NIS, innovation, S, weight recorded) and valid-flagged rows rejected as bad input.
+        nis (m, r), innov (m, r, 3), S (m, r, 3, 3), weights (m, r) or None
+            Per row (read where ``used``); ``weights`` ``None`` for an estimator without robust weights.
+        rejected_other : dict[str, ndarray (m,) of bool]
+            Other inputs rejected (e.g. ``"gyro"``), listed after the rows' as ``Estimate.extra["rejected"]``.
+        """
+        self.flush()
+        m = q.shape[0]
+        if i0 != self._i0 or i0 + m > self.n:
+            raise ValueError(f"i0: block of {m} steps at {i0} does not follow the {self._i0} steps recorded")
+        sl = slice(i0, i0 + m)
+        self.q[sl] = q
+        self.w[sl] = omega
+        self.P[sl] = P
+        self._i0 = i0 + m
+        # sensors first seen in this block, in the order of their first step (ties: row order), as the
+        # per-step recording allocates them
+        first = [(int(np.argmax(used[:, r])), r) for r, nm in enumerate(names)
+                 if nm not in self.nis and used[:, r].any()]
+        for _, r in sorted(first):
+            self._sensor(names[r])
+        for r, nm in enumerate(names):
+            u = used[:, r]
+            if nm in self.nis and u.any():
+                idx = np.flatnonzero(u) + i0
+                self.nis[nm][idx] = nis[u, r]
+                self.inn[nm][idx] = innov[u, r]
+                self.S[nm][idx] = S[u, r]
+                if weights is not None:
+                    self.wts[nm][idx] = weights[u, r]
+            rej = rejected[:, r]
+            if rej.any():
+                self._rejected(nm)[i0:i0 + m] |= rej
+        for nm, rej in rejected_other.items():
+            if rej.any():
+                self._rejected(nm)[i0:i0 + m] |= rej
+
+    def _rejected(self, nm: str) -> np.ndarray:
+        r = self.rej.get(nm)
+        if r is None:
+            r = self.rej[nm] = np.zeros(self.n, dtype=bool)
+        return r
+
     def flush(self) -> None:
         """Copy the kept chunk into the arrays (called every ``chunk`` steps and by :meth:`history`)."""
         m = len(self._q)
@@ -313,6 +369,9 @@ def run(telemetry: Telemetry, estimator: Any, rng: np.random.Generator | None = 
     est.reset(float(telemetry["t_s"][start]), q0, omega0, P0)
     stop = telemetry.n_steps if stop is None else stop
     rec = HistoryRecorder(max(stop - start, 0))
-    _, cpu = replay(telemetry, est.step, start=start, stop=stop, collect=rec)
+    batch = getattr(est, "replay_batch", None)  # an estimator that replays in compiled blocks (the MEKF)
+    cpu = batch(telemetry, start, stop, rec) if batch is not None else None
+    if cpu is None:
+        _, cpu = replay(telemetry, est.step, start=start, stop=stop, collect=rec)
     params = est.get_params() if hasattr(est, "get_params") else {}
     return rec.history(np.arange(start, stop), telemetry["t_s"][start:stop], cpu, params, type(est).__name__)

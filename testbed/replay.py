@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
@@ -31,7 +32,7 @@ from testbed.attitude import quat_mul, rotvec_to_quat
 from testbed.interfaces import DIRECTION_SENSORS, Controls, Measurements
 from testbed.telemetry import REF_OF, Telemetry
 
-__all__ = ["ReplayInputs", "initial_estimate", "read_only_copy", "replay"]
+__all__ = ["ReplayBlock", "ReplayInputs", "initial_estimate", "read_only_copy", "replay"]
 
 
 def read_only_copy(a: np.ndarray, dtype: Any = float) -> np.ndarray:
@@ -119,13 +120,18 @@ class ReplayInputs:
             if REF_OF[s] not in refs:
                 refs[REF_OF[s]] = ro(a[REF_OF[s]][sl])
         self._ref = tuple(refs[REF_OF[s]] for s in DIRECTION_SENSORS)
-        valid = np.stack([np.asarray(a[f"valid_{s}"][sl], dtype=bool) for s in DIRECTION_SENSORS], axis=1)
+        valid = ro(np.stack([np.asarray(a[f"valid_{s}"][sl], dtype=bool) for s in DIRECTION_SENSORS], axis=1),
+                   dtype=bool)
+        self._valid = valid
         self._valid_code = (valid.astype(np.int64) @ (1 << np.arange(len(DIRECTION_SENSORS)))).tolist()
-        self._t = np.asarray(a["t_s"][sl], dtype=float).tolist()
+        self._t_arr = ro(a["t_s"][sl])
+        self._radius_arr = ro(a["r_ref_m"][sl])
+        self._star_valid_arr = ro(a["star_valid"][sl], dtype=bool)
+        self._t = self._t_arr.tolist()
         self._omega_o = np.asarray(a["omega_o_ref"][sl], dtype=float).tolist()
-        self._radius = np.asarray(a["r_ref_m"][sl], dtype=float).tolist()
+        self._radius = self._radius_arr.tolist()
         self._eclipse = np.asarray(a["eclipse_ref"][sl], dtype=bool).tolist()
-        self._star_valid = np.asarray(a["star_valid"][sl], dtype=bool).tolist()
+        self._star_valid = self._star_valid_arr.tolist()
         self._mag_ref = ro(a["mag_ref_o_T"][sl])
         self._wheel_h = ro(a["wheel_h_meas"][sl])
         self._A_oi = ro(a["A_oi_ref"][sl])
@@ -160,6 +166,18 @@ class ReplayInputs:
             None if gyro is None else gyro[i],
         )
 
+    def block(self, k: int) -> ReplayBlock:
+        """The read-only arrays of the chunk holding step ``k`` (what :meth:`measurements` and :meth:`controls`
+        serve row by row), for a pipeline that replays a block of steps in one compiled call
+        (``MEKF.replay_batch``). Rows are the telemetry's steps ``c0 … c1 − 1`` (:class:`ReplayBlock`)."""
+        if not self._c0 <= k < self._c1:
+            self._load(k)
+        vec = dict(zip(DIRECTION_SENSORS, self._vec, strict=True))
+        ref = dict(zip(DIRECTION_SENSORS, self._ref, strict=True))
+        return ReplayBlock(self._c0, self._c1, self._t_arr, vec, self._valid, ref, self._mag_ref,
+                           self._radius_arr, self._A_oi, self._star, self._star_valid_arr, self._gyro, self._tau_b,
+                           self._dip, self._h_b)
+
     def controls(self, k: int) -> Controls:
         """The commanded actuation of step ``k`` in body (read-only arrays)."""
         if not self._c0 <= k < self._c1:
@@ -175,6 +193,47 @@ class ReplayInputs:
             z = self._zero3
             return Controls(z, z, z)
         return self.controls(self.start - 1)
+
+
+@dataclass(frozen=True)
+class ReplayBlock:
+    """One chunk of a replay's read-only inputs as arrays (:meth:`ReplayInputs.block`); row ``i`` is step
+    ``c0 + i``. Same values as the per-step :class:`~testbed.interfaces.Measurements` and
+    :class:`~testbed.interfaces.Controls` (those are row views of these arrays).
+
+    Attributes
+    ----------
+    c0, c1 : int
+        Steps ``c0 … c1 − 1`` of the telemetry.
+    t_s : ndarray (m,)
+        Time since the epoch (s).
+    vectors_b, refs_o : dict[str, ndarray (m, 3)]
+        Measured (body) and onboard reference (ORC) vectors per direction sensor.
+    valid : ndarray (m, 4) of bool
+        Valid flags, columns in the order of ``DIRECTION_SENSORS``.
+    mag_ref_o_T (m, 3), orbit_radius_m (m,), A_oi (m, 3, 3)
+        Onboard field (T, ORC), orbit radius (m), EIC → ORC matrix.
+    star_q_bi (m, 4) or None, star_valid (m,) of bool, gyro_rad_s (m, 3) or None
+        Star tracker and rate gyro (``None`` when the telemetry has none).
+    wheel_torque_b, dipole_b, wheel_h_b : ndarray (m, 3)
+        The commands *of* each step (body frame); step ``k`` of a replay receives those of step ``k − 1``.
+    """
+
+    c0: int
+    c1: int
+    t_s: np.ndarray
+    vectors_b: dict[str, np.ndarray]
+    valid: np.ndarray
+    refs_o: dict[str, np.ndarray]
+    mag_ref_o_T: np.ndarray
+    orbit_radius_m: np.ndarray
+    A_oi: np.ndarray
+    star_q_bi: np.ndarray | None
+    star_valid: np.ndarray
+    gyro_rad_s: np.ndarray | None
+    wheel_torque_b: np.ndarray
+    dipole_b: np.ndarray
+    wheel_h_b: np.ndarray
 
 
 def replay(telemetry: Telemetry, step: Callable[[int, Any, Controls], Any], start: int = 0,
