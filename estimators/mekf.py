@@ -338,7 +338,7 @@ class MEKF(EstimatorBase):
         cpu = np.zeros(n)
         if n == 0:
             return cpu
-        inputs = ReplayInputs(telemetry, start, stop)
+        inputs = ReplayInputs(telemetry, start, stop, chunk=ReplayInputs.CHUNK)
         if self.mode_ is None:
             self._start(inputs.measurements(start))
         ctrl = inputs.initial_controls()
@@ -354,6 +354,7 @@ class MEKF(EstimatorBase):
         robust = self.loss_id_ != _kernels.LOSS_NONE
         clock = time.process_time
         k = start
+        cols = [DIRECTION_SENSORS.index(nm) for nm in UPDATE_ORDER]
         while k < stop:
             b = inputs.block(k)
             i0, i1 = k - b.c0, min(b.c1, stop) - b.c0
@@ -366,7 +367,6 @@ class MEKF(EstimatorBase):
                 ctrl3.append(x)
             sl = slice(i0, i1)
             ngg = np.array([_n_gg(r) for r in b.orbit_radius_m[sl].tolist()])
-            cols = [DIRECTION_SENSORS.index(nm) for nm in UPDATE_ORDER]
             vecs = []
             for nm in UPDATE_ORDER:
                 vecs += [b.vectors_b[nm][sl], b.refs_o[nm][sl]]

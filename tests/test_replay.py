@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -213,3 +214,125 @@ def test_read_only_copy_of_a_plain_measurements(tel):
     ro_vec = ro.vectors_b["mag"]
     plain.vectors_b["mag"][0] += 1.0  # the copy does not follow later edits of the source (and vice versa)
     assert ro_vec[0] != plain.vectors_b["mag"][0]
+
+
+# ------------------------------------------------------------------------------------------ block replay
+def _stepwise(tel, est, start=0, stop=None):
+    """The per-step path: ``replay`` calling ``est.step`` (fresh ``Measurements`` per step), recorded per step."""
+    stop = tel.n_steps if stop is None else stop
+    rec = HistoryRecorder(stop - start)
+    replay(tel, est.step, start=start, stop=stop, collect=rec)
+    return rec.history(np.arange(start, stop), tel["t_s"][start:stop], np.zeros(stop - start))
+
+
+def _assert_same_history(h, ref):
+    # tolerance 0: the block path runs the same compiled kernel (mekf_step) on the same input values in the same
+    # order, so every output is the same double (NaN where a sensor was not used, in both)
+    for f in ("q_bo", "omega_bi_b", "P"):
+        np.testing.assert_array_equal(getattr(h, f), getattr(ref, f), err_msg=f)
+    for f in ("nis", "weights", "innovations", "S", "rejected"):
+        assert list(getattr(h, f)) == list(getattr(ref, f)), f
+        for s in getattr(ref, f):
+            np.testing.assert_array_equal(getattr(h, f)[s], getattr(ref, f)[s], err_msg=f"{f}[{s}]")
+    np.testing.assert_array_equal(h.reinit, ref.reinit)
+
+
+def _block_and_steps(tel, make_est, start=0, stop=None):
+    from estimators.run import _fill_spacecraft, scenario_of
+
+    q0, w0, P0 = initial_estimate(tel, np.random.default_rng(11), 5.0, 0.01, k=start)
+    t0 = float(tel["t_s"][start])
+    a = _fill_spacecraft(make_est(), scenario_of(tel))
+    a.reset(t0, q0, w0, P0)
+    stop_ = tel.n_steps if stop is None else stop
+    rec = HistoryRecorder(stop_ - start)
+    cpu = a.replay_batch(tel, start, stop_, rec)
+    assert cpu is not None and cpu.shape == (stop_ - start,) and np.all(cpu >= 0.0)
+    h = rec.history(np.arange(start, stop_), tel["t_s"][start:stop_], cpu)
+    b = _fill_spacecraft(make_est(), scenario_of(tel))
+    b.reset(t0, q0, w0, P0)
+    ref = _stepwise(tel, b, start, stop)
+    # the estimator's state after the replay is the per-step one too (a later step() continues from it)
+    np.testing.assert_array_equal(a.q_, b.q_)
+    np.testing.assert_array_equal(a.P_, b.P_)
+    np.testing.assert_array_equal(a.g_prev_, b.g_prev_)
+    assert a.t_ == b.t_ and a.n_gg_ == b.n_gg_
+    return h, ref
+
+
+def _mekf(**kw):
+    from estimators.mekf import MEKF
+
+    return lambda: MEKF(**kw)
+
+
+@pytest.mark.parametrize(("kw", "chunk"), [({}, ReplayInputs.CHUNK), ({}, 7), ({"disturbance_tau_s": 500.0}, 13),
+                                           ({"loss": "huber"}, 7), ({"loss": "cauchy"}, ReplayInputs.CHUNK)])
+def test_block_replay_equals_step_by_step(tel, monkeypatch, kw, chunk):
+    """``MEKF.replay_batch`` (issue 16 item 3: one compiled call per chunk, outputs into arrays) against ``step``
+    on every step, across chunk boundaries (chunk 7, 13) and for the dynamics form, the Gauss–Markov 9-state
+    form and the robust losses (weights recorded)."""
+    monkeypatch.setattr(ReplayInputs, "CHUNK", chunk)
+    from estimators.robust_mekf import RobustMEKF
+
+    mk = (lambda: RobustMEKF(**kw)) if "loss" in kw else _mekf(**kw)
+    h, ref = _block_and_steps(tel, mk)
+    _assert_same_history(h, ref)
+    assert "sun_fine" in h.nis  # first used at step 343: allocated mid-run in the same order as step by step
+    used = np.isfinite(h.nis["mag"])
+    # robust: a weight in (0, 1] wherever the sensor was used; L2: no weights (NaN)
+    w = h.weights["mag"][used]
+    assert (np.all((w > 0.0) & (w <= 1.0)) if "loss" in kw else np.isnan(w).all()) and used.any()
+
+
+@pytest.mark.parametrize("model", ["auto", "dynamics"])
+def test_block_replay_gyro_and_star_equal_step_by_step(tel_star_gyro, monkeypatch, model):
+    """With a star tracker and a gyro: the gyro form (``auto``; published [δθ, δω] from [δθ, δβ]) and the
+    dynamics form that ignores the gyro, the star tracker's rows included; a non-finite gyro reading and a
+    zero star quaternion are rejected the same way (``rejected["gyro"]``, ``rejected["star"]``)."""
+    monkeypatch.setattr(ReplayInputs, "CHUNK", 16)
+    arrays = {k: v.copy() for k, v in tel_star_gyro.arrays.items()}
+    arrays["gyro"][20] = [np.nan, 0.0, 0.0]
+    k_star = int(np.flatnonzero(arrays["star_valid"])[5])
+    arrays["star_q_bi"][k_star] = 0.0
+    t = dataclasses.replace(tel_star_gyro, arrays=arrays)
+    h, ref = _block_and_steps(t, _mekf(model=model))
+    _assert_same_history(h, ref)
+    assert "star" in h.nis and h.rejected["star"][k_star]
+    assert h.rejected["gyro"][20] if model == "auto" else "gyro" not in h.rejected
+
+
+def test_block_replay_of_a_step_range(tel, monkeypatch):
+    """``start``/``stop`` inside the run: the first step receives the commands of step ``start − 1``."""
+    monkeypatch.setattr(ReplayInputs, "CHUNK", 10)
+    h, ref = _block_and_steps(tel, _mekf(), start=37, stop=301)
+    _assert_same_history(h, ref)
+    assert h.n_steps == 264
+
+
+def test_block_replay_rejects_bad_vectors_and_raises_named_errors(tel):
+    """Bad measurements are rejected as by ``step``; a bad onboard input mid-run raises ``step``'s error
+    (the block stops before that step and repeats it with ``step``)."""
+    arrays = {k: v.copy() for k, v in tel.arrays.items()}
+    arrays["meas_mag"][40] = [1e200, 1e200, -1e200]
+    arrays["meas_nadir"][41] = np.nan
+    arrays["valid_nadir"][41] = True
+    h, ref = _block_and_steps(dataclasses.replace(tel, arrays=arrays), _mekf())
+    _assert_same_history(h, ref)
+    assert h.n_rejected == {"mag": 1, "nadir": 1}
+    assert tel["valid_mag"][150]
+    for field, value, message in (("ref_mag_o", np.nan, "meas.refs_o['mag']"),
+                                  ("mag_ref_o_T", np.nan, "meas.mag_ref_o_T"),
+                                  ("r_ref_m", -1.0, "meas.orbit_radius_m"),
+                                  ("dipole_cmd_b", np.inf, "ctrl.dipole_b")):
+        bad = {k: v.copy() for k, v in tel.arrays.items()}
+        bad[field][150] = value
+        with pytest.raises(ValueError, match=re.escape(message)):
+            run(dataclasses.replace(tel, arrays=bad), make("mekf"), rng=np.random.default_rng(0))
+
+
+def test_subclass_with_its_own_step_replays_step_by_step(tel):
+    """The adaptive MEKF changes ``step``: it declines the block path (``None``) and ``run`` uses ``step``."""
+    est = make("mekf-adaptive")
+    est.reset(0.0, *initial_estimate(tel, np.random.default_rng(0), 5.0, 0.01))
+    assert est.replay_batch(tel, 0, tel.n_steps, HistoryRecorder(tel.n_steps)) is None
