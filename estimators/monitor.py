@@ -180,9 +180,9 @@ class Monitored(EstimatorBase):
 
     def _clear(self) -> None:
         self.lock_s_ = 0.0
-        self.nis_buf_: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
-        self.nis_sum_ = np.zeros(len(DIRECTION_SENSORS))
-        self.dof_sum_ = np.zeros(len(DIRECTION_SENSORS), dtype=np.int64)
+        self.nis_buf_: deque[tuple[float, list[float], list[int]]] = deque()
+        self.nis_sum_ = [0.0] * len(DIRECTION_SENSORS)  # per sensor (DIRECTION_SENSORS order): NIS, dof summed
+        self.dof_sum_ = [0] * len(DIRECTION_SENSORS)
         self.h_buf_: deque[tuple[float, float, float]] = deque()
         self.snaps_: deque[tuple[float, Measurements]] = deque(maxlen=self.snapshot_steps)
 
@@ -213,15 +213,21 @@ class Monitored(EstimatorBase):
         self.t_prev_ = t
         self.snaps_.append((t, meas))  # solved only when a detection asks for a snapshot
         detect: list[str] = []
-        # (a) lock-out: every direction sensor used this step (those with a NIS) has a weight below the floor
+        # (a) lock-out: every direction sensor used this step (those with a NIS) has a weight below the floor.
+        # Python floats and lists here (the same IEEE operations as the former numpy arrays of 4, ~10x cheaper)
+        nis, wts = e.nis, e.weights
         wmax = -1.0
         n_used = 0
-        nis_now = np.zeros(len(DIRECTION_SENSORS))
+        nis_now = [0.0, 0.0, 0.0, 0.0]
+        dof_now = [0, 0, 0, 0]
         for i, nm in enumerate(DIRECTION_SENSORS):
-            if nm in e.nis:
+            if nm in nis:
                 n_used += 1
-                nis_now[i] = e.nis[nm]
-                w = e.weights.get(nm)
+                v = float(nis[nm])
+                nis_now[i] = v
+                if v > 0.0 or v == 0.0:  # 2 dof per direction sensor (a NaN NIS counts none)
+                    dof_now[i] = 2
+                w = wts.get(nm)
                 wmax = 2.0 if w is None else max(wmax, w)
         locked = n_used > 0 and wmax < self.weight_floor
         self.lock_s_ = self.lock_s_ + dt if locked else 0.0
@@ -229,37 +235,46 @@ class Monitored(EstimatorBase):
             detect.append("weights")
         # (b) persistent NIS over the window, per sensor: every sensor seen in the window above its gate (a wrong
         # estimate offends every sensor; one faulty sensor, which FDIR or the robust cost handles, does not)
-        dof_now = np.where(nis_now > 0.0, 2, 0)
-        for i, nm in enumerate(DIRECTION_SENSORS):
-            if nm in e.nis and e.nis[nm] == 0.0:
-                dof_now[i] = 2
-        self.nis_buf_.append((t, nis_now, dof_now))
-        self.nis_sum_ = self.nis_sum_ + nis_now
-        self.dof_sum_ = self.dof_sum_ + dof_now
-        while self.nis_buf_ and self.nis_buf_[0][0] <= t - self.nis_window_s:
-            _, a, b = self.nis_buf_.popleft()
-            self.nis_sum_ = self.nis_sum_ - a
-            self.dof_sum_ = self.dof_sum_ - b
-        full = self.nis_buf_[0][0] <= t - self.nis_window_s + 1.5 * max(dt, 1e-9) if self.nis_buf_ else False
-        if full:
-            seen = [i for i in range(len(DIRECTION_SENSORS)) if self.dof_sum_[i] > 0]
-            if len(seen) >= 2 and all(self.nis_sum_[i] > self._gate(int(self.dof_sum_[i])) for i in seen):
+        buf, ns, ds = self.nis_buf_, self.nis_sum_, self.dof_sum_
+        buf.append((t, nis_now, dof_now))
+        for i in range(4):
+            ns[i] += nis_now[i]
+            ds[i] += dof_now[i]
+        t_old = t - self.nis_window_s
+        while buf and buf[0][0] <= t_old:
+            _, a, b = buf.popleft()
+            for i in range(4):
+                ns[i] -= a[i]
+                ds[i] -= b[i]
+        if buf and buf[0][0] <= t_old + 1.5 * max(dt, 1e-9):  # the window is full
+            n_seen = 0
+            above = True
+            for i in range(4):
+                d = ds[i]
+                if d > 0:  # a sensor seen in the window
+                    n_seen += 1
+                    if above and not ns[i] > self._gate(d):
+                        above = False
+            if n_seen >= 2 and above:
                 detect.append("nis")
         # (c) momentum balance |J ω̂ + h_w|
         Hv = self.J_ @ e.omega_bi_b + ctrl.wheel_h_b
         H = math.sqrt(float(Hv @ Hv))
         # σ of |H| ≤ √(trace(J P_ωω Jᵀ)) (the largest eigenvalue is below the trace: conservative)
         sH = math.sqrt(max(float(np.vdot(self.JtJ_, e.P[3:, 3:])), 0.0))  # trace(JᵀJ P_ωω)
-        self.h_buf_.append((t, H, sH))
-        while len(self.h_buf_) > 1 and self.h_buf_[1][0] <= t - self.momentum_window_s:
-            self.h_buf_.popleft()
-        t0, H0, s0 = self.h_buf_[0]
+        hb = self.h_buf_
+        hb.append((t, H, sH))
+        t_h = t - self.momentum_window_s
+        while len(hb) > 1 and hb[1][0] <= t_h:
+            hb.popleft()
+        t0, H0, s0 = hb[0]
         if t - t0 >= self.momentum_window_s and abs(H - H0) > self.tau_ext_ * (t - t0) + 3.0 * math.hypot(sH, s0):
             detect.append("momentum")
         # (d) covariance out of bounds
         P = e.P
-        dmax = max(P[0, 0], P[1, 1], P[2, 2])
-        dmin = min(P[0, 0], P[1, 1], P[2, 2])
+        p0, p1, p2 = P[0, 0], P[1, 1], P[2, 2]
+        dmax = max(p0, p1, p2)
+        dmin = min(p0, p1, p2)
         if not (self.sig_min_**2 <= dmin and dmax <= self.sig_max_**2):
             detect.append("covariance")
         reinit = False
