@@ -33,7 +33,7 @@ import numpy as np
 from benchmarks.docs_section import write_section
 from estimators import ESTIMATORS, make, run
 from estimators.run import HistoryRecorder
-from testbed.replay import ReplayInputs, initial_estimate
+from testbed.replay import ReplayInputs, initial_estimate, replay
 from testbed.scenario import Scenario
 from testbed.simulator import simulate
 
@@ -88,9 +88,11 @@ def table(rows: list[dict]) -> str:
 
 
 def mekf_breakdown(tel: Any, repeats: int = 5) -> str:
-    """Where the MEKF's whole-replay time goes (µs per step, fastest of ``repeats``): the harness pieces
-    (measurements, controls, history recorder with the sensors of a mid-run step, the two clock reads), the
-    MEKF's ``step`` and, inside it, the compiled kernel call alone (its arguments of a mid-run step)."""
+    """Where the MEKF's replay time goes (µs per step, fastest of ``repeats``): the whole ``estimators.run``
+    (the block path, ``MEKF.replay_batch``) and its compiled kernel blocks; the per-step path (``replay`` calling
+    ``MEKF.step``, what the monitor and FDIR pipelines use) with its pieces (measurements, controls, history
+    recorder with the sensors of a mid-run step, the two clock reads, the compiled ``mekf_step`` call alone with
+    a mid-run step's arguments); and the monitor's own work per step around ``mekf-huber``."""
     n = tel.n_steps
 
     def best(f: Any) -> float:
@@ -103,12 +105,25 @@ def mekf_breakdown(tel: Any, repeats: int = 5) -> str:
 
     hs: list[Any] = []
     t_run = best(lambda: hs.append(run(tel, make("mekf"), rng=np.random.default_rng(0))))
-    t_step = min(1e6 * float(np.sum(h.cpu_s)) / n for h in hs)
+    t_blocks = min(1e6 * float(np.sum(h.cpu_s)) / n for h in hs)
+    sc = tel.scenario()
+    q, w, P = initial_estimate(tel, np.random.default_rng(0), 5.0, 0.01)
+
+    def stepwise() -> None:
+        e = make("mekf", inertia_kg_m2=sc.spacecraft.inertia_kg_m2)
+        e.reset(0.0, q, w, P)
+        rec = HistoryRecorder(n)
+        _, cpu = replay(tel, e.step, collect=rec)
+        rec.history(np.arange(n), tel["t_s"], cpu)
+        steps.append(float(np.sum(cpu)))
+
+    steps: list[float] = []
+    t_sw = best(stepwise)
+    t_step = 1e6 * min(steps) / n
     inp = ReplayInputs(tel)
     t_meas = best(lambda: [inp.measurements(k) for k in range(n)])
     t_ctrl = best(lambda: [inp.controls(k) for k in range(n)])
-    est = make("mekf", inertia_kg_m2=tel.scenario().spacecraft.inertia_kg_m2)
-    q, w, P = initial_estimate(tel, np.random.default_rng(0), 5.0, 0.01)
+    est = make("mekf", inertia_kg_m2=sc.spacecraft.inertia_kg_m2)
     est.reset(0.0, q, w, P)
     kernel = est.kern_.mekf_step  # record one mid-run step's kernel arguments, then time the bare call
     calls: list[tuple] = []
@@ -135,11 +150,44 @@ def mekf_breakdown(tel: Any, repeats: int = 5) -> str:
     t_rec = best(record)
     clock = time.process_time
     t_clk = best(lambda: [(clock(), clock()) for _ in range(n)])
-    return (f"MEKF whole replay {t_run:.1f} µs/step ({1e6 / t_run:,.0f}×): `step` {t_step:.1f} µs "
-            f"({1e6 / t_step:,.0f}×), of which the compiled kernel call alone {t_kern:.1f} µs and the MEKF's "
-            f"Python around it {t_step - t_kern:.1f} µs; the harness {t_run - t_step:.1f} µs (building "
+    t_mon = monitor_cost(tel, repeats)
+    return (f"MEKF whole replay (`estimators.run`, block path) {t_run:.1f} µs/step ({1e6 / t_run:,.0f}× real time), "
+            f"of which the compiled blocks (`mekf_replay`) {t_blocks:.1f} µs and the rest (inputs copied chunk by "
+            f"chunk, history) {t_run - t_blocks:.1f} µs. The per-step path (`replay` calling `MEKF.step`, what "
+            f"the monitor and the FDIR pipelines use; same estimates): {t_sw:.1f} µs/step ({1e6 / t_sw:,.0f}×): "
+            f"`step` {t_step:.1f} µs, of which the compiled `mekf_step` call alone {t_kern:.1f} µs (its compute "
+            f"≈ the block path's per step, the rest argument unboxing and boxing of the result arrays) and the "
+            f"MEKF's Python around it {t_step - t_kern:.1f} µs; the harness {t_sw - t_step:.1f} µs (building "
             f"`Measurements` {t_meas:.1f}, `Controls` {t_ctrl:.1f}, the history recorder {t_rec:.1f} with "
-            f"{len(e_mid.nis)} sensors, two CPU-clock reads {t_clk:.1f}, the loop and call overheads the rest).")
+            f"{len(e_mid.nis)} sensors, two CPU-clock reads {t_clk:.1f}, the loop and call overheads the rest). "
+            f"The monitor's own work around `mekf-huber` (the wrapped estimator's steps replayed from a "
+            f"recording): {t_mon:.1f} µs/step.")
+
+
+def monitor_cost(tel: Any, repeats: int = 5) -> float:
+    """CPU µs per step of :class:`estimators.monitor.Monitored`'s own work around ``mekf-huber`` (the wrapped
+    estimator's outputs recorded once, then served back, so only the detections are timed)."""
+    sc = tel.scenario()
+    est = make("mekf-huber", inertia_kg_m2=sc.spacecraft.inertia_kg_m2)
+    q, w, P = initial_estimate(tel, np.random.default_rng(0), 5.0, 0.01)
+    est.reset(0.0, q, w, P)
+    inp = ReplayInputs(tel)
+    rows = []
+    ctrl = inp.initial_controls()
+    for k in range(tel.n_steps):
+        m = inp.measurements(k)
+        rows.append((k, m, ctrl, est.inner_.step(k, m, ctrl)))
+        ctrl = inp.controls(k)
+    outs = {k: e for k, _, _, e in rows}
+    b = math.inf
+    for _ in range(repeats):
+        est.reset(0.0, q, w, P)
+        est.inner_.step = lambda k, m, c: outs[k]
+        t0 = time.process_time()
+        for k, m, c, _ in rows:
+            est.step(k, m, c)
+        b = min(b, time.process_time() - t0)
+    return 1e6 * b / tel.n_steps
 
 
 def _memory_child(n_orbits: float) -> None:
@@ -224,7 +272,9 @@ def main(argv: list[str] | None = None) -> None:
                 f"replays); {host}, measured {time.strftime('%Y-%m-%d %H:%M')} with a 1-min load average of "
                 f"{load:.1f} on 2 cores (other jobs share the machine: CPU times still stretch under load).\n\n"
                 "*step*: CPU time of `Estimator.step` alone (median, 99th percentile; the × figure from the "
-                "total); *whole replay*: CPU time of the whole `estimators.run`, which adds the replay "
+                "total; for the plain MEKF family, which `estimators.run` replays in compiled blocks "
+                "(`MEKF.replay_batch`), each block's kernel time spread over its steps, so the median is the "
+                "block's mean); *whole replay*: CPU time of the whole `estimators.run`, which adds the replay "
                 "harness (*harness µs/step*: building each step's read-only `Measurements`/`Controls` from arrays "
                 "prepared chunk by chunk, the two CPU-clock reads and writing the history into preallocated "
                 "arrays). Targets: MEKF family ≥ 20,000×, thesis EKF ≥ 5,000× on *step* (DESIGN.md "

@@ -28,6 +28,10 @@ The published covariance is the common 6×6 ``[δθ, δω]``. In the gyro form `
 
 Robust variants (:mod:`estimators.robust_mekf`) reweight each update by IRLS (``loss``).
 
+Replay: ``step`` runs one compiled :func:`estimators._kernels.mekf_step`; ``estimators.run`` uses
+:meth:`MEKF.replay_batch` instead, which runs the same kernel over chunks of steps inside one compiled loop
+(:func:`estimators._kernels.mekf_replay`) with the same outputs bit for bit (``tests/test_replay.py``).
+
 Tuning (the defaults; ``docs/estimators.md``): R from the sensors' σ; torque-noise PSD
 :data:`TORQUE_PSD_NM2S` = :func:`torque_psd_for` (:data:`THESIS_DISTURBANCE_RMS_NM`) for the unmodelled torques
 (aerodynamic, truth only), plus the tachometer noise's effect on the gyroscopic torque (exact, state

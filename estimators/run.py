@@ -3,7 +3,9 @@
 A thin wrapper over :func:`testbed.replay.replay` (the one replay loop): it initialises the estimator from
 :func:`testbed.replay.initial_estimate` (the truth at the first step plus a seeded error of the scenario's
 ``initial.estimate_attitude_error_deg`` / ``estimate_rate_error_deg_s``, drawn from the Generator passed in),
-calls ``step`` on every step and stacks the outputs into arrays. It computes nothing from the truth beyond
+calls ``step`` on every step and writes the outputs into preallocated arrays (:class:`HistoryRecorder`). An
+estimator that offers ``replay_batch`` (the MEKF: :meth:`estimators.mekf.MEKF.replay_batch`, compiled blocks of
+steps with the same outputs as ``step``) replays through it instead. It computes nothing from the truth beyond
 that initial draw: the metrics (:mod:`testbed.metrics`) compare histories with the truth.
 """
 
@@ -53,7 +55,8 @@ class EstimateHistory:
         Measurements flagged valid but rejected as bad input (non-finite, zero, subnormal or overflowing;
         policy of :mod:`estimators._base`); :attr:`n_rejected` counts them per sensor.
     cpu_s : ndarray (N,)
-        Process CPU time of each ``step`` call (s).
+        Process CPU time of each ``step`` call (s); for a block replay (``replay_batch``) each block's CPU time
+        spread evenly over its steps.
     reinit : ndarray (N,) of bool
         Steps at which a monitor re-initialised the estimator (:mod:`estimators.monitor`,
         ``extra["monitor"]["reinit"]``).
