@@ -190,8 +190,18 @@ def monitor_cost(tel: Any, repeats: int = 5) -> float:
     return 1e6 * b / tel.n_steps
 
 
-def _memory_child(n_orbits: float) -> None:
-    """Run in a fresh process: simulate ``n_orbits`` and replay them through the MEKF; print the peak RSS."""
+def _rss_now_mb() -> float:
+    """Current resident memory (MB) from ``/proc/self/statm`` (NaN where there is none)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return math.nan
+
+
+def _memory_child(n_orbits: float, trim: bool = False) -> None:
+    """Run in a fresh process: simulate ``n_orbits`` and replay them through the MEKF; print the peak RSS.
+    ``trim``: return the heap the simulation freed to the OS (glibc ``malloc_trim``) before the replay."""
     import resource
 
     s = Scenario()
@@ -200,6 +210,12 @@ def _memory_child(n_orbits: float) -> None:
     tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
     t_sim = time.perf_counter() - t0
     rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    now_sim = _rss_now_mb()
+    if trim:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    now_trim = _rss_now_mb()
     tel_mb = sum(a.nbytes for a in tel.arrays.values()) / 2**20
     t0 = time.process_time()
     h = run(tel, make("mekf"), rng=np.random.default_rng(0))
@@ -208,21 +224,23 @@ def _memory_child(n_orbits: float) -> None:
     hist_mb = sum(v.nbytes for v in (h.q_bo, h.omega_bi_b, h.P, h.cpu_s)) / 2**20 + sum(
         v.nbytes for d in (h.nis, h.weights, h.innovations, h.S, h.rejected) for v in d.values()) / 2**20
     print(f"MEMORY {tel.n_steps} {t_sim:.2f} {rss_sim:.1f} {rss:.1f} {tel.n_steps * tel.dt_s / cpu:.1f} "
-          f"{rss_import:.1f} {tel_mb:.1f} {hist_mb:.1f}")
+          f"{rss_import:.1f} {tel_mb:.1f} {hist_mb:.1f} {now_sim:.1f} {now_trim:.1f}")
 
 
-def memory(n_orbits: float) -> dict:
+def memory(n_orbits: float, trim: bool = False) -> dict:
     """Peak resident memory (MB) of a fresh process simulating ``n_orbits`` and replaying them (MEKF)."""
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)],
-                         capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    cmd = [sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)]
+    out = subprocess.run([*cmd, *(["--_memory-trim"] if trim else [])], capture_output=True, text=True,
+                         check=True, cwd=ROOT).stdout
     line = next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))
-    _, n, t_sim, rss_sim, rss, x, rss_import, tel_mb, hist_mb = line.split()
+    _, n, t_sim, rss_sim, rss, x, rss_import, tel_mb, hist_mb, now_sim, now_trim = line.split()
     return {"orbits": n_orbits, "steps": int(n), "sim_wall_s": float(t_sim), "rss_after_sim_mb": float(rss_sim),
             "rss_peak_mb": float(rss), "x_replay": float(x), "rss_import_mb": float(rss_import),
-            "telemetry_mb": float(tel_mb), "history_mb": float(hist_mb)}
+            "telemetry_mb": float(tel_mb), "history_mb": float(hist_mb), "rss_now_sim_mb": float(now_sim),
+            "rss_now_trim_mb": float(now_trim)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -234,9 +252,10 @@ def main(argv: list[str] | None = None) -> None:
                     help="also measure the peak memory of an N-orbit MEKF worker (0: skip)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
     ap.add_argument("--_memory-child", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_memory-trim", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._memory_child is not None:
-        _memory_child(args._memory_child)
+        _memory_child(args._memory_child, args._memory_trim)
         return
     names = [n for n in args.estimators.split(",") if n]
     unknown = [n for n in names if n not in ESTIMATORS]
@@ -253,6 +272,7 @@ def main(argv: list[str] | None = None) -> None:
     mem = None
     if args.memory_orbits > 0:
         mem = memory(args.memory_orbits)
+        mem_t = memory(args.memory_orbits, trim=True)
         met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
         mem_text = (f"Peak memory of a {mem['orbits']:g}-orbit MEKF worker ({mem['steps']:,} steps; a fresh process "
                     f"that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, and replays them): "
@@ -260,7 +280,12 @@ def main(argv: list[str] | None = None) -> None:
                     f"simulation {mem['rss_after_sim_mb']:.0f} MB; telemetry arrays {mem['telemetry_mb']:.0f} MB, "
                     f"the MEKF history {mem['history_mb']:.0f} MB); its "
                     f"whole replay ran at {mem['x_replay']:,.0f}× real time. Target ≤ {MEMORY_TARGET_MB:.0f} MB: "
-                    f"{met}.")
+                    f"{met}. After the simulation the process holds {mem['rss_now_sim_mb']:.0f} MB, of which "
+                    f"heap the simulation freed but glibc keeps: the same child returning it to the OS "
+                    f"(`malloc_trim(0)`) before the replay holds {mem_t['rss_now_trim_mb']:.0f} MB then and peaks at "
+                    f"{mem_t['rss_peak_mb']:.0f} MB (the replay itself adds "
+                    f"{mem_t['rss_peak_mb'] - mem_t['rss_now_trim_mb']:.0f} MB: the history and the MEKF kernels "
+                    f"loaded from numba's cache).")
         print(mem_text)
     if not args.no_write:
         host = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
