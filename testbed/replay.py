@@ -15,7 +15,9 @@ rebinding one of its attributes changes that object only.
 run): the read-only copies, the body-frame controls (one batched ``@``, bit-identical to the closed loop's
 per-step ``per_wheel @ axes_b``), Python lists of the per-step scalars; once per replay the 16 read-only
 ``valid`` mappings (one per combination of flags) and the σ mapping. A step then costs a handful of row views,
-two small dicts and the ``Measurements`` constructor.
+two small dicts and the ``Measurements`` constructor. A pipeline that replays whole chunks in one compiled call
+(``MEKF.replay_batch``, through ``estimators.run``) reads the same read-only chunk arrays at once
+(:meth:`ReplayInputs.block`, a :class:`ReplayBlock`) and builds no per-step objects.
 """
 
 from __future__ import annotations
