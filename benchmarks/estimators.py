@@ -205,7 +205,8 @@ def _memory_child(n_orbits: float, trim: bool = False) -> None:
     import resource
 
     s = Scenario()
-    rss_import = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    # current, not peak: a child's ru_maxrss starts at its parent's high-water mark on Linux (fork, then exec)
+    rss_import = _rss_now_mb()
     t0 = time.perf_counter()
     tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
     t_sim = time.perf_counter() - t0
@@ -276,8 +277,9 @@ def main(argv: list[str] | None = None) -> None:
         met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
         mem_text = (f"Peak memory of a {mem['orbits']:g}-orbit MEKF worker ({mem['steps']:,} steps; a fresh process "
                     f"that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, and replays them): "
-                    f"{mem['rss_peak_mb']:.0f} MB (after the imports {mem['rss_import_mb']:.0f} MB, peak of the "
-                    f"simulation {mem['rss_after_sim_mb']:.0f} MB; telemetry arrays {mem['telemetry_mb']:.0f} MB, "
+                    f"{mem['rss_peak_mb']:.0f} MB (after the imports {mem['rss_import_mb']:.0f} MB resident, "
+                    f"peak of the simulation {mem['rss_after_sim_mb']:.0f} MB; telemetry arrays "
+                    f"{mem['telemetry_mb']:.0f} MB, "
                     f"the MEKF history {mem['history_mb']:.0f} MB); its "
                     f"whole replay ran at {mem['x_replay']:,.0f}× real time. Target ≤ {MEMORY_TARGET_MB:.0f} MB: "
                     f"{met}. After the simulation the process holds {mem['rss_now_sim_mb']:.0f} MB, of which "
