@@ -438,7 +438,25 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         rl.run()
         labels, star_gyro_done = rl.labels, rl.needs_measurements
     _star_and_gyro(plan, a, star_gyro_done)
-    return _telemetry(plan, a, hooks, labels, onboard is not None)
+    tel = _telemetry(plan, a, hooks, labels, onboard is not None)
+    del plan, out
+    release_freed_heap()
+    return tel
+
+
+def release_freed_heap() -> None:
+    """Return the heap a run freed (its environment precompute and scratch arrays) to the operating system.
+
+    glibc keeps freed blocks for reuse, so a study worker's resident memory would stay at the simulation's peak
+    while its replays run on top of it (issue 16: a 30-orbit worker then peaks above 600 MB). ``malloc_trim(0)``
+    (glibc) gives them back; elsewhere this does nothing.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _star_and_gyro(plan: Plan, a: dict[str, np.ndarray], done: bool) -> None:
