@@ -33,6 +33,7 @@ Integrity state of a step (:func:`integrity_state`)
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -45,13 +46,17 @@ from testbed.attitude import attitude_error
 from testbed.interfaces import Controls, Estimate, Measurements
 
 __all__ = [
+    "SEPARATION_INFLATION",
     "IntegrityBudget",
     "SolutionSeparationBank",
     "covariance_pl",
     "integrity_state",
+    "rate_ci",
+    "separation_covariance",
     "separation_statistic",
     "snapshot_covariance",
     "solution_separation_pl",
+    "systematic_of",
 ]
 
 
@@ -83,6 +88,11 @@ class IntegrityBudget:
                 raise ValueError(f"IntegrityBudget.{name}: must lie in (0, 1), got {v!r}")
         if not (np.isfinite(self.alert_limit_deg) and self.alert_limit_deg > 0):
             raise ValueError(f"IntegrityBudget.alert_limit_deg: must be > 0, got {self.alert_limit_deg!r}")
+
+
+#: σ inflation of the separation covariance per excluded sensor (the overbound of its unmodelled errors,
+#: docs/integrity.md "Overbounding"); 1 for a sensor not named.
+SEPARATION_INFLATION: dict[str, float] = {}
 
 
 def _att_block(P: np.ndarray) -> np.ndarray:
@@ -126,7 +136,7 @@ def covariance_pl(P: np.ndarray, p: float) -> np.ndarray:
 
 
 def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: IntegrityBudget,
-                           ) -> tuple[float, np.ndarray, float]:
+                           Dsub: Sequence[np.ndarray] | None = None) -> tuple[float, np.ndarray, float]:
     """Protection level of one epoch from the all-in-view and sub-solution covariances.
 
     Parameters
@@ -137,6 +147,8 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
         One per fault hypothesis (sensor excluded); a non-finite one (unobservable sub-solution) gives an
         infinite PL.
     budget : IntegrityBudget
+    Dsub : sequence of ndarray (3, 3) or None
+        Separation covariances ``cov(x̂₀ − x̂ⱼ)`` (:func:`separation_covariance`); ``None``: ``Pⱼ − P₀``.
 
     Returns
     -------
@@ -152,35 +164,47 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
     pl0 = float(covariance_pl(P0, p_hmi_j))
     if n == 0:
         return pl0, np.zeros(0), pl0
+    if Dsub is None:
+        Dsub = [separation_covariance(P0, Pj) for Pj in Psub]
     k_fa2 = stats.chi2.isf(budget.p_fa / n, 3)
     p_md = min(1.0 - 1e-16, p_hmi_j / budget.p_fault)
     k_md2 = stats.chi2.isf(p_md, 3)
     T = np.empty(n)
     pls = np.empty(n)
-    for j, Pj in enumerate(Psub):
+    for j, (Pj, Dj) in enumerate(zip(Psub, Dsub, strict=True)):
         lam_j = float(_lam_max(Pj))
-        dP = _att_block(np.asarray(Pj, float)) - _att_block(np.asarray(P0, float))
-        lam_d = float(_lam_max(dP)) if np.isfinite(lam_j) else np.inf
+        lam_d = float(_lam_max(Dj)) if np.isfinite(lam_j) else np.inf
         T[j] = np.sqrt(lam_d * k_fa2)
         pls[j] = T[j] + np.sqrt(lam_j * k_md2)
     return float(max(pl0, pls.max())), T, pl0
 
 
-def separation_statistic(delta: np.ndarray, Pj: np.ndarray, P0: np.ndarray) -> float:
-    """Mahalanobis statistic ``Δᵀ (Pⱼ − P₀)⁺ Δ`` of a solution separation ``Δ`` (3,), rad.
+def separation_statistic(delta: np.ndarray, D: np.ndarray) -> float:
+    """Mahalanobis statistic ``Δᵀ D⁺ Δ`` of a solution separation ``Δ`` (3,), rad, with its covariance ``D``.
 
-    The separation covariance is symmetrised and its eigenvalues below 1e-12 of the largest (directions the two
-    solutions share) are dropped; a non-finite ``Pⱼ`` (unobservable sub-solution) gives 0 (nothing to test).
+    ``D`` is symmetrised and its eigenvalues below 1e-12 of the largest (directions the two solutions share)
+    are dropped; a non-finite ``D`` (unobservable sub-solution) gives 0 (nothing to test).
     """
-    dP = _att_block(np.asarray(Pj, float)) - _att_block(np.asarray(P0, float))
-    if not np.all(np.isfinite(dP)):
+    D = _att_block(np.asarray(D, float))
+    if not np.all(np.isfinite(D)):
         return 0.0
-    w, V = np.linalg.eigh(0.5 * (dP + dP.T))
+    w, V = np.linalg.eigh(0.5 * (D + D.T))
     if w[-1] <= 0.0:
         return 0.0
     keep = w > 1e-12 * w[-1]
     y = V[:, keep].T @ np.asarray(delta, float)
     return float(np.sum(y * y / w[keep]))
+
+
+def rate_ci(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Clopper–Pearson (exact binomial) interval of a rate of ``k`` events in ``n`` epochs
+    (``scipy.stats.binomtest(k, n).proportion_ci``); ``(nan, nan)`` for ``n = 0``. Epochs of one run are
+    correlated in time, so the interval is the one of independent epochs: read it as a lower bound of the
+    uncertainty."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    ci = stats.binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="exact")
+    return float(ci.low), float(ci.high)
 
 
 def integrity_state(err_rad: np.ndarray, pl_rad: np.ndarray, alert: np.ndarray, alert_limit_rad: float,
@@ -209,6 +233,25 @@ def integrity_state(err_rad: np.ndarray, pl_rad: np.ndarray, alert: np.ndarray, 
     return {"available": available, "mi": mi, "hmi": hmi}
 
 
+def separation_covariance(P0: np.ndarray, Pj: np.ndarray, C0j: np.ndarray | None = None) -> np.ndarray:
+    """Covariance (3, 3) of the attitude separation ``x̂₀ − x̂ⱼ`` (rad²).
+
+    ``cov(e₀ − eⱼ) = P₀ + Pⱼ − C₀ⱼ − C₀ⱼᵀ`` with the cross-covariance ``C₀ⱼ = E[e₀ eⱼᵀ]`` (Joerger & Pervan
+    2013, Eq. 25); without ``C₀ⱼ`` the snapshot form ``Pⱼ − P₀`` (``C₀ⱼ = P₀``: exact for an optimal estimator that
+    uses a superset of the sub-estimator's data, Brenner 1996). Non-finite input gives ``inf`` everywhere.
+    """
+    A = _att_block(np.asarray(P0, float))
+    B = _att_block(np.asarray(Pj, float))
+    if C0j is None:
+        D = B - A
+    else:
+        C = _att_block(np.asarray(C0j, float))
+        D = A + B - C - C.T
+    if not np.all(np.isfinite(D)):
+        return np.full((3, 3), np.inf)
+    return 0.5 * (D + D.T)
+
+
 class SolutionSeparationBank:
     """A bank of one all-in-view estimator and one sub-estimator per excluded sensor (an ``Estimator``).
 
@@ -217,6 +260,27 @@ class SolutionSeparationBank:
     ``ss_alert`` (any separation test failed), and per sensor ``ss_q_<sensor>`` (the separation statistic qⱼ,
     against ``ss_gate``) and ``ss_bound_<sensor>_rad`` (Tⱼ, the largest angle a passing separation can have).
     Every member sees the same measurements, less the excluded sensor's (:func:`fdir.recovery.exclude_sensors`).
+
+    Separation covariance (``separation``):
+
+    ``"cross"`` (default)
+        The exact linearised cross-covariance ``C₀ⱼ = E[e₀ eⱼᵀ]`` of the all-in-view and each sub-filter,
+        propagated beside the filters (Joerger & Pervan 2013, Eqs. 20–25) and recomputed from every member's
+        public state: ``C⁻ = Φ₀ C Φⱼᵀ + ½(Q₀ + Qⱼ)`` (the same process noise drives both errors),
+        ``C⁺ = A₀ C⁻ Aⱼᵀ + Σᵢ G₀ᵢ σᵢ² Gⱼᵢᵀ`` over the sensors i both used, with the update operator
+        ``A = P⁺ (P⁻)⁻¹`` (= ∏(I − KᵢHᵢ) of the sequential updates) and the noise gain
+        ``Gᵢ = wᵢ P⁺ H₃ᵢᵀ / σᵢ²`` (``H₃ᵢ = [[bᵢ×], 0]``, ``wᵢ`` the member's robust weight, 1 for L2): both follow
+        from ``K = P⁺ Hᵀ R⁻¹`` of an update with the gain that is optimal for its (reweighted) R. For L2 filters with
+        a common linearisation it reproduces ``C₀ⱼ = P₀`` (so ``Pⱼ − P₀``); robust weights, different
+        linearisation points and skipped updates make it differ. Needs MEKF-family members in the dynamics form
+        with the 6-state error (``mekf``, ``mekf-huber``, ``mekf-cauchy``); a monitored member is banked without
+        its monitor (a re-initialisation would break the recursion).
+    ``"difference"``
+        ``Pⱼ − P₀`` (the snapshot formula), for any estimator.
+
+    ``inflation`` (per sensor, ≥ 1) multiplies the separation σ of that hypothesis: the overbound of the
+    separation's unmodelled errors (field-model, misalignment, time-correlated torque; docs/integrity.md),
+    :data:`SEPARATION_INFLATION` by default.
 
     Parameters
     ----------
@@ -228,16 +292,35 @@ class SolutionSeparationBank:
     inertia_kg_m2 : array_like (3, 3) or None
         Passed to every member that has this parameter (``None``: the members' own; the replay driver fills it
         from the telemetry's onboard inertia).
+    separation : {"cross", "difference"}
+    inflation : dict of str to float, or None
+        σ inflation of the separation per excluded sensor (``None``: :data:`SEPARATION_INFLATION`; a sensor not
+        named: 1).
+    systematic : dict or None
+        The calibration uncertainty of each sensor, ``{sensor: {kind: σ}}`` with kinds ``"misalignment_rad"``
+        (body rotation vector, σ per component), ``"bias"`` (added to the unit vector, σ per component) and
+        ``"residual_field_T"`` (magnetometer, σ per component, T): constant errors the filters do not model
+        (e.g. the ``[dispersions]`` table's, :func:`systematic_of`). Each member carries the linearised
+        sensitivity ``M`` (6×3) of its error to each such constant (``M⁺ = A Φ M − Gᵢ Jᵢ``, ``Jᵢ`` the vector
+        error per unit parameter), so ``P_sys = Σ σ² M Mᵀ`` is added to every covariance and cross-covariance
+        of the integrity formulas (``"cross"`` only). ``None``: none. ``sensors = ()`` with ``systematic`` gives
+        the covariance PL of the estimator with its systematic errors (``extra["pl_cov_rad"]``) and no
+        solution separation.
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2")
+    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
-                 budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None) -> None:
+                 budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
+                 inflation: dict[str, float] | None = None,
+                 systematic: dict[str, dict[str, float]] | None = None) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
         self.inertia_kg_m2 = inertia_kg_m2
+        self.separation = separation
+        self.inflation = inflation
+        self.systematic = systematic
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -253,30 +336,163 @@ class SolutionSeparationBank:
         from estimators._base import clone
 
         e = clone(self.estimator)
+        if self.separation == "cross":
+            from estimators.mekf import MEKF
+            from estimators.monitor import Monitored
+
+            if isinstance(e, Monitored):
+                e = clone(e.estimator)
+            if not isinstance(e, MEKF) or e.disturbance_tau_s is not None:
+                raise ValueError("SolutionSeparationBank.separation: 'cross' needs an MEKF-family estimator with "
+                                 f"the 6-state error (mekf, mekf-huber, mekf-cauchy), got {type(e).__name__}; "
+                                 "use separation='difference'")
         if self.inertia_kg_m2 is not None and "inertia_kg_m2" in getattr(e, "get_params", dict)():
             e.set_params(inertia_kg_m2=self.inertia_kg_m2)
         return e
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
-        if not self.sensors:
-            raise ValueError("SolutionSeparationBank.sensors: need at least one fault hypothesis")
+        if not self.sensors and not self.systematic:
+            raise ValueError("SolutionSeparationBank.sensors: need at least one fault hypothesis (or systematic)")
+        if self.separation not in ("cross", "difference"):
+            raise ValueError(f"SolutionSeparationBank.separation: 'cross' or 'difference', got {self.separation!r}")
+        infl = SEPARATION_INFLATION if self.inflation is None else dict(self.inflation)
+        for s, v in infl.items():
+            if not (isinstance(v, float | int) and math.isfinite(v) and v >= 1.0):
+                raise ValueError(f"SolutionSeparationBank.inflation[{s!r}]: must be a finite number >= 1, got {v!r}")
+        self.inflation_ = np.array([float(infl.get(s, 1.0)) for s in self.sensors])
         self.budget_ = self.budget if self.budget is not None else IntegrityBudget()
         self.main_ = self._member()
         self.subs_ = [self._member() for _ in self.sensors]
         for e in (self.main_, *self.subs_):
             e.reset(t_s, q_bo, omega_bi_b, P0)
+        P = np.asarray(P0, dtype=float)
+        self.C_ = [P.copy() for _ in self.sensors]  # identical initial errors: E[e0 ej'] = P0
+        self.sys_: list[tuple[str, str, float]] = []
+        for sensor, kinds in (self.systematic or {}).items():
+            for kind, sig in kinds.items():
+                if kind not in SYSTEMATIC_KINDS:
+                    raise ValueError(f"SolutionSeparationBank.systematic[{sensor!r}]: unknown kind {kind!r} "
+                                     f"(known: {', '.join(SYSTEMATIC_KINDS)})")
+                if not (isinstance(sig, float | int) and math.isfinite(sig) and sig >= 0.0):
+                    raise ValueError(f"SolutionSeparationBank.systematic[{sensor!r}][{kind!r}]: must be >= 0, "
+                                     f"got {sig!r}")
+                if sig > 0.0:
+                    self.sys_.append((sensor, kind, float(sig)))
+        if self.sys_ and self.separation != "cross":
+            raise ValueError("SolutionSeparationBank.systematic: needs separation='cross'")
+        n_m = len(self.sensors) + 1
+        self.M_ = [[np.zeros((6, 3)) for _ in self.sys_] for _ in range(n_m)]
+
+    # -------------------------------------------------------------------------------- cross-covariance
+    @staticmethod
+    def _pre(e: Any) -> tuple:
+        """The member's state before its step (what its time update linearises at)."""
+        return (e.q_.copy(), e.x2_.copy(), e.P_.copy(), np.array(e.B_o_, float), float(e.n_gg_),
+                np.array(e.A_oi_, float), float(e.t_))
+
+    @staticmethod
+    def _linearisation(e: Any, pre: tuple, meas: Measurements, ctrl: Controls, est: Estimate,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """(Φ, Q, A, {sensor: G}) of one member's step, recomputed from its public state with its own kernels."""
+        q, x2, P, B_o, n_gg, A_oi0, t0 = pre
+        k = e.kern_
+        dt = float(meas.t_s) - t0
+        Pp = est.P
+        if dt > 0.0:
+            F = k.mekf_F(q, x2[:3], np.asarray(ctrl.wheel_h_b, float), np.asarray(ctrl.dipole_b, float), B_o, n_gg,
+                         e.J_, e.Jinv_)
+            Phi = k.taylor_phi(F, dt)
+            prm = e.prm_
+            _, _, Pm = k.mekf_propagate_dynamics(q, x2, P, dt, e.J_, e.Jinv_, np.asarray(ctrl.dipole_b, float), B_o,
+                                                 np.asarray(ctrl.wheel_torque_b, float),
+                                                 np.asarray(ctrl.wheel_h_b, float), n_gg, e.substeps, prm[0], prm[1],
+                                                 prm[2], prm[3], prm[4], A_oi0, np.asarray(meas.A_oi, float))
+            Q = Pm - Phi @ P @ Phi.T
+        else:
+            Phi, Q, Pm = np.eye(6), np.zeros((6, 6)), P
+        A = np.linalg.solve(Pm.T, Pp.T).T  # P⁺ (P⁻)⁻¹
+        G = {}
+        for s in est.nis:
+            if s == "star":
+                continue
+            w = float(est.weights.get(s, 1.0)) if est.weights else 1.0
+            if w <= 0.0:
+                continue
+            b = np.asarray(meas.vectors_b[s], float)
+            b = b / np.linalg.norm(b)
+            H3t = np.zeros((6, 3))
+            H3t[:3, :] = -_skew(b)  # [b×]ᵀ = −[b×]
+            G[s] = w / float(meas.sigma[s]) ** 2 * (Pp @ H3t)
+        return Phi, Q, A, G
+
+    def _propagate_cross(self, pres: list, meas_list: list, ctrl: Controls, ests: list) -> None:
+        lin = [self._linearisation(e, p, m, ctrl, est) for e, p, m, est in zip(
+            (self.main_, *self.subs_), pres, meas_list, ests, strict=True)]
+        Phi0, Q0, A0, G0 = lin[0]
+        meas = meas_list[0]
+        for j, (Phij, Qj, Aj, Gj) in enumerate(lin[1:]):
+            C = Phi0 @ self.C_[j] @ Phij.T + 0.5 * (Q0 + Qj)
+            C = A0 @ C @ Aj.T
+            for s in G0.keys() & Gj.keys():
+                C = C + float(meas.sigma[s]) ** 2 * (G0[s] @ Gj[s].T)
+            self.C_[j] = C
+        if not self.sys_:
+            return
+        J = {}
+        for i, (sensor, kind, _) in enumerate(self.sys_):
+            if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
+                J[i] = _systematic_jacobian(meas, sensor, kind)
+        for f, (Phi, _, A, G) in enumerate(lin):
+            M = self.M_[f]
+            for i, (sensor, _, _) in enumerate(self.sys_):
+                m = A @ (Phi @ M[i])
+                if sensor in G and i in J:
+                    m = m - G[sensor] @ J[i]
+                M[i] = m
+
+    def systematic_covariances(self) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        """``(P_sys,0, [P_sys,j], [C_sys,0j])`` (6, 6) of the current step: ``Σ σ² M Mᵀ`` and ``Σ σ² M₀ Mⱼᵀ``."""
+        def cov(a: list[np.ndarray], b: list[np.ndarray]) -> np.ndarray:
+            out = np.zeros((6, 6))
+            for (_, _, sig), x, y in zip(self.sys_, a, b, strict=True):
+                out += sig * sig * (x @ y.T)
+            return out
+
+        M0 = self.M_[0]
+        return (cov(M0, M0), [cov(Mj, Mj) for Mj in self.M_[1:]], [cov(M0, Mj) for Mj in self.M_[1:]])
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
-        e0 = self.main_.step(k, meas, ctrl)
-        subs = [sub.step(k, exclude_sensors(meas, (s,)), ctrl) for sub, s in zip(self.subs_, self.sensors,
-                                                                                  strict=True)]
+        cross = self.separation == "cross"
+        members = (self.main_, *self.subs_)
+        meas_list = [meas] + [exclude_sensors(meas, (s,)) for s in self.sensors]
+        pres = [self._pre(e) for e in members] if cross else None
+        ests = [e.step(k, m, ctrl) for e, m in zip(members, meas_list, strict=True)]
+        if cross:
+            self._propagate_cross(pres, meas_list, ctrl, ests)
+        e0, subs = ests[0], ests[1:]
         b = self.budget_
-        pl, T, _ = solution_separation_pl(e0.P, [e.P for e in subs], b)
-        gate = float(stats.chi2.isf(b.p_fa / len(subs), 3))
-        q = np.array([separation_statistic(attitude_error(e0.q_bo, e.q_bo), e.P, e0.P) for e in subs])
+        n = len(subs)
+        P0 = e0.P
+        Ps = [e.P for e in subs]
+        Cs = list(self.C_) if cross else [None] * n
+        if self.sys_:
+            S0, Sj, Sc = self.systematic_covariances()
+            P0 = P0 + S0
+            Ps = [P + S for P, S in zip(Ps, Sj, strict=True)]
+            Cs = [C + S for C, S in zip(Cs, Sc, strict=True)]
         extra = dict(e0.extra)
+        extra["pl_cov_rad"] = float(covariance_pl(P0, b.p_hmi))
+        extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
+        if n == 0:
+            return dataclasses.replace(e0, extra=extra)
+        D = [self.inflation_[j] ** 2 * separation_covariance(P0, Pj, Cj)
+             for j, (Pj, Cj) in enumerate(zip(Ps, Cs, strict=True))]
+        pl, T, _ = solution_separation_pl(P0, Ps, b, D)
+        gate = float(stats.chi2.isf(b.p_fa / n, 3))
+        q = np.array([separation_statistic(attitude_error(e0.q_bo, e.q_bo), Dj) for e, Dj in zip(subs, D,
+                                                                                                   strict=True)])
+        self.P_int_ = [P0, *Ps]  # the covariances the integrity formulas used (with the systematic part)
         extra.update({
-            "pl_cov_rad": float(covariance_pl(e0.P, b.p_hmi)),
             "pl_ss_rad": pl,
             "ss_alert": bool(np.any(q > gate)),
             "ss_gate": gate,
@@ -284,6 +500,44 @@ class SolutionSeparationBank:
             **{f"ss_bound_{s}_rad": float(t) for s, t in zip(self.sensors, T, strict=True)},
         })
         return dataclasses.replace(e0, extra=extra)
+
+
+SYSTEMATIC_KINDS = ("misalignment_rad", "bias", "residual_field_T")
+
+
+def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarray:
+    """Vector error (3,) per unit systematic parameter (3,) of a direction sensor, at the measured vector v:
+    misalignment θ: ``R(θ)v − v ≈ θ × v = −[v×]θ``; bias β added before normalisation: ``(I − vvᵀ)β``; residual
+    field r (T) added to the field: ``(I − vvᵀ) r / |B|`` (|B| of the onboard reference field)."""
+    v = np.asarray(meas.vectors_b[sensor], float)
+    v = v / np.linalg.norm(v)
+    if kind == "misalignment_rad":
+        return -_skew(v)
+    T = np.eye(3) - np.outer(v, v)
+    if kind == "bias":
+        return T
+    return T / float(np.linalg.norm(meas.mag_ref_o_T))
+
+
+def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
+    """The sensors' calibration uncertainty from a scenario's ``[dispersions]`` table (σ per component), in the
+    form of :class:`SolutionSeparationBank`'s ``systematic`` (``{}`` without dispersions)."""
+    d = getattr(scenario, "dispersions", None)
+    if d is None or not d.enabled:
+        return {}
+    out: dict[str, dict[str, float]] = {}
+    for attr, name in (("fine_sun", "sun_fine"), ("coarse_sun", "sun_coarse"), ("nadir", "nadir"),
+                       ("magnetometer", "mag")):
+        sd = getattr(d.sensors, attr)
+        k = {"misalignment_rad": math.radians(sd.misalignment_deg), "bias": float(sd.bias)}
+        if name == "mag":
+            k["residual_field_T"] = float(d.sensors.residual_field_nT) * 1e-9
+        out[name] = {a: v for a, v in k.items() if v > 0}
+    return {a: v for a, v in out.items() if v}
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def snapshot_covariance(directions_b: Sequence[np.ndarray], sigmas: Sequence[float]) -> np.ndarray:

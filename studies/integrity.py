@@ -1,0 +1,456 @@
+"""The integrity study: protection levels, misleading information and Stanford diagrams per estimator and case.
+
+``python -m studies.integrity [--scenario dispersed|thesis|FILE] [--orbits X] [--seeds N] [--epochs N]
+[--pipelines a,b,…] [--anomalies a,b,…] [--alert-limit-deg AL] [--p-hmi P] [--p-fa P] [--p-fault P]
+[--jobs J] [--plugin module,…] [--reuse-stale] [--keep-failed] [--out DIR]``
+
+Every pipeline replays identical dispersed telemetry (one run per case and seed, :func:`studies._common.
+build_cells`) from the same seeded initial error, and bounds its attitude error angle by a protection level
+(fdir/integrity.py, docs/integrity.md):
+
+* ``mekf``, ``fg-l2`` — covariance PL of the L2 estimator, ``sqrt(λ_max(P) χ²₃⁻¹(1 − P_HMI))``;
+* ``mekf-huber``, ``fg-gnc`` — the same formula on the robust estimator's reweighted covariance (the alert is the
+  lock-out monitor's re-initialisation);
+* ``ss-mekf``, ``ss-mekf-huber`` — the solution-separation bank (all-in-view + one sub-filter per excluded
+  sensor, exact cross-covariance) around the L2 and the Huber MEKF: PL_ss and the separation alert. Each row
+  also scores the *exclusion* output (``fde_*`` columns): after an alert the bank publishes the sub-solution of
+  the hypothesis with the largest normalised separation, bounded by its own covariance PL.
+
+Per run (after the 300 s burn-in): availability (PL < AL), misleading information (error > PL) and hazardous
+misleading information (error > AL while PL < AL and no alert) counts and rates per epoch, the alert rate, the
+time to alert after a fault's onset and whether the alert came before the error exceeded AL. Tables: pooled
+counts over the runs with their Clopper–Pearson 95 % interval (rare events: a median over runs says nothing),
+medians [95 % CI] of the per-run PL and availability, paired verdicts. Figures (``OUT/figures``): one Stanford
+diagram (2-D histogram of error against PL, log colour, AL lines, MI/HMI regions labelled) per pipeline and
+anomaly family. ``--epochs N`` sets one-orbit runs and enough seeds that every case holds N epochs after the
+burn-in (1e6: 180 runs per case). Results are written run by run (``OUT/runs``), a failed run is listed at the
+end and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from studies import _common as sc
+from studies._common import BURN_IN_S, CASES, build_cells, simulate_cell, table, to_markdown
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from testbed.runner import Cell, PipelineSpec
+    from testbed.telemetry import Telemetry
+
+#: pipeline name -> (base estimator, solution separation?)
+PIPELINES: dict[str, tuple[str, bool]] = {
+    "mekf": ("mekf", False),
+    "mekf-huber": ("mekf-huber", False),
+    "fg-l2": ("fg-l2", False),
+    "fg-huber": ("fg-huber", False),
+    "fg-gnc": ("fg-gnc", False),
+    "ss-mekf": ("mekf", True),
+    "ss-mekf-huber": ("mekf-huber", True),
+}
+DEFAULT_PIPELINES = ("mekf", "mekf-huber", "fg-l2", "fg-gnc", "ss-mekf", "ss-mekf-huber")
+#: nominal, single-sensor faults (a bias and a stuck magnetometer, a drifting and a spiking fine sun sensor) and
+#: the practical anomalies (studies._common.CASES)
+DEFAULT_CASES = ("nominal", "bias_mag", "stuck_mag", "drift_sun_fine", "spikes_sun_fine", "reflection",
+                 "moon_horizon", "panel_dipole")
+FAMILIES = {"nominal": ("nominal",),
+            "sensor faults": ("bias_mag", "stuck_mag", "drift_sun_fine", "spikes_sun_fine", "noise_x5_nadir",
+                              "dropout_sun_fine"),
+            "practical": ("reflection", "moon_horizon", "panel_dipole", "wheel_failure")}
+BANK_SENSORS = ("mag", "nadir", "sun_fine", "sun_coarse")
+DEFAULT_SCENARIO = "dispersed"
+#: The default size (measured: docs/integrity.md "Cost"): 4 runs per case of 0.2 orbit.
+DEFAULT_SEEDS = 4
+DEFAULT_ORBITS = 0.2
+STEPS_PER_ORBIT = 5670  # the thesis orbit (≈ 94.5 min) at dt = 1 s
+
+
+def budget_of(params: dict[str, Any]) -> Any:
+    from fdir.integrity import IntegrityBudget
+
+    return IntegrityBudget(p_hmi=params["p_hmi"], p_fa=params["p_fa"], p_fault=params["p_fault"],
+                           alert_limit_deg=params["alert_limit_deg"])
+
+
+#: the MEKF whose linearised sensitivity gives the systematic-error covariance of a covariance-PL pipeline (the
+#: factor graphs' own gains are not exposed: the MEKF with the same cost stands in, docs/integrity.md)
+COMPANION = {"mekf": "mekf", "mekf-huber": "mekf-huber", "fg-l2": "mekf", "fg-huber": "mekf-huber",
+             "fg-gnc": "mekf-huber"}
+
+
+def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[str, float]],
+            rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Replay one pipeline; per step the published attitude, PL and alert (and, for a bank, the exclusion
+    output: after the first alert, the sub-solution of the hypothesis with the largest separation statistic,
+    bounded by its own covariance PL)."""
+    import estimators
+    from estimators.run import scenario_of
+    from fdir.integrity import SolutionSeparationBank, covariance_pl
+    from testbed.replay import initial_estimate, replay
+
+    base, is_bank = PIPELINES[name]
+    scen = scenario_of(tel)
+    inertia = scen.spacecraft.onboard_inertia_kg_m2 or scen.spacecraft.inertia_kg_m2
+    init = scen.initial
+    q0, w0, P0 = initial_estimate(tel, rng, init.estimate_attitude_error_deg, init.estimate_rate_error_deg_s)
+    t0 = float(tel["t_s"][0])
+    n = tel.n_steps
+    out = {"q": np.empty((n, 4)), "pl": np.empty(n), "alert": np.zeros(n, bool)}
+    if is_bank:
+        bank = SolutionSeparationBank(estimators.make(base), sensors=BANK_SENSORS, budget=budget,
+                                      inertia_kg_m2=inertia, systematic=systematic or None)
+        bank.reset(t0, q0, w0, P0)
+        out.update({"q_fde": np.empty((n, 4)), "pl_fde": np.empty(n), "excluded": np.full(n, -1)})
+        excluded = -1  # once a hypothesis is excluded, its sub-solution is published from then on
+
+        def step(k: int, meas: Any, ctrl: Any) -> None:
+            nonlocal excluded
+            e = bank.step(k, meas, ctrl)
+            x = e.extra
+            out["q"][k], out["pl"][k], out["alert"][k] = e.q_bo, x["pl_ss_rad"], x["ss_alert"]
+            if excluded < 0 and x["ss_alert"]:
+                excluded = int(np.argmax([x[f"ss_q_{s}"] for s in BANK_SENSORS]))
+            if excluded < 0:
+                out["q_fde"][k], out["pl_fde"][k] = e.q_bo, x["pl_ss_rad"]
+            else:
+                out["q_fde"][k] = bank.subs_[excluded].q_
+                out["pl_fde"][k] = float(covariance_pl(bank.P_int_[excluded + 1], budget.p_hmi))
+            out["excluded"][k] = excluded
+    else:
+        est = estimators.make(base)
+        if est.get_params().get("inertia_kg_m2", 0) is None:
+            est.set_params(inertia_kg_m2=inertia)
+        est.reset(t0, q0, w0, P0)
+        comp = None
+        if systematic:
+            comp = SolutionSeparationBank(estimators.make(COMPANION[base]), sensors=(), budget=budget,
+                                          inertia_kg_m2=inertia, systematic=systematic)
+            comp.reset(t0, q0, w0, P0)
+
+        def step(k: int, meas: Any, ctrl: Any) -> None:
+            e = est.step(k, meas, ctrl)
+            P = e.P
+            if comp is not None:
+                comp.step(k, meas, ctrl)
+                P = P[:3, :3] + comp.systematic_covariances()[0][:3, :3]
+            out["q"][k], out["pl"][k] = e.q_bo, float(covariance_pl(P, budget.p_hmi))
+            mon = e.extra.get("monitor") if isinstance(e.extra, dict) else None
+            out["alert"][k] = bool(mon.get("reinit", False)) if isinstance(mon, dict) else False
+
+    replay(tel, step)
+    return out
+
+
+def _scores(err: np.ndarray, pl: np.ndarray, alert: np.ndarray, al: float, mask: np.ndarray, t: np.ndarray,
+            onset_s: float | None, prefix: str = "") -> dict[str, Any]:
+    from fdir.integrity import integrity_state
+
+    st = integrity_state(err, pl, alert, al)
+    n = int(mask.sum())
+    row: dict[str, Any] = {f"{prefix}n_epochs": n}
+    for key in ("available", "mi", "hmi"):
+        k = int(st[key][mask].sum())
+        row[f"{prefix}{key}_count"] = k
+        row[f"{prefix}{key}_rate"] = k / n if n else float("nan")
+    row[f"{prefix}alert_count"] = int(alert[mask].sum())
+    row[f"{prefix}alert_rate"] = float(alert[mask].mean()) if n else float("nan")
+    row[f"{prefix}pl_median_deg"] = float(np.degrees(np.median(pl[mask]))) if n else float("nan")
+    if onset_s is not None:
+        after = mask & (t >= onset_s)
+        ia = np.flatnonzero(after & alert)
+        ie = np.flatnonzero(after & (err > al))
+        row[f"{prefix}time_to_alert_s"] = float(t[ia[0]] - onset_s) if ia.size else float("nan")
+        row[f"{prefix}over_al_s"] = float(t[ie[0]] - onset_s) if ie.size else float("nan")
+        # protected: the error never exceeds AL after the onset, or an alert comes no later than it does
+        row[f"{prefix}alert_before_al"] = bool(ie.size == 0 or (ia.size and ia[0] <= ie[0]))
+        row[f"{prefix}reaches_al"] = bool(ie.size)
+    return row
+
+
+def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Path | None = None) -> dict[str, Any]:
+    """Replay one pipeline on one telemetry and score its integrity (one result row)."""
+    from testbed.metrics import attitude_error_deg
+
+    bank = PIPELINES[pipeline.name][1]
+    budget = budget_of(pipeline.params)
+    al = math.radians(budget.alert_limit_deg)
+    rng = np.random.default_rng([cell.seed, 0x5EED])  # the same initial error for every pipeline of the cell
+    t = tel["t_s"]
+    mask = t >= BURN_IN_S
+    win = sc.window(cell)
+    onset = win[0] if win is not None else None
+    o = _replay(tel, pipeline.name, budget, pipeline.params.get("systematic") or {}, rng)
+    err = np.radians(attitude_error_deg(tel["q_bo"], o["q"]))
+    pl, alert = o["pl"], o["alert"]
+    row = _scores(err, pl, alert, al, mask, t, onset)
+    labels = [tel[f"label_{n}"] for n in tel.label_names]
+    active = np.any(labels, axis=0) if labels else np.zeros(len(t), bool)
+    row.update({f"during_{k}": v for k, v in _scores(err, pl, alert, al, mask & active, t, None).items()
+                if k.endswith(("_count", "n_epochs"))})
+    row["rms_deg"] = float(np.degrees(np.sqrt(np.mean(err[mask] ** 2)))) if mask.any() else float("nan")
+    if bank:
+        err_f = np.radians(attitude_error_deg(tel["q_bo"], o["q_fde"]))
+        # the exclusion output's alert: only until it excludes (afterwards it publishes a fault-free solution)
+        row.update(_scores(err_f, o["pl_fde"], o["alert"] & (o["excluded"] < 0), al, mask, t, onset, "fde_"))
+        ex = o["excluded"][mask]
+        row["fde_excluded"] = BANK_SENSORS[int(ex[-1])] if ex.size and ex[-1] >= 0 else ""
+    if series_dir is not None:
+        series_dir.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", err_deg=np.degrees(err).astype(np.float32),
+                            pl_deg=np.degrees(pl).astype(np.float32), alert=alert, mask=mask, active=active)
+    return row
+
+
+class _Evaluate:
+    """Picklable evaluate bound to the study's output folder (writes the error and PL series)."""
+
+    def __init__(self, series_dir: Path) -> None:
+        self.series_dir = series_dir
+
+    def __call__(self, cell: Cell, pipeline: PipelineSpec, tel: Telemetry) -> dict[str, Any]:
+        return evaluate(cell, pipeline, tel, self.series_dir)
+
+
+# ---------------------------------------------------------------------------------------------- tables
+def pooled(df: pd.DataFrame, count: str, n_col: str, cases: list[str], pipes: list[str]) -> pd.DataFrame:
+    """Case × pipeline table of a rare-event rate pooled over the runs: ``k/N (rate) [Clopper–Pearson 95 %]``."""
+    import pandas as pd
+
+    from fdir.integrity import rate_ci
+
+    ok = df[df["status"] == "ok"]
+    out = pd.DataFrame(index=cases, columns=pipes, dtype=object)
+    for c in cases:
+        for p in pipes:
+            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
+            if sel.empty or count not in sel:
+                out.loc[c, p] = "–"
+                continue
+            k, n = int(sel[count].sum()), int(sel[n_col].sum())
+            lo, hi = rate_ci(k, n)
+            out.loc[c, p] = f"{k}/{n} [{lo:.1e}, {hi:.1e}]"
+    return out
+
+
+def fraction(df: pd.DataFrame, col: str, cases: list[str], pipes: list[str]) -> pd.DataFrame:
+    """Case × pipeline ``k/n`` of a per-run boolean (NaN rows left out)."""
+    import pandas as pd
+
+    ok = df[df["status"] == "ok"]
+    out = pd.DataFrame(index=cases, columns=pipes, dtype=object)
+    for c in cases:
+        for p in pipes:
+            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
+            v = sel[col].dropna() if col in sel else []
+            out.loc[c, p] = f"{int(np.sum(v.astype(bool)))}/{len(v)}" if len(v) else "–"
+    return out
+
+
+MEDIAN_TABLES = [
+    ("available_rate", "Availability (share of epochs with PL < AL), median [95 % CI] over runs", 3),
+    ("pl_median_deg", "Protection level (deg), median over the run; median [95 % CI] over runs", 2),
+    ("rms_deg", "Attitude error RMS (deg), after the burn-in", 2),
+    ("time_to_alert_s", "Time from the fault's onset to the first alert (s)", 0),
+    ("fde_available_rate", "Exclusion output: availability, median [95 % CI] over runs", 3),
+]
+POOLED_TABLES = [
+    ("mi_count", "n_epochs", "Misleading information (error > PL): epochs k/N pooled over runs [Clopper–Pearson 95 %]"),
+    ("hmi_count", "n_epochs", "Hazardous misleading information (error > AL, PL < AL, no alert): k/N [CP 95 %]"),
+    ("alert_count", "n_epochs", "Alerts (separation test or lock-out monitor): epochs k/N [CP 95 %]; on nominal "
+                                "runs the false-alert rate"),
+    ("fde_mi_count", "fde_n_epochs", "Exclusion output: misleading information k/N [CP 95 %]"),
+    ("fde_hmi_count", "fde_n_epochs", "Exclusion output: hazardous misleading information k/N [CP 95 %]"),
+]
+
+
+def markdown_tables(df: pd.DataFrame, cases: list[str], pipes: list[str], header: str) -> str:
+    parts = [header]
+    for count, n_col, title in POOLED_TABLES:
+        if count in df.columns:
+            use = [p for p in pipes if count in df and df.loc[df["pipeline"] == p, count].notna().any()]
+            parts.append(f"\n### {title}\n\n" + to_markdown(pooled(df, count, n_col, cases, use)))
+    for col, title, digits in MEDIAN_TABLES:
+        if col in df.columns and df[col].notna().any():
+            use = [p for p in pipes if df.loc[df["pipeline"] == p, col].notna().any()]
+            parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, use, digits)))
+    if "alert_before_al" in df.columns:
+        parts.append("\n### Runs protected after a fault's onset (alert no later than the error first exceeds AL, "
+                     "or it never does), k/n\n\n" + to_markdown(fraction(df, "alert_before_al", cases, pipes)))
+        parts.append("\n### Runs whose error exceeds AL after the onset, k/n\n\n"
+                     + to_markdown(fraction(df, "reaches_al", cases, pipes)))
+    parts.append(sc.paired_section(df, "pl_median_deg", cases, [("ss-mekf", "mekf"), ("fg-l2", "mekf"),
+                                                                ("mekf-huber", "mekf"), ("fg-gnc", "fg-l2")],
+                                   "Paired verdicts, median protection level: A − B"))
+    errors = df[df["status"] != "ok"]
+    if not errors.empty:
+        parts.append("\n### Failed runs\n\n" + to_markdown(errors[["case", "seed", "pipeline", "error"]], index=False))
+    return "\n".join(parts) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- figures
+def stanford(err_deg: np.ndarray, pl_deg: np.ndarray, al_deg: float, title: str, path: Path) -> None:
+    """Stanford diagram: 2-D histogram of the error (x) against the PL (y), log axes and log colour, the AL lines
+    and the regions (nominal, MI, HMI, unavailable) labelled with their epoch counts."""
+    from matplotlib.colors import LogNorm
+
+    from studies.plotting import FLOOR_DEG, plt
+
+    e = np.clip(np.asarray(err_deg, float), FLOOR_DEG, 180.0)
+    p = np.clip(np.nan_to_num(np.asarray(pl_deg, float), nan=180.0, posinf=180.0), FLOOR_DEG, 180.0)
+    edges = np.logspace(math.log10(FLOOR_DEG), math.log10(180.0), 121)
+    fig, ax = plt.subplots(figsize=(7.0, 6.0))
+    H, xe, ye = np.histogram2d(e, p, bins=[edges, edges])
+    if H.max() > 0:
+        m = ax.pcolormesh(xe, ye, np.ma.masked_equal(H.T, 0), norm=LogNorm(vmin=1, vmax=H.max()), cmap="viridis")
+        fig.colorbar(m, ax=ax, label="epochs per bin")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.plot(edges, edges, "k-", lw=0.8)
+    ax.axvline(al_deg, color="r", lw=1.0)
+    ax.axhline(al_deg, color="r", lw=1.0)
+    mi = e > p
+    avail = p < al_deg
+    hmi = (e > al_deg) & avail
+    counts = {"nominal operation": int((~mi & avail).sum()), "MI": int((mi & ~hmi & avail).sum()),
+              "HMI": int(hmi.sum()), "unavailable": int((~avail & ~mi).sum()),
+              "unavailable MI": int((~avail & mi).sum())}
+    lo, hi = FLOOR_DEG, 180.0
+    g = math.sqrt
+    pos = {"nominal operation": (g(lo * al_deg) / 3, g(al_deg * lo) * 3),
+           "MI": (g(al_deg * lo) * 2, g(lo * al_deg) / 8),
+           "HMI": (g(al_deg * hi), g(lo * al_deg)), "unavailable": (g(lo * al_deg), g(al_deg * hi) * 2),
+           "unavailable MI": (g(al_deg * hi) * 1.5, g(al_deg * hi))}
+    for k, (x, y) in pos.items():
+        ax.text(x, y, f"{k}\n{counts[k]}", ha="center", va="center", fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.7, "lw": 0})
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_xlabel("attitude error (deg)")
+    ax.set_ylabel("protection level (deg)")
+    ax.set_title(title + f"\nAL = {al_deg:g}°, {len(e)} epochs", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figures(df: pd.DataFrame, cases: list[str], pipes: list[str], out: Path, al_deg: float) -> list[Path]:
+    """One Stanford diagram per pipeline and anomaly family (from the saved series, after the burn-in)."""
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    ok = df[df["status"] == "ok"]
+    made = []
+    for fam, members in FAMILIES.items():
+        fam_cases = [c for c in cases if c in members]
+        if not fam_cases:
+            continue
+        for p in pipes:
+            sel = ok[(ok["pipeline"] == p) & ok["case"].isin(fam_cases)]
+            e, pl = [], []
+            for key in sel["cell_key"]:
+                f = out / "series" / f"{key}__{p}.npz"
+                if f.exists():
+                    d = np.load(f)
+                    e.append(d["err_deg"][d["mask"]])
+                    pl.append(d["pl_deg"][d["mask"]])
+            if not e:
+                continue
+            path = fig_dir / f"stanford_{p}_{fam.replace(' ', '_')}.png"
+            stanford(np.concatenate(e), np.concatenate(pl), al_deg,
+                     f"{p}, {fam} ({', '.join(fam_cases)}), {len(e)} runs", path)
+            made.append(path)
+    return made
+
+
+# ---------------------------------------------------------------------------------------------- main
+def parser() -> argparse.ArgumentParser:
+    """The command line (built without importing any estimator module, so ``--help`` is immediate)."""
+    ap = argparse.ArgumentParser(description="Attitude integrity: PL, MI/HMI and Stanford diagrams per pipeline.")
+    sc.add_size_args(ap, DEFAULT_SEEDS, DEFAULT_ORBITS)
+    ap.add_argument("--epochs", type=sc.positive_float, default=None,
+                    help="one-orbit runs, enough seeds that every case holds this many epochs after the burn-in "
+                         "(1e6: 180 runs per case); overrides --orbits/--seeds")
+    sc.add_scenario_arg(ap, DEFAULT_SCENARIO)
+    sc.add_runner_args(ap)
+    ap.add_argument("--pipelines", default=None,
+                    help="comma-separated (default: " + ",".join(DEFAULT_PIPELINES) + "); one or more of: "
+                         + ", ".join(PIPELINES))
+    ap.add_argument("--anomalies", default=None,
+                    help="comma-separated case names (default: " + ",".join(DEFAULT_CASES) + "); "
+                         + sc.names_help(list(CASES), plugins=False))
+    ap.add_argument("--alert-limit-deg", type=sc.positive_float, default=5.0, help="alert limit AL (deg; default 5)")
+    ap.add_argument("--p-hmi", type=sc.positive_float, default=1e-5, help="integrity risk per epoch (default 1e-5)")
+    ap.add_argument("--p-fa", type=sc.positive_float, default=1e-3, help="false-alert budget per epoch (default 1e-3)")
+    ap.add_argument("--p-fault", type=sc.positive_float, default=1e-3,
+                    help="a-priori fault probability per sensor and epoch (default 1e-3)")
+    ap.add_argument("--no-systematic", action="store_true",
+                    help="leave the sensors' calibration uncertainty (the [dispersions] σ of misalignment, bias, "
+                         "residual field) out of the protection levels (default: in)")
+    ap.add_argument("--out", type=Path, default=Path("out/integrity"))
+    return ap
+
+
+def main(argv: list[str] | None = None) -> pd.DataFrame:
+    ap = parser()
+    args = ap.parse_args(argv)
+    seeds, orbits = sc.sizes(args, DEFAULT_SEEDS, DEFAULT_ORBITS)
+    if args.epochs is not None:
+        orbits = 1.0
+        seeds = max(1, math.ceil(args.epochs / (STEPS_PER_ORBIT - BURN_IN_S)))
+    sc.check_out(ap, args.out)
+    for name in ("p_hmi", "p_fa", "p_fault"):
+        if not getattr(args, name) < 1.0:
+            ap.error(f"--{name.replace('_', '-')}: must lie in (0, 1), got {getattr(args, name)!r}")
+    base = sc.load_scenario(ap, args)
+    sc.load_plugins(ap, args)
+    try:
+        pipes = sc.parse_list(args.pipelines, list(PIPELINES), "pipelines") if args.pipelines else list(
+            DEFAULT_PIPELINES)
+        cases = sc.parse_list(args.anomalies, list(CASES), "anomalies") if args.anomalies else list(DEFAULT_CASES)
+    except sc.StudyUsageError as exc:
+        ap.error(str(exc))
+    from fdir.integrity import systematic_of
+    from testbed.runner import PipelineSpec, run_study
+
+    budget = {"p_hmi": args.p_hmi, "p_fa": args.p_fa, "p_fault": args.p_fault, "alert_limit_deg": args.alert_limit_deg}
+    # the onboard calibration knowledge: the σ of the sensors' constant errors the dispersions draw
+    systematic = {} if args.no_systematic else systematic_of(base)
+    cells = build_cells(cases, seeds, orbits, base=base)
+    pipelines = []
+    for p in pipes:
+        est, bank = PIPELINES[p]
+        params = {**sc.estimator_params(est), **budget, "solution_separation": bank, "systematic": systematic}
+        if bank:
+            params.update({"bank_sensors": list(BANK_SENSORS), "separation": "cross"})
+        pipelines.append(PipelineSpec(p, params))
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    df = run_study(cells, pipelines, simulate_cell, _Evaluate(args.out / "series"), args.out,
+                   warm=sc.warm_up(cells, pipelines, simulate_cell, evaluate), **sc.runner_kwargs(args))
+    wall = time.perf_counter() - t0
+    dispersed = base.dispersions is not None and base.dispersions.enabled
+    header = (f"## Attitude integrity, scenario `{base.name}`{' (dispersed runs)' if dispersed else ''}: "
+              f"{orbits:g} orbit(s), n = {seeds} run(s) per case; {len(df)} replays, {sc.run_time(df, args.jobs)}; "
+              f"this invocation {wall:.0f} s wall\n\n"
+              f"Budget per epoch: P_HMI = {args.p_hmi:g}, P_fa = {args.p_fa:g}, P_fault = {args.p_fault:g} per "
+              f"sensor, AL = {args.alert_limit_deg:g}°; epochs after the {BURN_IN_S:g} s burn-in. "
+              f"Versions: {sc.versions_line(df)}.")
+    text = markdown_tables(df, cases, pipes, header)
+    sc.write_outputs(df, args.out, text)
+    figures(df, cases, pipes, args.out, args.alert_limit_deg)
+    print(text)
+    print(f"wrote {args.out / 'tables.md'}, runs.csv/parquet and figures/ in {args.out}", file=sys.stderr)
+    sc.report_failures(df)
+    return df
+
+
+if __name__ == "__main__":
+    sys.exit(sc.exit_code(main()))
