@@ -42,7 +42,7 @@ import numpy as np
 from scipy import stats
 
 from fdir.recovery import exclude_sensors
-from testbed.attitude import attitude_error
+from testbed.attitude import attitude_error, quat_to_dcm, skew
 from testbed.interfaces import Controls, Estimate, Measurements
 
 __all__ = [
@@ -418,10 +418,12 @@ class SolutionSeparationBank:
             w = float(est.weights.get(s, 1.0)) if est.weights else 1.0
             if w <= 0.0:
                 continue
-            b = np.asarray(meas.vectors_b[s], float)
-            b = b / np.linalg.norm(b)
+            # the prediction the update linearised at: b = A(q̂) v_o (the posterior q̂: the sequential updates
+            # relinearise, and the remaining difference is the step's correction, ~1e-4 rad)
+            v_o = np.asarray(meas.refs_o[s], float)
+            b = quat_to_dcm(est.q_bo) @ (v_o / np.linalg.norm(v_o))
             H3t = np.zeros((6, 3))
-            H3t[:3, :] = -_skew(b)  # [b×]ᵀ = −[b×]
+            H3t[:3, :] = -skew(b)  # [b×]ᵀ = −[b×]
             G[s] = w / float(meas.sigma[s]) ** 2 * (Pp @ H3t)
         return Phi, Q, A, G
 
@@ -512,7 +514,7 @@ def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarr
     v = np.asarray(meas.vectors_b[sensor], float)
     v = v / np.linalg.norm(v)
     if kind == "misalignment_rad":
-        return -_skew(v)
+        return -skew(v)
     T = np.eye(3) - np.outer(v, v)
     if kind == "bias":
         return T
@@ -534,10 +536,6 @@ def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
             k["residual_field_T"] = float(d.sensors.residual_field_nT) * 1e-9
         out[name] = {a: v for a, v in k.items() if v > 0}
     return {a: v for a, v in out.items() if v}
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def snapshot_covariance(directions_b: Sequence[np.ndarray], sigmas: Sequence[float]) -> np.ndarray:

@@ -13,6 +13,8 @@ from fdir.integrity import (
     SolutionSeparationBank,
     covariance_pl,
     integrity_state,
+    rate_ci,
+    separation_covariance,
     snapshot_covariance,
     solution_separation_pl,
 )
@@ -88,7 +90,7 @@ def test_budget_fields_are_named():
         IntegrityBudget(alert_limit_deg=-1.0)
 
 
-def _run(offset_s: float, anomaly: dict | None = None):
+def _run(offset_s: float, anomaly: dict | None = None, duration_s: float = 900.0, mag_misalignment_rad=None):
     """900 s of the thesis preset starting ``offset_s`` after its epoch (sunlit until 2882 s, then eclipse)."""
     import dataclasses
 
@@ -97,9 +99,13 @@ def _run(offset_s: float, anomaly: dict | None = None):
     from testbed.scenario import thesis
     from testbed.simulator import simulate
 
-    base = thesis(duration_s=900.0)
+    base = thesis(duration_s=duration_s)
     jd, fr = start_time(base)
     base = base.replace(time=dataclasses.replace(base.time, start_jd=jd + fr + offset_s / 86400.0))
+    if mag_misalignment_rad is not None:
+        sens = base.sensors
+        mag = dataclasses.replace(sens.magnetometer, misalignment_rad=tuple(mag_misalignment_rad))
+        base = base.replace(sensors=dataclasses.replace(sens, magnetometer=mag))
     return simulate(base, anomalies=[anomalies.make(**anomaly)] if anomaly else [])
 
 
@@ -171,3 +177,109 @@ def test_solution_separation_alerts_on_a_fine_sun_sensor_fault(sunlit_runs):
         assert over.size  # the fault does reach the alert limit
         if must_precede:
             assert first_alert < onset + over[0]
+
+
+def test_separation_covariance_forms():
+    """Without a cross-covariance the snapshot form Pⱼ − P₀; with C₀ⱼ = P₀ (an optimal all-in-view solution) the
+    general form P₀ + Pⱼ − C₀ⱼ − C₀ⱼᵀ is the same matrix; non-finite input: infinite."""
+    x, y, z = np.eye(3)
+    P0 = snapshot_covariance([x, y, z], [1e-3] * 3)
+    Pj = snapshot_covariance([x, y], [1e-3] * 2)
+    np.testing.assert_allclose(separation_covariance(P0, Pj), Pj - P0)
+    np.testing.assert_allclose(separation_covariance(P0, Pj, P0), Pj - P0, atol=1e-18)
+    assert np.all(np.isinf(separation_covariance(P0, np.full((3, 3), np.inf))))
+
+
+def test_rate_ci_is_clopper_pearson():
+    """0 events in n: the exact upper bound is 1 − (α/2)^(1/n); k = n: the lower bound (α/2)^(1/n)."""
+    lo, hi = rate_ci(0, 1000)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 1000))
+    lo, hi = rate_ci(50, 50)
+    assert lo == pytest.approx(0.025 ** (1 / 50)) and hi == 1.0
+    assert all(math.isnan(v) for v in rate_ci(0, 0))
+
+
+def _bank_replay(tel, sensors, systematic=None, name="mekf"):
+    import estimators
+    from testbed.replay import initial_estimate, replay
+
+    bank = SolutionSeparationBank(estimators.make(name), sensors=sensors, systematic=systematic)
+    q0, w0, P0 = initial_estimate(tel, np.random.default_rng(1), 1.0, 0.01)
+    bank.reset(0.0, q0, w0, P0)
+    rec = []
+
+    def step(k, m, c):
+        e = bank.step(k, m, c)
+        rec.append((e, [C.copy() for C in bank.C_], [[x.copy() for x in M] for M in bank.M_]))
+        return e
+
+    replay(tel, step)
+    return bank, rec
+
+
+def test_cross_covariance_recursion_reproduces_the_filter(eclipse_run):
+    """A sub-filter that excludes a sensor that is never valid (the sun sensor in eclipse) runs on exactly the
+    all-in-view data, so its cross-covariance with the main filter must stay the main filter's own covariance:
+    C⁺ = A(ΦCΦᵀ + Q)Aᵀ + Σ G R Gᵀ with C = P is the Joseph update, so this checks the Φ, Q, A and G the bank
+    recomputes from public state against the filter's own recursion. Tolerance 1e-3 of the largest element:
+    the bank linearises the noise gain at the posterior attitude, the filter's sequential updates at the
+    attitude before each update, which differ by the step's correction: up to the 1° initial error at the
+    first steps (a few 1e-3 relative), ~1e-4 rad once converged (checked from step 100 on); the separation
+    test is then silent."""
+    assert not eclipse_run["valid_sun_fine"].any()
+    _, rec = _bank_replay(eclipse_run, ("sun_fine", "mag"))
+    for k in (100, 300, 899):
+        e, C, _ = rec[k]
+        np.testing.assert_allclose(C[0], e.P, rtol=0, atol=1e-3 * np.abs(e.P).max())
+    assert all(r[0].extra["ss_q_sun_fine"] < 1e-6 for r in rec)
+
+
+def test_systematic_sensitivity_against_an_injected_misalignment():
+    """Oracle: the same eclipse run (same noise draws) with and without a 0.002 rad magnetometer misalignment
+    θ; the estimate's error difference is the filter's response to θ, which the bank's linearised sensitivity
+    M predicts as M θ. In this two-vector geometry the response is up to ~10 θ (≈ 1.2°), so the neglected
+    second-order terms are a few % of it: tolerance 5 % of |Mθ| (at θ = 0.01 rad the response reaches 6° and
+    the linearisation is off by ~20 %: the systematic part is a first-order model, docs/integrity.md)."""
+    theta = np.array([0.002, 0.0, 0.0])
+    base = _run(3000.0, duration_s=600.0)
+    mis = _run(3000.0, duration_s=600.0, mag_misalignment_rad=theta)
+    sys_ = {"mag": {"misalignment_rad": 0.002}}
+    _, rec_b = _bank_replay(base, (), systematic=sys_)
+    _, rec_m = _bank_replay(mis, (), systematic=sys_)
+    from testbed.attitude import attitude_error
+
+    for k in (50, 150, 300, 450, 599):
+        d = attitude_error(mis["q_bo"][k], rec_m[k][0].q_bo) - attitude_error(base["q_bo"][k], rec_b[k][0].q_bo)
+        pred = rec_b[k][2][0][0][:3] @ theta
+        assert np.linalg.norm(pred) > theta[0]  # the misalignment does move the estimate (more than θ)
+        assert np.linalg.norm(d - pred) < 0.05 * np.linalg.norm(pred)
+
+
+def test_nominal_dispersed_mi_rate_within_budget():
+    """Nominal dispersed runs (the preset's sensor misalignments, biases and residual field drawn per run): the
+    covariance PL with the calibration uncertainty (systematic part) must bound the error with its design risk,
+    i.e. the Clopper–Pearson 95 % interval of the MI rate per epoch must reach down to P_HMI (= 1e-5; with a few
+    hundred epochs this requires no MI epoch at all). Two 10-min runs (300 s after the burn-in each)."""
+    import dataclasses
+
+    from fdir.integrity import systematic_of
+    from studies._common import build_cells, simulate_cell
+    from studies.integrity import _replay
+    from testbed.dispersions import dispersed
+    from testbed.metrics import attitude_error_deg
+
+    base = dispersed()
+    base = base.replace(time=dataclasses.replace(base.time, duration_s=600.0, n_orbits=None))
+    budget = IntegrityBudget()
+    sys_ = systematic_of(base)
+    assert sys_["mag"]["residual_field_T"] == pytest.approx(300e-9)
+    k = n = 0
+    for cell in build_cells(["nominal"], 2, 600.0 / 5670.0, base=base):
+        tel = simulate_cell(cell)
+        o = _replay(tel, "mekf", budget, sys_, np.random.default_rng([cell.seed, 0x5EED]))
+        m = tel["t_s"] >= 300.0
+        err = np.radians(attitude_error_deg(tel["q_bo"], o["q"]))
+        k += int(np.sum(err[m] > o["pl"][m]))
+        n += int(m.sum())
+    lo, _ = rate_ci(k, n)
+    assert n >= 500 and lo <= budget.p_hmi, (k, n)
