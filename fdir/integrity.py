@@ -14,13 +14,14 @@ Covariance PL (every estimator)
 
 Solution separation (:func:`solution_separation_pl`, :class:`SolutionSeparationBank`)
     An all-in-view estimate x̂₀ and, per fault hypothesis j (one sensor faulty), a sub-estimate x̂ⱼ that excludes
-    that sensor. For optimal estimators x̂₀ is the MMSE estimate given a superset of x̂ⱼ's data, so its error is
-    orthogonal to x̂₀ − x̂ⱼ and ``cov(x̂₀ − x̂ⱼ) = Pⱼ − P₀`` (the orthogonality principle; Brenner 1996 for
-    snapshot solutions, Joerger & Pervan 2013 for filters). The test is the Mahalanobis form
-    ``qⱼ = Δⱼᵀ (Pⱼ − P₀)⁺ Δⱼ`` of the separation ``Δⱼ = δθ(x̂₀, x̂ⱼ)`` against ``χ²₃⁻¹(1 − P_fa/n)`` (the
-    false-alert budget split over the n hypotheses; a pseudo-inverse where a direction is not separated). A
-    separation that passes is bounded in angle by ``Tⱼ = sqrt(λ_max(Pⱼ − P₀) · χ²₃⁻¹(1 − P_fa/n))``; protection
-    level
+    that sensor. The separation ``Δⱼ = δθ(x̂₀, x̂ⱼ)`` has the covariance ``Dⱼ = P₀ + Pⱼ − C₀ⱼ − C₀ⱼᵀ``
+    (:func:`separation_covariance`) with the cross-covariance ``C₀ⱼ`` that the bank propagates beside the filters
+    (Joerger & Pervan 2013); ``C₀ⱼ = P₀`` (``Dⱼ = Pⱼ − P₀``, Brenner 1996) holds only for an optimal all-in-view
+    solution with a correct model. Every covariance also carries the sensors' calibration uncertainty
+    (constant misalignment, bias, residual field) through the filters' linearised sensitivity to it. The test is
+    ``qⱼ = Δⱼᵀ Dⱼ⁺ Δⱼ`` against ``χ²₃⁻¹(1 − P_fa/n)`` (the false-alert budget split over the n hypotheses; a
+    pseudo-inverse where a direction is not separated). A separation that passes is bounded in angle by
+    ``Tⱼ = sqrt(λ_max(Dⱼ) · χ²₃⁻¹(1 − P_fa/n))``; protection level
     ``PL = max(PL₀, maxⱼ (Tⱼ + sqrt(λ_max(Pⱼ) · χ²₃⁻¹(1 − P_md,ⱼ))))`` with the integrity budget split as
     ``P_HMI,ⱼ = P_HMI/(n + 1)``, ``P_md,ⱼ = min(1, P_HMI,ⱼ / P_fault,ⱼ)`` and the fault-free term
     ``PL₀ = sqrt(λ_max(P₀) · χ²₃⁻¹(1 − P_HMI,₀))`` (:class:`IntegrityBudget`).
