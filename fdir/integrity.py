@@ -396,6 +396,9 @@ class SolutionSeparationBank:
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """(Φ, Q, A, {sensor: G}) of one member's step, recomputed from its public state with its own kernels."""
         q, x2, P, B_o, n_gg, A_oi0, t0 = pre
+        if e.mode_ != 0:
+            raise ValueError("SolutionSeparationBank.separation: 'cross' needs the MEKF's dynamics form (the "
+                             "telemetry has a rate gyro: gyro form); use separation='difference'")
         k = e.kern_
         dt = float(meas.t_s) - t0
         Pp = est.P
