@@ -41,9 +41,10 @@ CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
     "reflection_graded": ([{"name": "reflection", "target": "sun_fine", "mode": "centroid"}], False),
     "moon_horizon": ([{"name": "moon_horizon"}], False),
     "panel_dipole": ([{"name": "panel_dipole"}], False),
-    # a bright Earth (albedo 0.6 against the 0.25–0.40 nominal the dispersed preset already carries) on the coarse
-    # sun sensor's photodiodes
-    "albedo": ([{"name": "albedo"}], False),
+    # a bright Earth on the coarse sun sensor's photodiodes: albedo 0.5, which the dispersed preset's size scale
+    # U(0.5, 2) spreads over 0.25–1.0 (the physical limit), against the 0.25–0.40 nominal it already carries (a
+    # draw below the run's nominal adds nothing: its effect-based label stays off)
+    "albedo": ([{"name": "albedo", "albedo": 0.5}], False),
     "wheel_failure": ([{"name": "wheel_failure", "target": "wheel_y"}], True),
     "bias_mag": ([{"name": "bias", "target": "mag", "magnitude": 0.05}], True),
     "drift_sun_fine": ([{"name": "drift", "target": "sun_fine", "rate_per_s": 5e-5}], True),

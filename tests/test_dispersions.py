@@ -292,3 +292,14 @@ def test_geometric_anomalies_keep_their_schedule_and_the_size_draw_its_place():
         # the size draw and the timed anomaly's window are the same as without the predicate
         assert r["reflectance_scale"] == all_timed.anomalies[0].as_dict()["reflectance_scale"]
         assert b == all_timed.anomalies[1].as_dict()
+
+
+def test_every_study_case_disperses_into_valid_anomaly_parameters():
+    """The dispersed preset scales each case's size parameter by U(0.5, 2): every drawn value must still be a
+    valid parameter (e.g. an albedo ≤ 1), or the main study fails before its first run."""
+    from studies._common import CASES, build_cells
+
+    cells = build_cells(list(CASES), 40, 0.05, base=dispersed())
+    assert len(cells) == 40 * len(CASES)
+    drawn = [dict(c.extra).get("anomaly0_albedo_albedo") for c in cells if c.case == "albedo"]
+    assert all(0.25 - 1e-12 <= a <= 1.0 for a in drawn)
