@@ -8,7 +8,8 @@ output folder with ``--jobs`` workers, then prints
 
 * the measured CPU per run and per orbit of each estimator (the rows' ``cpu_s``: telemetry read + replay +
   metrics, in the worker) and of the truth simulation (one cell, in this process);
-* the projection of the ``--full`` study (30 orbits × 20 seeds × 11 cases × the estimators) in CPU-hours, scaling
+* the projection of the ``--full`` study (30 orbits × 20 seeds × every case of ``CASES`` × the estimators) in
+  CPU-hours, scaling
   each measured cost linearly with the number of steps (every per-step loop is O(N)), and its wall time on an
   N-core Dask cluster (``--cores``): CPU-hours / N at the parallel efficiency measured here (and at 1), never
   below the critical path (one cell's simulation, then its costliest run);
@@ -205,7 +206,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                 f"({'a loopback Dask `LocalCluster`, the runner' + chr(39) + 's Dask path' if args.dask else 'loky'}), "
                 f"{run_cpu:.1f} CPU-s; parallel efficiency CPU/(wall·workers) = {efficiency:.2f} (other jobs on "
                 f"the machine lower it).\n"
-                f"- `--full` projection (30 orbits × 20 seeds × 11 cases × {len(pipes)} estimators, per-run CPU "
+                f"- `--full` projection ({FULL['orbits']:g} orbits × {FULL['seeds']} seeds × {FULL['cases']} cases × "
+                f"{len(pipes)} estimators, per-run CPU "
                 f"costs measured here and scaled linearly in steps): **{full_cpu_h:.1f} CPU-hours** (issue target "
                 f"≤ 10 for the default set). Wall time on a {args.cores}-core Dask cluster ({n_tasks:,} tasks: the "
                 f"{full_cells} cell simulations, then the runs): ≈ {wall_n1_min:.0f} min at efficiency 1, "
