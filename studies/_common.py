@@ -55,10 +55,43 @@ CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
                         True),
 }
 
+#: Cases that also change the scenario: name -> (anomaly tables, windowed?, scenario overrides as nested tables
+#: applied to the base before the dispersions, :func:`with_overrides`). Run by name (``--anomalies``); not in the
+#: main study's default set (its 10-minute budget). ``reflection_yaw`` flies the yaw-steering profile, under
+#: which the graded reflection occurs twice an orbit when |β| < 38° (docs/anomalies.md); ``coil_coupling`` puts
+#: the magnetorquers' own field on the magnetometer, ``coil_blanked`` the same with the onboard blanking.
+SCENARIO_CASES: dict[str, tuple[list[dict[str, Any]], bool, dict[str, Any]]] = {
+    "reflection_yaw": ([{"name": "reflection", "target": "sun_fine", "mode": "centroid"}], False,
+                       {"controller": {"attitude_profile": "nadir_yaw_steering"}}),
+    "coil_coupling": ([], False, {"actuators": {"magnetorquers": {"field_at_magnetometer": True}}}),
+    "coil_blanked": ([], False, {"actuators": {"magnetorquers": {"field_at_magnetometer": True}},
+                                 "controller": {"mag_blanking": True}}),
+}
+
 BURN_IN_S = 300.0  # convergence from the 5° initial error is excluded from the error statistics
 SEED_OFFSET = 0  # evaluation seeds 0..N-1; FDIR training data uses disjoint seeds (fdir.build_dataset)
 #: Modules (besides the library packages and the study's own) whose sources decide a study's numbers.
 CODE = ("studies._common", "studies._fdir_common")
+
+
+def with_overrides(scenario: Any, overrides: dict[str, Any], where: str = "scenario") -> Any:
+    """``scenario`` (a frozen dataclass) with nested fields replaced: ``{"controller": {"mag_blanking": True}}``.
+
+    Raises
+    ------
+    StudyError
+        Naming the dotted field that does not exist.
+    """
+    from testbed.runner import StudyError
+
+    changes = {}
+    for key, value in overrides.items():
+        if not hasattr(scenario, key):
+            raise StudyError(f"{where}.{key}: no such field")
+        cur = getattr(scenario, key)
+        changes[key] = (with_overrides(cur, value, f"{where}.{key}")
+                        if isinstance(value, dict) and dataclasses.is_dataclass(cur) else value)
+    return dataclasses.replace(scenario, **changes)
 
 
 def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | None = None,
@@ -92,7 +125,12 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
     length_s = n_steps(base) * base.time.dt_s
     cells = []
     for case in cases:
-        specs, windowed = table[case]
+        if case in table:
+            specs, windowed = table[case][:2]
+        elif case in SCENARIO_CASES:
+            specs, windowed = SCENARIO_CASES[case][:2]
+        else:
+            raise KeyError(f"case {case!r}: not in the case table nor in SCENARIO_CASES")
         tables = []
         for spec in specs:
             spec = dict(spec)
@@ -101,6 +139,8 @@ def build_cells(cases: list[str], seeds: int, orbits: float, base: Scenario | No
                 spec.setdefault("duration_s", round(length_s / 3.0))
             tables.append(AnomalySpec.from_mapping(spec))
         sc = base.replace(anomalies=tuple(tables))
+        if case in SCENARIO_CASES:
+            sc = with_overrides(sc, SCENARIO_CASES[case][2])
         for s in range(seeds):
             seed = SEED_OFFSET + seed_offset + s
             if sc.dispersions is not None and sc.dispersions.enabled:

@@ -270,7 +270,8 @@ def parser() -> argparse.ArgumentParser:
                     help="comma-separated registry names (default: " + ",".join(DEFAULT_ESTIMATORS) + "); "
                     + sc.names_help(sc.estimator_names()))
     ap.add_argument("--anomalies", default=None,
-                    help="comma-separated case names (default: all); " + sc.names_help(list(CASES), plugins=False))
+                    help="comma-separated case names (default: every case of CASES; also "
+                    + ", ".join(sc.SCENARIO_CASES) + "); " + sc.names_help(list(CASES), plugins=False))
     ap.add_argument("--pairs", default=None, metavar="A:B[,C:D]",
                     help="paired comparisons A − B, one verdict table each, Holm-corrected over its cases (default: "
                          + ",".join(f"{a}:{b}" for a, b in PAIRS) + ")")
@@ -298,7 +299,9 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
             e for e in estimators.ESTIMATORS if e not in DEFAULT_ESTIMATORS)
         default_est = [e for e in DEFAULT_ESTIMATORS if e in estimators.ESTIMATORS]
         pipes = sc.parse_list(args.estimators, known_est, "estimators") if args.estimators else default_est
-        cases = sc.parse_list(args.anomalies, list(CASES), "anomalies")
+        # the default: CASES; sc.SCENARIO_CASES (cases that also change the scenario) by name
+        cases = (sc.parse_list(args.anomalies, [*CASES, *sc.SCENARIO_CASES], "anomalies") if args.anomalies
+                 else list(CASES))
         pairs = PAIRS
         if args.pairs is not None:
             items = [x.strip() for x in args.pairs.split(",") if x.strip()]

@@ -61,6 +61,10 @@ CASES: dict[str, tuple[list[dict[str, Any]], bool]] = {
     "nominal": EVA_CASES["nominal"],
     "reflection": EVA_CASES["reflection"],
     "reflection_graded": EVA_CASES["reflection_graded"],
+    # flown with yaw steering / with the coils' field on the magnetometer (sc.SCENARIO_CASES, applied by name)
+    "reflection_yaw": sc.SCENARIO_CASES["reflection_yaw"][:2],
+    "coil_coupling": sc.SCENARIO_CASES["coil_coupling"][:2],
+    "coil_blanked": sc.SCENARIO_CASES["coil_blanked"][:2],
     "albedo": EVA_CASES["albedo"],
     "moon_horizon": EVA_CASES["moon_horizon"],
     "panel_dipole": EVA_CASES["panel_dipole"],

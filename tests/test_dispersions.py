@@ -303,3 +303,27 @@ def test_every_study_case_disperses_into_valid_anomaly_parameters():
     assert len(cells) == 40 * len(CASES)
     drawn = [dict(c.extra).get("anomaly0_albedo_albedo") for c in cells if c.case == "albedo"]
     assert all(0.25 - 1e-12 <= a <= 1.0 for a in drawn)
+
+
+def test_scenario_cases_change_the_scenario_of_their_cells_only():
+    """``SCENARIO_CASES``: the yaw-steering reflection and the coil-coupling cases carry their scenario change into
+    every cell (before the dispersions), other cases keep the base; an unknown override names its field."""
+    from studies._common import SCENARIO_CASES, build_cells, with_overrides
+    from testbed.runner import StudyError
+
+    cells = build_cells(["nominal", "reflection_yaw", "coil_coupling", "coil_blanked"], 2, 0.05, base=dispersed())
+    by = {}
+    for c in cells:
+        by.setdefault(c.case, []).append(c.scenario)
+    assert all(s.controller.attitude_profile == "thesis" for s in by["nominal"])
+    assert all(s.controller.attitude_profile == "nadir_yaw_steering" for s in by["reflection_yaw"])
+    assert [a.name for a in by["reflection_yaw"][0].anomalies] == ["reflection"]
+    assert all(s.actuators.magnetorquers.field_at_magnetometer for s in by["coil_coupling"] + by["coil_blanked"])
+    assert not any(s.controller.mag_blanking for s in by["coil_coupling"])
+    assert all(s.controller.mag_blanking for s in by["coil_blanked"])
+    assert not any(s.actuators.magnetorquers.field_at_magnetometer for s in by["nominal"])
+    # the same seed is the same drawn run in every case (paired): only the override differs
+    assert by["coil_coupling"][0].orbit == by["nominal"][0].orbit
+    assert set(SCENARIO_CASES) == {"reflection_yaw", "coil_coupling", "coil_blanked"}
+    with pytest.raises(StudyError, match=r"scenario\.controller\.yaw_rate"):
+        with_overrides(dispersed(), {"controller": {"yaw_rate": 1.0}})
