@@ -88,17 +88,23 @@ def _triad(a1, a2):
 
 
 @njit(cache=True)
+def _triads_dcm(body_triad, T_o):
+    """The DCM ``T_bᵀ T_o`` (3, 3) that takes the orbit-frame triad ``T_o`` (rows) onto the body triad (rows)."""
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = body_triad[0, i] * T_o[0, j] + body_triad[1, i] * T_o[1, j] + body_triad[2, i] * T_o[2, j]
+    return A
+
+
+@njit(cache=True)
 def _sun_following_dcm(sun_o, body_triad):
     y_o = np.array([0.0, 1.0, 0.0])
     c = cross(sun_o, y_o)
     if math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) < 1e-6:
         y_o = np.array([1.0, 0.0, 0.0])
     T_o = _triad(sun_o, y_o)  # rows: triad in ORC
-    A = np.empty((3, 3))  # T_b.T @ T_o
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = body_triad[0, i] * T_o[0, j] + body_triad[1, i] * T_o[1, j] + body_triad[2, i] * T_o[2, j]
-    return A
+    return _triads_dcm(body_triad, T_o)
 
 
 @njit(cache=True)
@@ -108,11 +114,7 @@ def _yaw_steering_dcm(sun_o, body_triad):
     if math.sqrt(a2[0] * a2[0] + a2[1] * a2[1] + a2[2] * a2[2]) < 1e-9:  # sun at the zenith or nadir: yaw free
         a2 = np.array([0.0, 1.0, 0.0])
     T_o = _triad(zen, a2)
-    A = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = body_triad[0, i] * T_o[0, j] + body_triad[1, i] * T_o[1, j] + body_triad[2, i] * T_o[2, j]
-    return A
+    return _triads_dcm(body_triad, T_o)
 
 
 @njit(cache=True)
