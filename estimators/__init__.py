@@ -51,6 +51,7 @@ __all__ = [
     "BUILTIN_NAMES",
     "ENTRY_POINT_GROUP",
     "ESTIMATORS",
+    "FACTOR_GRAPH_NAMES",
     "MEKF",
     "MONITORED",
     "MONITORED_TWINS",
@@ -110,19 +111,44 @@ def _monitored(factory: Factory) -> Callable[[], Any]:
     return make_monitored
 
 
+def _thesis_ekf(options: str | None = None, **kwargs: Any) -> Callable[[], Any]:
+    """A factory of the thesis EKF that imports it (filterpy, scipy.stats: ~18 MB) when first called; ``options``
+    names a dict of :mod:`estimators.thesis_ekf` giving the configuration."""
+    def make_thesis_ekf() -> Any:
+        module = importlib.import_module("estimators.thesis_ekf")
+        return module.ThesisEKF(**(getattr(module, options) if options else kwargs))
+    return make_thesis_ekf
+
+
+def _factor_graph(name: str) -> Callable[[], Any]:
+    """A factory of the factor-graph configuration ``name`` (:data:`estimators.factor_graph.FACTOR_GRAPH_CONFIGS`)
+    that imports it (gtsam: ~40 MB) when first called."""
+    def make_factor_graph() -> Any:
+        from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
+
+        cls, kwargs = FACTOR_GRAPH_CONFIGS[name]
+        return cls(**kwargs)
+    return make_factor_graph
+
+
+#: The factor-graph configurations, named without importing gtsam (``tests/test_common.py`` checks that they are
+#: exactly the keys of ``estimators.factor_graph.FACTOR_GRAPH_CONFIGS``).
+FACTOR_GRAPH_NAMES: tuple[str, ...] = tuple(n for n in BUILTIN_NAMES if n.startswith("fg-"))
+
+
 def _builtins() -> dict[str, Factory]:
+    # the thesis EKF and the factor graphs are imported by their first ``make``: a worker replaying only the MEKF
+    # family never loads filterpy or gtsam (issue 16: a 30-orbit worker's memory)
     from estimators.adaptive_mekf import AdaptiveMEKF
-    from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
     from estimators.mekf import MEKF
     from estimators.robust_mekf import RobustMEKF
-    from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
 
     out: dict[str, Factory] = {
-        "ekf-thesis": (ThesisEKF, {"tuning": "thesis"}),
-        "ekf-matched": (ThesisEKF, {"tuning": "matched"}),
+        "ekf-thesis": _thesis_ekf(tuning="thesis"),
+        "ekf-matched": _thesis_ekf(tuning="matched"),
         # the author's documented EKF behaviour (last-valid update, Φ with T³F³/3, Algorithm 4.2 as printed, prior
         # published): reproduces the thesis's orbit-1 figures on the author's own telemetry (docs/results.md)
-        "ekf-author": (ThesisEKF, dict(AUTHOR_OPTIONS)),
+        "ekf-author": _thesis_ekf("AUTHOR_OPTIONS"),
         "mekf": (MEKF, {}),
         # Gauss–Markov disturbance torque: σ = 2e-7 N·m per axis, τ_c = 500 s (the aerodynamic torque's RMS and
         # 1/e correlation time over the thesis orbit), white floor 1e-17 N²·m²·s (docs/estimators.md)
@@ -131,7 +157,7 @@ def _builtins() -> dict[str, Factory]:
         "mekf-cauchy": (RobustMEKF, {"loss": "cauchy"}),
         # innovation-based covariance matching of the torque-noise PSD (Mehra 1970; Sage–Husa forgetting factor)
         "mekf-adaptive": (AdaptiveMEKF, {}),
-        **FACTOR_GRAPH_CONFIGS,
+        **{name: _factor_graph(name) for name in FACTOR_GRAPH_NAMES},
     }
     for name in MONITORED:
         out[name] = _monitored(out[name])

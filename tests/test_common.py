@@ -144,6 +144,29 @@ def test_builtin_names_are_the_builtin_entries():
     assert tuple(_builtins()) == BUILTIN_NAMES
 
 
+def test_factor_graph_names_and_lazy_imports(tmp_path):
+    """The factor graphs are registered by name without importing gtsam (``FACTOR_GRAPH_NAMES``, exactly the
+    configurations of ``FACTOR_GRAPH_CONFIGS``), and each lazily built entry is the configured class: a process
+    that makes only the MEKF loads neither gtsam nor filterpy (issue 16, a worker's memory), one that makes
+    ``fg-huber`` and ``ekf-author`` gets their configurations."""
+    from estimators import FACTOR_GRAPH_NAMES
+    from estimators.factor_graph import FACTOR_GRAPH_CONFIGS
+    from estimators.thesis_ekf import AUTHOR_OPTIONS, ThesisEKF
+
+    assert FACTOR_GRAPH_NAMES == tuple(FACTOR_GRAPH_CONFIGS)
+    for name in FACTOR_GRAPH_NAMES:
+        cls, kwargs = FACTOR_GRAPH_CONFIGS[name]
+        est = make(name).estimator  # every factor graph runs monitored
+        assert type(est) is cls and {k: est.get_params()[k] for k in kwargs} == kwargs
+    author = make("ekf-author")
+    assert type(author) is ThesisEKF and {k: author.get_params()[k] for k in AUTHOR_OPTIONS} == AUTHOR_OPTIONS
+    assert make("ekf-matched").tuning == "matched" and make("ekf-thesis", tuning="matched").tuning == "matched"
+    out = _python("import sys, estimators; estimators.make('mekf'); assert 'mekf-huber' in estimators.ESTIMATORS; "
+                  "print(sorted(m for m in ('gtsam', 'filterpy') if m in sys.modules))", tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["[]"]
+
+
 PLUGIN = '''
 """An out-of-tree estimator module: registers a configured copy of the docs' example."""
 import estimators
