@@ -319,6 +319,14 @@ class SensorNoise:
     seed_sequence : numpy.random.SeedSequence
         The run's sensor seed sequence; children are taken at the fixed indices of ``SENSOR_STREAMS``.
     dt_s : float
+
+    Attributes
+    ----------
+    direction_stacked : ndarray (4, N, 3)
+        Standard-normal draws of the direction sensors in the order of ``DIRECTION_CONFIG``
+        (:data:`testbed.interfaces.DIRECTION_SENSORS`); ``direction`` maps each name to its (N, 3) view.
+    star, gyro_white, gyro_bias : ndarray (N, 3)
+        Star-tracker rotation noise (rad), gyro white noise and bias (rad/s). ``tacho`` (N, n_wheels): N·m·s.
     """
 
     def __init__(self, config: SensorsConfig, n_steps: int, n_wheels: int,
@@ -333,7 +341,13 @@ class SensorNoise:
             # other sensors' noise does not change
             return np.zeros((n_steps, 3)) if noise_free else gen(name).standard_normal((n_steps, 3))
 
-        self.direction = {n: draw(n, getattr(config, cfg).noise_free) for n, cfg in DIRECTION_CONFIG.items()}
+        # the direction sensors' draws go into one (4, N, 3) array, the loop's input, without a stacked copy
+        # (issue 16, memory); ``direction`` holds views of it by name
+        self.direction_stacked = np.zeros((len(DIRECTION_CONFIG), n_steps, 3))
+        for i, (n, cfg) in enumerate(DIRECTION_CONFIG.items()):
+            if not getattr(config, cfg).noise_free:  # the same draws as ``draw``, written in place
+                gen(n).standard_normal((n_steps, 3), out=self.direction_stacked[i])
+        self.direction = {n: self.direction_stacked[i] for i, n in enumerate(DIRECTION_CONFIG)}
         self.star = draw("star", config.star_tracker.noise_free) * config.star_tracker.sigma
         g = config.gyro
         self.gyro_white = draw("gyro", g.noise_free) * g.sigma_rad_s

@@ -147,11 +147,12 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
            float(wcfg.static_imbalance_kg_m), float(wcfg.dynamic_imbalance_kg_m2),
            np.asarray(wcfg.positions_m, dtype=float), e1, e2)
 
-    # per-step inputs, precomputed over all steps
-    A_oi = env.A_oi
-    A_io = np.ascontiguousarray(np.swapaxes(A_oi, 1, 2))
+    # per-step inputs, precomputed over all steps (the loop reads A_oi transposed: no (N, 3, 3) copy)
+    A_oi = np.ascontiguousarray(env.A_oi, dtype=float)
     q_oi = dcm_to_quat(A_oi)
+    q_oi0 = q_oi[0].copy()  # the initial state's; the loop takes q_io only
     q_io = quat_conj(q_oi)
+    del q_oi
     moon_rel_i = env.moon_i_m - env.r_i_m
     moon_dist = np.linalg.norm(moon_rel_i, axis=1)
     moon_o = np.einsum("nij,nj->ni", A_oi, moon_rel_i / moon_dist[:, None])
@@ -164,14 +165,14 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
             "ref_mag_o": env.mag_o_ref_T / np.linalg.norm(env.mag_o_ref_T, axis=1, keepdims=True)}
     c = np.ascontiguousarray
     # Hermite interpolation at RK4 stages needs the derivative of the SGP4 position (rdot, testbed.environment)
-    env_t = (A_io, c(q_io), c(env.sun_o, dtype=float), c(env.mag_o_T, dtype=float), eclipse, eclipse,
+    env_t = (A_oi, c(q_io), c(env.sun_o, dtype=float), c(env.mag_o_T, dtype=float), eclipse, eclipse,
              refs["ref_sun_o"], c(env.omega_o_ref_rad_s, dtype=float), c(env.mag_o_ref_T, dtype=float), c(v_rel_i),
              c(env.density_kg_m3, dtype=float), c(env.r_i_m, dtype=float), c(env.rdot_i_m_s, dtype=float))
-    direction_noise = np.stack([noise.direction[s] for s in DIRECTION_SENSORS])
+    direction_noise = noise.direction_stacked  # (4, N, 3), already in the order of DIRECTION_SENSORS
 
     # initial state: q_bi = q_bo ⊗ q_oi, ω_bi = ω_bo + ω_oi
     q_bo0 = quat_normalize(np.asarray(scenario.initial.q_bo, dtype=float))
-    q_bi = quat_mul(q_bo0, q_oi[0])
+    q_bi = quat_mul(q_bo0, q_oi0)
     w = np.asarray(scenario.initial.omega_bo_b_rad_s, dtype=float) + quat_to_dcm(q_bo0)[:, 1] * (-env.omega_o_rad_s[0])
     h_w = np.asarray(scenario.initial.wheel_momentum_Nms, dtype=float).copy()
     return Plan(scenario, env, N, dt, wheels, coils, sensors, noise, direction_noise, sens, ctrl, act, dyn, env_t,
@@ -262,13 +263,13 @@ class _ReadableLoop:
     def run(self) -> None:
         p, a = self.plan, self.a
         q_bi, w, h_w, theta_w = (x.copy() for x in p.state0)
-        A_io, q_io, sun_o, mag_o, ecl, _, _, _, _, v_rel, rho, r, rdot = p.env
+        A_oi, q_io, sun_o, mag_o, ecl, _, _, _, _, v_rel, rho, r, rdot = p.env
         meas, valid = self.out[7], self.out[8]
         A_bi, A_bo, truth = np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3))
         for k in range(p.n_steps):
             a["q_bi"][k], a["omega_bi_b"][k], a["h_w"][k] = q_bi, w, h_w
             # 1. truth → body vectors, physical anomalies
-            stages.true_vectors(q_bi, A_io[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
+            stages.true_vectors(q_bi, A_oi[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
             a["sun_true_b"][k], a["nadir_true_b"][k], a["mag_true_b_T"][k] = truth[0], truth[2], truth[3]
             state = self._step_state(k, A_bo, q_bi, w, h_w, truth) if self.truth_hooks or self.plant_hooks else None
             sensed = self._truth_side(k, state, truth) if self.truth_hooks else truth

@@ -53,9 +53,11 @@ SUN_FINE, SUN_COARSE, NADIR, MAG = 0, 1, 2, 3
 
 
 @njit(cache=True)
-def true_vectors(q_bi, A_io, sun_o, mag_o_T, A_bi, A_bo, truth):
-    """Stage 1: ``A_bi = A(q_bi)``, ``A_bo = A_bi A_io`` (3, 3) and the true body vectors ``truth`` (4, 3), all
+def true_vectors(q_bi, A_oi, sun_o, mag_o_T, A_bi, A_bo, truth):
+    """Stage 1: ``A_bi = A(q_bi)``, ``A_bo = A_bi A_oiᵀ`` (3, 3) and the true body vectors ``truth`` (4, 3), all
     written in place. Rows of ``truth``: sun (both sun sensors), nadir ``A_bo[:, 2]``, Earth field (T).
+    ``A_oi`` (3, 3) is read transposed (``A_io[m, j] = A_oi[j, m]``), so no transposed copy of the (N, 3, 3)
+    environment array is needed.
     """
     A = dcm_from_quat(q_bi)
     for i in range(3):
@@ -63,7 +65,7 @@ def true_vectors(q_bi, A_io, sun_o, mag_o_T, A_bi, A_bo, truth):
             A_bi[i, j] = A[i, j]
     for i in range(3):
         for j in range(3):
-            A_bo[i, j] = A_bi[i, 0] * A_io[0, j] + A_bi[i, 1] * A_io[1, j] + A_bi[i, 2] * A_io[2, j]
+            A_bo[i, j] = A_bi[i, 0] * A_oi[j, 0] + A_bi[i, 1] * A_oi[j, 1] + A_bi[i, 2] * A_oi[j, 2]
     for i in range(3):
         s = A_bo[i, 0] * sun_o[0] + A_bo[i, 1] * sun_o[1] + A_bo[i, 2] * sun_o[2]
         truth[SUN_FINE, i] = s
@@ -208,7 +210,7 @@ def run(q_bi, omega_bi_b, h_w, theta_w, env, sens, ctrl, act, dyn, noise, tacho,
     q_bi, omega_bi_b, h_w, theta_w : ndarray
         Initial truth state (4,), (3,), (n_w,), (n_w,); advanced in place.
     env : tuple
-        Per-step inputs ``(A_io (N, 3, 3), q_io (N, 4), sun_o (N, 3), mag_o_T (N, 3),
+        Per-step inputs ``(A_oi (N, 3, 3), q_io (N, 4), sun_o (N, 3), mag_o_T (N, 3),
         eclipse (N,), eclipse_ref (N,), sun_ref_o (N, 3), omega_o_ref (N,), mag_ref_o_T (N, 3),
         v_rel_i (N, 3), density (N,), r_i_m (N, 3), rdot_i_m_s (N, 3))``.
     sens, ctrl, act, dyn : tuple
@@ -225,10 +227,10 @@ def run(q_bi, omega_bi_b, h_w, theta_w, env, sens, ctrl, act, dyn, noise, tacho,
     int
         −1, or the first step whose state is not finite.
     """
-    A_io, q_io, sun_o, mag_o, ecl, ecl_ref, sun_ref, w_o_ref, mag_ref, v_rel, rho, r, rdot = env
+    A_oi, q_io, sun_o, mag_o, ecl, ecl_ref, sun_ref, w_o_ref, mag_ref, v_rel, rho, r, rdot = env
     (o_q_bi, o_q_bo, o_w, o_h, o_sun, o_nadir, o_mag, meas, valid, o_hmeas, o_tcmd, o_tapp, o_dcmd, o_dapp,
      o_nmag, o_naero, o_mode, o_qc) = out
-    N = A_io.shape[0]
+    N = A_oi.shape[0]
     A_bi = np.empty((3, 3))
     A_bo = np.empty((3, 3))
     truth = np.empty((4, 3))
@@ -240,7 +242,7 @@ def run(q_bi, omega_bi_b, h_w, theta_w, env, sens, ctrl, act, dyn, noise, tacho,
         o_q_bi[k] = q_bi
         o_w[k] = omega_bi_b
         o_h[k] = h_w
-        true_vectors(q_bi, A_io[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
+        true_vectors(q_bi, A_oi[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
         o_sun[k] = truth[SUN_FINE]
         o_nadir[k] = truth[NADIR]
         o_mag[k] = truth[MAG]

@@ -193,6 +193,21 @@ def test_synthesis_equals_ppigrf_and_reads_the_file_once(monkeypatch):
     assert calls == []
 
 
+def test_synthesis_chunks_do_not_change_the_field(monkeypatch):
+    """Positions are synthesised in chunks of ``IGRF_CHUNK_SIZE`` (memory): one chunk, chunks of 7 and chunks of
+    one position give the same bits (every sum runs over one position's terms)."""
+    import testbed.environment.magnetic as magnetic
+
+    r_i, gmst = _leo_points(50, seed=5)
+    out = []
+    for chunk in (10**6, 7, 1):
+        monkeypatch.setattr(magnetic, "IGRF_CHUNK_SIZE", chunk)
+        out.append(igrf_eic_degrees(r_i, gmst, DATES[1], (None, 10)))
+    for other in out[1:]:
+        for a, b in zip(out[0], other, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def _dense_and_interpolated(env, degrees, rows=None):
     rows = np.arange(env.n) if rows is None else rows
     dense = igrf_eic_degrees(env.r_i_m[rows], env.gmst_rad[rows], env.igrf_date, degrees)

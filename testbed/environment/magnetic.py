@@ -66,9 +66,12 @@ __all__ = [
     "warn_if_extrapolated",
 ]
 
-#: Positions per synthesis chunk: the synthesis holds several (n_positions × 104) float arrays and ppigrf's
-#: Legendre functions (n_positions × 196) at once, so long runs are evaluated in chunks of this size.
-IGRF_CHUNK_SIZE = 20_000
+#: Positions per synthesis chunk: the synthesis holds ~12 (n_positions × 104) float arrays and ppigrf's Legendre
+#: functions (2 × 196 arrays of n_positions) at once, ~13 kB per position, so positions are evaluated in chunks
+#: of this size (~55 MB at most; 20,000 held ~100 MB above the environment's own arrays during a 30-orbit
+#: precompute, issue 16). Every sum is over one position's terms, so the result does not depend on the chunk
+#: (tested).
+IGRF_CHUNK_SIZE = 4096
 #: Colatitude is kept this far (deg) from the poles, where ppigrf divides B_φ by sin θ (≈ 1 cm at LEO).
 POLE_GUARD_DEG = 1e-7
 #: Time between the nodes at which :func:`igrf_eic_interpolated` evaluates IGRF along an orbit, s.
