@@ -73,10 +73,12 @@ class Plan:
     """Everything a run needs before its first step: models, parameter tuples and per-step inputs.
 
     ``sens``, ``ctrl``, ``act``, ``dyn`` and ``env`` are the argument tuples of :mod:`testbed.truth_loop`.
+    ``environment`` is ``None`` once :func:`simulate` has dropped an environment it computed itself (the
+    compiled loop reads only ``env``), and :meth:`drop_step_inputs` frees the loop's own inputs after it ran.
     """
 
     scenario: Scenario
-    environment: Environment
+    environment: Environment | None
     n_steps: int
     dt_s: float
     wheels: ReactionWheels
@@ -98,6 +100,17 @@ class Plan:
     refs: dict[str, np.ndarray]
     state0: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     anomaly_seeds: np.random.SeedSequence
+
+    def drop_step_inputs(self) -> None:
+        """Free the per-step inputs that only the loop reads, once it has run: the ``env`` tuple, the direction and
+        tachometer noise and the moon geometry (~40 MB for 30 orbits), so that the telemetry is finished without
+        them (issue 16: a 30-orbit worker's peak). What the telemetry still needs stays: the star-tracker and gyro
+        noise, ``refs``, ``earth_radius``, ``r_norm``. The plan cannot run a loop afterwards."""
+        self.env = ()
+        self.direction_noise = self.noise.direction_stacked = np.empty((len(DIRECTION_SENSORS), 0, 3))
+        self.noise.direction = {}
+        self.noise.tacho = np.empty((0, self.wheels.n))
+        self.moon_o = self.moon_radius = np.empty(0)
 
 
 def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Plan:
@@ -417,10 +430,15 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     compiled = loop == "compiled" or (loop == "auto" and not hooks and onboard is None)
     if compiled and (hooks or onboard is not None):
         raise ValueError("simulate: loop='compiled' runs the reference loop only (no anomalies, no onboard)")
+    own_env = env is None
     if env is None:
         env = precompute(scenario) if orbit is None else precompute(scenario, orbit=orbit)
     plan = build_plan(scenario, env, control)
     a, out = _allocate(plan)
+    if compiled and own_env:
+        # the compiled loop reads only the plan's ``env`` tuple: the environment's other arrays (times, velocity,
+        # sun, moon, field in EIC, …; ~30 MB for 30 orbits) are freed before it runs (issue 16, memory)
+        env = plan.environment = None
     N, dt = plan.n_steps, plan.dt_s
     arng = [np.random.default_rng(s) for s in plan.anomaly_seeds.spawn(max(1, len(hooks)))]
     for i, hk in enumerate(hooks):
@@ -438,9 +456,11 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         rl = _ReadableLoop(plan, a, out, hooks, onboard)
         rl.run()
         labels, star_gyro_done = rl.labels, rl.needs_measurements
+    del out
+    plan.drop_step_inputs()
     _star_and_gyro(plan, a, star_gyro_done)
     tel = _telemetry(plan, a, hooks, labels, onboard is not None)
-    del plan, out
+    del plan
     release_freed_heap()
     return tel
 
