@@ -325,3 +325,29 @@ def test_nan_command_is_not_saturated_into_a_torque():
     s = base.replace(time=dataclasses.replace(base.time, duration_s=20.0))
     with pytest.raises(FloatingPointError, match="non-finite truth state at step 6"):
         simulate(s, onboard=Diverged())
+
+
+def test_direction_noise_is_one_array_of_each_sensors_stream():
+    """The direction sensors' draws are written into one (4, N, 3) array (the loop's input, no stacked copy; issue
+    16): each slice is exactly the standard-normal draw of that sensor's own stream, in the order of
+    ``DIRECTION_SENSORS``, ``direction`` holds views of it, and a noise-free sensor gets zeros without moving the
+    others' draws."""
+    from testbed.interfaces import DIRECTION_SENSORS
+    from testbed.sensors import DIRECTION_CONFIG, SENSOR_STREAMS, SensorNoise
+
+    assert tuple(DIRECTION_CONFIG) == DIRECTION_SENSORS
+    cfg = Scenario().sensors
+    quiet = dataclasses.replace(cfg, nadir=dataclasses.replace(cfg.nadir, noise_free=True))
+    n = 257
+    for config in (cfg, quiet):
+        noise = SensorNoise(config, n, 3, np.random.SeedSequence(11), 1.0)
+        children = np.random.SeedSequence(11).spawn(len(SENSOR_STREAMS))
+        assert noise.direction_stacked.shape == (4, n, 3)
+        for i, name in enumerate(DIRECTION_SENSORS):
+            if getattr(config, DIRECTION_CONFIG[name]).noise_free:
+                expected = np.zeros((n, 3))
+            else:
+                expected = np.random.default_rng(children[SENSOR_STREAMS[name]]).standard_normal((n, 3))
+            np.testing.assert_array_equal(noise.direction_stacked[i], expected, err_msg=name)
+            assert np.shares_memory(noise.direction[name], noise.direction_stacked)
+            np.testing.assert_array_equal(noise.direction[name], expected)

@@ -267,6 +267,68 @@ def test_environment_reused_matches_fresh():
     np.testing.assert_array_equal(simulate(s, env=env)["q_bo"], simulate(s)["q_bo"])
 
 
+def test_freeing_the_environment_and_step_inputs_changes_no_bit():
+    """``simulate`` drops an environment it computed itself before the compiled loop and the loop-only inputs
+    before finishing the telemetry (issue 16, memory): every array equals, bit for bit, a run on a caller's
+    environment (which it must not touch) and the readable loop's run (which keeps the environment for hooks);
+    the run covers eclipse entry, dumping, albedo and coil coupling."""
+    base = _realistic(duration_s=700.0, start_offset_s=2500.0)  # sunlit coarse sensor, eclipse entry, dumping
+    env_cfg = dataclasses.replace(base.environment, albedo=dataclasses.replace(base.environment.albedo, enabled=True))
+    mtq = dataclasses.replace(base.actuators.magnetorquers, field_at_magnetometer=True,
+                              positions_m=((0.1, 0.0, 0.0),) * 3)
+    s = base.replace(environment=env_cfg, actuators=dataclasses.replace(base.actuators, magnetorquers=mtq))
+    env = precompute(s)
+    before = {f.name: np.array(getattr(env, f.name)) for f in dataclasses.fields(env)
+              if isinstance(getattr(env, f.name), np.ndarray)}
+    own, given, readable = simulate(s), simulate(s, env=env), simulate(s, loop="python")
+    for other, what in ((given, "caller's environment"), (readable, "readable loop")):
+        assert set(other.arrays) == set(own.arrays)
+        for k, v in own.arrays.items():
+            np.testing.assert_array_equal(v, other[k], err_msg=f"{what}: {k}")
+    for name, arr in before.items():  # the caller's environment is intact
+        np.testing.assert_array_equal(getattr(env, name), arr, err_msg=name)
+    assert own["valid_sun_coarse"].any() and np.abs(own["dipole_applied_b"]).max() > 0.0
+
+
+def test_plan_drops_only_the_loop_inputs():
+    """:meth:`Plan.drop_step_inputs` frees the loop's inputs and keeps what the telemetry still reads."""
+    from testbed.simulator import build_plan
+
+    s = _realistic(duration_s=60.0)
+    plan = build_plan(s, precompute(s))
+    keep = {"star": plan.noise.star, "gyro_white": plan.noise.gyro_white, "gyro_bias": plan.noise.gyro_bias,
+            "earth_radius": plan.earth_radius, "r_norm": plan.r_norm, **plan.refs}
+    plan.drop_step_inputs()
+    assert plan.env == () and plan.direction_noise.size == 0 and plan.noise.direction == {}
+    assert plan.noise.tacho.size == 0 and plan.moon_o.size == 0
+    kept = {"star": plan.noise.star, "gyro_white": plan.noise.gyro_white, "gyro_bias": plan.noise.gyro_bias,
+            "earth_radius": plan.earth_radius, "r_norm": plan.r_norm, **plan.refs}
+    assert all(kept[k] is v and v.shape[0] == plan.n_steps for k, v in keep.items())
+
+
+def test_true_vectors_reads_the_environment_matrix_transposed():
+    """Stage 1 takes ``A_oi`` and reads it transposed instead of a stored ``A_io`` copy: ``A_bo`` and the body
+    vectors equal, bit for bit, the earlier form's sums ``Σ_m A_bi[i, m] A_io[m, j]`` in the same order."""
+    from testbed import truth_loop
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q = rng.standard_normal(4)
+        q /= np.linalg.norm(q)
+        A_oi = quat_to_dcm(rotvec_to_quat(rng.standard_normal(3)))
+        sun_o, mag_o = rng.standard_normal(3), 3e-5 * rng.standard_normal(3)
+        A_bi, A_bo, truth = np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3))
+        truth_loop.true_vectors(q, np.ascontiguousarray(A_oi), sun_o, mag_o, A_bi, A_bo, truth)
+        A_io = A_oi.T.copy()
+        ref = np.array([[A_bi[i, 0] * A_io[0, j] + A_bi[i, 1] * A_io[1, j] + A_bi[i, 2] * A_io[2, j]
+                         for j in range(3)] for i in range(3)])
+        np.testing.assert_array_equal(A_bo, ref)
+        for row, v in ((0, sun_o), (3, mag_o)):
+            np.testing.assert_array_equal(truth[row], [ref[i, 0] * v[0] + ref[i, 1] * v[1] + ref[i, 2] * v[2]
+                                                       for i in range(3)])
+        np.testing.assert_array_equal(truth[2], ref[:, 2])
+
+
 # ------------------------------------------------------------------ the compiled loop and the readable loop
 REFERENCE = Path(__file__).parent / "data" / "reference_telemetry.npz"
 # round-off only: the stored file was written by the simulator before the stage kernels replaced numpy's 3×3
