@@ -1,6 +1,7 @@
 """Benchmark the registered estimators on one orbit of the thesis scenario.
 
 ``python -m benchmarks.estimators [--orbits 1] [--estimators mekf,ekf-thesis] [--memory-orbits 30] [--no-write]``
+``python -m benchmarks.estimators --memory-only [--memory-orbits 30] [--no-write]``
 
 Simulates the telemetry once, replays it through every estimator of ``estimators.ESTIMATORS`` (after a short
 warm-up run that loads or compiles the numba kernels) and prints, per estimator, the CPU time of ``step``
@@ -10,8 +11,11 @@ whole replay (process CPU time of ``estimators.run``: the replay loop building e
 arrays; CPU rather than wall time, so that other load on a shared machine does not enter), and the harness
 cost per step (whole replay − step). ``--memory-orbits N`` also measures the peak resident memory of a fresh
 process that simulates N orbits and replays them through the MEKF (a study worker's life: telemetry + one
-history; ``resource.getrusage`` ``ru_maxrss``). The figures go into ``docs/benchmarks.md`` under the heading
-``## Estimators`` (other sections are left alone).
+history), with the peak and resident memory of each stage of the simulation and of the replay (Linux ``VmHWM``,
+restarted before each stage through ``/proc/self/clear_refs``; elsewhere only the whole peak, ``ru_maxrss``).
+``--memory-only`` measures only that (after loading the kernels into numba's cache) and rewrites only the memory
+paragraph. The figures go into ``docs/benchmarks.md`` under the heading ``## Estimators`` (other sections are left
+alone).
 Targets (DESIGN.md "Budget", issue 16): MEKF family ≥ 20,000× real time on *step*, the MEKF's whole replay
 ≥ 40,000×, thesis EKF ≥ 5,000×; a 30-orbit worker ≤ 600 MB.
 """
@@ -190,58 +194,148 @@ def monitor_cost(tel: Any, repeats: int = 5) -> float:
     return 1e6 * b / tel.n_steps
 
 
-def _rss_now_mb() -> float:
-    """Current resident memory (MB) from ``/proc/self/statm`` (NaN where there is none)."""
+def _status_mb(field: str) -> float:
+    """``VmRSS`` (resident now) or ``VmHWM`` (resident high-water mark) of ``/proc/self/status``, MB (NaN where
+    there is none)."""
     try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
     except (OSError, ValueError):
-        return math.nan
+        pass
+    return math.nan
 
 
-def _memory_child(n_orbits: float, trim: bool = False) -> None:
-    """Run in a fresh process: simulate ``n_orbits`` and replay them through the MEKF; print the peak RSS.
-    ``trim``: return the heap the simulation freed to the OS (glibc ``malloc_trim``) before the replay."""
+def _reset_peak() -> bool:
+    """Restart the ``VmHWM`` high-water mark at the current resident size (Linux ``/proc/self/clear_refs``), so
+    each stage's peak is its own; False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+#: The stages of :func:`testbed.simulator.simulate` whose peaks the memory child reports (module, function, label).
+SIM_STAGES = (("testbed.simulator", "precompute", "environment precompute"),
+              ("testbed.simulator", "build_plan", "plan (per-step loop inputs, sensor noise)"),
+              ("testbed.simulator", "_allocate", "telemetry arrays allocated"),
+              ("testbed.truth_loop", "run", "compiled truth loop"),
+              ("testbed.simulator", "_telemetry", "telemetry finished"),
+              ("testbed.simulator", "release_freed_heap", "freed heap returned (malloc_trim)"))
+
+
+def _memory_child(n_orbits: float) -> None:
+    """Run in a fresh process: simulate ``n_orbits`` and replay them through the MEKF, as a study worker does
+    (telemetry + one history); print the resident memory after the imports, the peak (``VmHWM``) and resident
+    memory after each stage of the simulation (:data:`SIM_STAGES`, the functions wrapped to read
+    ``/proc/self/status`` around them) and of the replay, as one JSON line."""
+    import functools
+    import importlib
+    import json
     import resource
 
     s = Scenario()
-    # current, not peak: a child's ru_maxrss starts at its parent's high-water mark on Linux (fork, then exec)
-    rss_import = _rss_now_mb()
+    stages: list[dict] = []
+    rss_import = _status_mb("VmRSS")  # current: a child's high-water mark may start at its parent's
+    resettable = _reset_peak()
+
+    def stage(label: str) -> None:
+        stages.append({"stage": label, "peak_mb": _status_mb("VmHWM"), "now_mb": _status_mb("VmRSS")})
+        _reset_peak()
+
+    def wrapped(f: Any, label: str) -> Any:
+        @functools.wraps(f)
+        def g(*a: Any, **k: Any) -> Any:
+            stage("(between stages)")
+            out = f(*a, **k)
+            stage(label)
+            return out
+        return g
+
+    for module, name, label in SIM_STAGES:
+        mod = importlib.import_module(module)
+        setattr(mod, name, wrapped(getattr(mod, name), label))
     t0 = time.perf_counter()
     tel = simulate(s.replace(time=dataclasses.replace(s.time, n_orbits=n_orbits)))
     t_sim = time.perf_counter() - t0
-    rss_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    now_sim = _rss_now_mb()
-    if trim:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    now_trim = _rss_now_mb()
+    stage("simulate returned")
     tel_mb = sum(a.nbytes for a in tel.arrays.values()) / 2**20
     t0 = time.process_time()
     h = run(tel, make("mekf"), rng=np.random.default_rng(0))
     cpu = time.process_time() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    stage("MEKF replay (estimators.run)")
     hist_mb = sum(v.nbytes for v in (h.q_bo, h.omega_bi_b, h.P, h.cpu_s)) / 2**20 + sum(
         v.nbytes for d in (h.nis, h.weights, h.innovations, h.S, h.rejected) for v in d.values()) / 2**20
-    print(f"MEMORY {tel.n_steps} {t_sim:.2f} {rss_sim:.1f} {rss:.1f} {tel.n_steps * tel.dt_s / cpu:.1f} "
-          f"{rss_import:.1f} {tel_mb:.1f} {hist_mb:.1f} {now_sim:.1f} {now_trim:.1f}")
+    peak = max(x["peak_mb"] for x in stages) if resettable else resource.getrusage(
+        resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print("MEMORY " + json.dumps({
+        "orbits": n_orbits, "steps": tel.n_steps, "sim_wall_s": t_sim, "rss_import_mb": rss_import,
+        "rss_peak_mb": peak, "x_replay": tel.n_steps * tel.dt_s / cpu, "telemetry_mb": tel_mb, "history_mb": hist_mb,
+        "stages": [x for x in stages if x["stage"] != "(between stages)"] if resettable else []}))
 
 
-def memory(n_orbits: float, trim: bool = False) -> dict:
-    """Peak resident memory (MB) of a fresh process simulating ``n_orbits`` and replaying them (MEKF)."""
+def memory(n_orbits: float) -> dict:
+    """Peak resident memory (MB) of a fresh process simulating ``n_orbits`` and replaying them (MEKF), with the
+    peak and resident memory after each stage (``_memory_child``)."""
+    import json
     import subprocess
-    import sys
 
     cmd = [sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)]
-    out = subprocess.run([*cmd, *(["--_memory-trim"] if trim else [])], capture_output=True, text=True,
-                         check=True, cwd=ROOT).stdout
-    line = next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))
-    _, n, t_sim, rss_sim, rss, x, rss_import, tel_mb, hist_mb, now_sim, now_trim = line.split()
-    return {"orbits": n_orbits, "steps": int(n), "sim_wall_s": float(t_sim), "rss_after_sim_mb": float(rss_sim),
-            "rss_peak_mb": float(rss), "x_replay": float(x), "rss_import_mb": float(rss_import),
-            "telemetry_mb": float(tel_mb), "history_mb": float(hist_mb), "rss_now_sim_mb": float(now_sim),
-            "rss_now_trim_mb": float(now_trim)}
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    return json.loads(next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))[len("MEMORY "):])
+
+
+MEMORY_PARAGRAPH = "Peak memory of a "  # how the memory paragraph of the section starts
+
+
+def warm_cache() -> None:
+    """Load or compile the truth loop's and the MEKF's kernels into numba's on-disk cache (a short run), so the
+    memory child measures a worker whose kernels come from the cache, as a study's workers do (issue 16 item 4)."""
+    s = Scenario()
+    run(simulate(s.replace(time=dataclasses.replace(s.time, duration_s=60.0))), make("mekf"),
+        rng=np.random.default_rng(0))
+
+
+def memory_text(mem: dict, cmd: str) -> str:
+    """The memory paragraph of ``docs/benchmarks.md`` "Estimators" from :func:`memory`'s figures; ``cmd`` the
+    command that measured them."""
+    met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
+    st = {x["stage"]: x for x in mem["stages"]}
+    text = (f"{MEMORY_PARAGRAPH}{mem['orbits']:g}-orbit MEKF worker (`{cmd}`, measured "
+            f"{time.strftime('%Y-%m-%d %H:%M')} with a 1-min load average of {os.getloadavg()[0]:.1f}; "
+            f"{mem['steps']:,} steps; a fresh process that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, "
+            f"and replays them, its kernels loaded from numba's cache): **{mem['rss_peak_mb']:.0f} MB** resident "
+            f"at its peak. Target ≤ {MEMORY_TARGET_MB:.0f} MB: {met}. After the imports "
+            f"{mem['rss_import_mb']:.0f} MB; telemetry arrays {mem['telemetry_mb']:.0f} MB, the MEKF history "
+            f"{mem['history_mb']:.0f} MB; its whole replay ran at {mem['x_replay']:,.0f}× real time.")
+    if st:
+        rows = "; ".join(f"{x['stage']} {x['peak_mb']:.0f} / {x['now_mb']:.0f}" for x in mem["stages"])
+        replay = st.get("MEKF replay (estimators.run)")
+        after = st.get("simulate returned")
+        text += (f" By stage (peak during the stage / resident after it, MB; `VmHWM` restarted before each): {rows}."
+                 + (f" The replay adds {replay['peak_mb'] - after['now_mb']:.0f} MB to what the simulation leaves "
+                    f"(the history and the MEKF kernels loaded from numba's cache)." if replay and after else ""))
+    return text
+
+
+def write_memory_paragraph(text: str, path: Path = DOC) -> None:
+    """Replace the memory paragraph (the one starting :data:`MEMORY_PARAGRAPH`) of the ``## Estimators`` section
+    with ``text``, or append it to the section; the rest of the section is left as it is."""
+    doc = path.read_text() if path.exists() else ""
+    lines = doc.splitlines()
+    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == HEADING), None)
+    if start is None:
+        write_section(HEADING, text, path)
+        return
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    paragraphs = "\n".join(lines[start + 1:end]).strip().split("\n\n")
+    at = next((i for i, x in enumerate(paragraphs) if x.startswith(MEMORY_PARAGRAPH)), len(paragraphs))
+    kept = [x for x in paragraphs if not x.startswith(MEMORY_PARAGRAPH)]
+    kept.insert(min(at, len(kept)), text.strip())
+    write_section(HEADING, "\n\n".join(x for x in kept if x), path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -252,11 +346,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--memory-orbits", type=float, default=0.0,
                     help="also measure the peak memory of an N-orbit MEKF worker (0: skip)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
+    ap.add_argument("--memory-only", action="store_true",
+                    help="measure only the memory of an N-orbit worker (--memory-orbits, default 30) and rewrite "
+                         "only the memory paragraph of the section")
     ap.add_argument("--_memory-child", type=float, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--_memory-trim", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._memory_child is not None:
-        _memory_child(args._memory_child, args._memory_trim)
+        _memory_child(args._memory_child)
+        return
+    cmd = " ".join(["python -m benchmarks.estimators", *(sys.argv[1:] if argv is None else argv)])
+    if args.memory_only:
+        warm_cache()
+        mem_text = memory_text(memory(args.memory_orbits if args.memory_orbits > 0 else 30.0), cmd)
+        print(mem_text)
+        if not args.no_write:
+            write_memory_paragraph(mem_text)
+            print(f"written to {DOC.relative_to(ROOT)}")
         return
     names = [n for n in args.estimators.split(",") if n]
     unknown = [n for n in names if n not in ESTIMATORS]
@@ -273,27 +378,12 @@ def main(argv: list[str] | None = None) -> None:
     mem = None
     if args.memory_orbits > 0:
         mem = memory(args.memory_orbits)
-        mem_t = memory(args.memory_orbits, trim=True)
-        met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
-        mem_text = (f"Peak memory of a {mem['orbits']:g}-orbit MEKF worker ({mem['steps']:,} steps; a fresh process "
-                    f"that simulates the orbits, {mem['sim_wall_s']:.0f} s wall, and replays them): "
-                    f"{mem['rss_peak_mb']:.0f} MB (after the imports {mem['rss_import_mb']:.0f} MB resident, "
-                    f"peak of the simulation {mem['rss_after_sim_mb']:.0f} MB; telemetry arrays "
-                    f"{mem['telemetry_mb']:.0f} MB, "
-                    f"the MEKF history {mem['history_mb']:.0f} MB); its "
-                    f"whole replay ran at {mem['x_replay']:,.0f}× real time. Target ≤ {MEMORY_TARGET_MB:.0f} MB: "
-                    f"{met}. After the simulation the process holds {mem['rss_now_sim_mb']:.0f} MB, of which "
-                    f"heap the simulation freed but glibc keeps: the same child returning it to the OS "
-                    f"(`malloc_trim(0)`) before the replay holds {mem_t['rss_now_trim_mb']:.0f} MB then and peaks at "
-                    f"{mem_t['rss_peak_mb']:.0f} MB (the replay itself adds "
-                    f"{mem_t['rss_peak_mb'] - mem_t['rss_now_trim_mb']:.0f} MB: the history and the MEKF kernels "
-                    f"loaded from numba's cache).")
+        mem_text = memory_text(mem, cmd)
         print(mem_text)
     if not args.no_write:
         host = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                 f"Python {platform.python_version()}")
         load = os.getloadavg()[0]
-        cmd = " ".join(["python -m benchmarks.estimators", *(sys.argv[1:] if argv is None else argv)])
         text = (f"`{cmd}` — {args.orbits:g} orbit(s) of the thesis scenario "
                 f"({n_steps} steps of 1 s), simulated once and replayed through each estimator (fastest of 3 "
                 f"replays); {host}, measured {time.strftime('%Y-%m-%d %H:%M')} with a 1-min load average of "
