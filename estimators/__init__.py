@@ -5,7 +5,9 @@ fresh instance (sklearn style: ``__init__`` stores the configuration, ``reset`` 
 ends in ``_``; ``get_params()`` / :func:`clone`). The registry fills on first use from the built-ins below and
 the ``attitude_fdir_testbed.estimators`` entry points of installed packages; modules named with a study's
 ``--plugin`` call :func:`register`. ``import estimators`` imports no estimator module (the classes load on first
-attribute access), so :data:`BUILTIN_NAMES` / :func:`names` are cheap. ``tests/test_common.py`` (through
+attribute access), so :data:`BUILTIN_NAMES` / :func:`names` are cheap; filling the registry imports the MEKF family
+only, and the thesis EKF (filterpy) and the factor graphs (gtsam) are imported by their first :func:`make`, so a
+worker replaying the MEKF never loads them (~58 MB resident, issue 16). ``tests/test_common.py`` (through
 :mod:`estimators.check`, also ``python -m estimators.check module:Class``) runs the contract checks on every
 entry; ``docs/plugging-in.md`` shows how to add one.
 
