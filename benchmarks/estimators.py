@@ -1,7 +1,7 @@
 """Benchmark the registered estimators on one orbit of the thesis scenario.
 
 ``python -m benchmarks.estimators [--orbits 1] [--estimators mekf,ekf-thesis] [--memory-orbits 30] [--no-write]``
-``python -m benchmarks.estimators --memory-only [--memory-orbits 30] [--no-write]``
+``python -m benchmarks.estimators --memory-only [--memory-orbits 30] [--memory-cold] [--no-write]``
 
 Simulates the telemetry once, replays it through every estimator of ``estimators.ESTIMATORS`` (after a short
 warm-up run that loads or compiles the numba kernels) and prints, per estimator, the CPU time of ``step``
@@ -14,8 +14,8 @@ process that simulates N orbits and replays them through the MEKF (a study worke
 history), with the peak and resident memory of each stage of the simulation and of the replay (Linux ``VmHWM``,
 restarted before each stage through ``/proc/self/clear_refs``; elsewhere only the whole peak, ``ru_maxrss``).
 ``--memory-only`` measures only that (after loading the kernels into numba's cache) and rewrites only the memory
-paragraph. The figures go into ``docs/benchmarks.md`` under the heading ``## Estimators`` (other sections are left
-alone).
+paragraph; ``--memory-cold`` adds the same worker from an empty numba cache. The figures go into
+``docs/benchmarks.md`` under the heading ``## Estimators`` (other sections are left alone).
 Targets (DESIGN.md "Budget", issue 16): MEKF family ≥ 20,000× real time on *step*, the MEKF's whole replay
 ≥ 40,000×, thesis EKF ≥ 5,000×; a 30-orbit worker ≤ 600 MB.
 """
@@ -277,14 +277,21 @@ def _memory_child(n_orbits: float) -> None:
         "stages": [x for x in stages if x["stage"] != "(between stages)"] if resettable else []}))
 
 
-def memory(n_orbits: float) -> dict:
+def memory(n_orbits: float, cold: bool = False) -> dict:
     """Peak resident memory (MB) of a fresh process simulating ``n_orbits`` and replaying them (MEKF), with the
-    peak and resident memory after each stage (``_memory_child``)."""
+    peak and resident memory after each stage (``_memory_child``). ``cold``: from an empty numba cache (a
+    temporary ``TESTBED_NUMBA_CACHE``), so the worker compiles its kernels itself."""
     import json
     import subprocess
+    import tempfile
 
     cmd = [sys.executable, "-m", "benchmarks.estimators", "--_memory-child", str(n_orbits)]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    with tempfile.TemporaryDirectory(prefix="numba-cold-") as tmp:
+        env = dict(os.environ)
+        if cold:
+            env.pop("NUMBA_CACHE_DIR", None)
+            env["TESTBED_NUMBA_CACHE"] = tmp
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT, env=env).stdout
     return json.loads(next(ln for ln in out.splitlines() if ln.startswith("MEMORY "))[len("MEMORY "):])
 
 
@@ -299,9 +306,9 @@ def warm_cache() -> None:
         rng=np.random.default_rng(0))
 
 
-def memory_text(mem: dict, cmd: str) -> str:
+def memory_text(mem: dict, cmd: str, cold: dict | None = None) -> str:
     """The memory paragraph of ``docs/benchmarks.md`` "Estimators" from :func:`memory`'s figures; ``cmd`` the
-    command that measured them."""
+    command that measured them, ``cold`` the same worker from an empty numba cache (``--memory-cold``)."""
     met = "met" if mem["rss_peak_mb"] <= MEMORY_TARGET_MB else "NOT met"
     st = {x["stage"]: x for x in mem["stages"]}
     text = (f"{MEMORY_PARAGRAPH}{mem['orbits']:g}-orbit MEKF worker (`{cmd}`, measured "
@@ -318,6 +325,14 @@ def memory_text(mem: dict, cmd: str) -> str:
         text += (f" By stage (peak during the stage / resident after it, MB; `VmHWM` restarted before each): {rows}."
                  + (f" The replay adds {replay['peak_mb'] - after['now_mb']:.0f} MB to what the simulation leaves "
                     f"(the history and the MEKF kernels loaded from numba's cache)." if replay and after else ""))
+    if cold is not None:
+        cst = {x["stage"]: x for x in cold["stages"]}
+        loop, rep = cst.get("compiled truth loop"), cst.get("MEKF replay (estimators.run)")
+        text += (f" From an empty numba cache (the worker compiles its kernels itself, {cold['sim_wall_s']:.0f} s "
+                 f"of simulation wall time): **{cold['rss_peak_mb']:.0f} MB**"
+                 + (f" (truth loop {loop['peak_mb']:.0f}, replay {rep['peak_mb']:.0f})" if loop and rep else "")
+                 + "; compiling once in the parent before the workers start (issue 16 item 4) keeps workers at the "
+                   "warm figure.")
     return text
 
 
@@ -349,6 +364,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--memory-only", action="store_true",
                     help="measure only the memory of an N-orbit worker (--memory-orbits, default 30) and rewrite "
                          "only the memory paragraph of the section")
+    ap.add_argument("--memory-cold", action="store_true",
+                    help="also measure the memory worker from an empty numba cache (compiling its kernels)")
     ap.add_argument("--_memory-child", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._memory_child is not None:
@@ -357,7 +374,8 @@ def main(argv: list[str] | None = None) -> None:
     cmd = " ".join(["python -m benchmarks.estimators", *(sys.argv[1:] if argv is None else argv)])
     if args.memory_only:
         warm_cache()
-        mem_text = memory_text(memory(args.memory_orbits if args.memory_orbits > 0 else 30.0), cmd)
+        orbits = args.memory_orbits if args.memory_orbits > 0 else 30.0
+        mem_text = memory_text(memory(orbits), cmd, memory(orbits, cold=True) if args.memory_cold else None)
         print(mem_text)
         if not args.no_write:
             write_memory_paragraph(mem_text)
@@ -378,7 +396,7 @@ def main(argv: list[str] | None = None) -> None:
     mem = None
     if args.memory_orbits > 0:
         mem = memory(args.memory_orbits)
-        mem_text = memory_text(mem, cmd)
+        mem_text = memory_text(mem, cmd, memory(args.memory_orbits, cold=True) if args.memory_cold else None)
         print(mem_text)
     if not args.no_write:
         host = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
