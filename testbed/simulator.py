@@ -17,6 +17,12 @@ Two paths run these stages. Without anomaly hooks and without an onboard pipelin
 stage functions from Python with the hooks in between. Both give the same telemetry (``tests/test_simulation.py``).
 Everything an environment model can give is precomputed for all N steps first
 (:func:`testbed.environment.precompute`), so the loop is lean.
+
+Memory (issue 16: a 30-orbit study worker ≤ 600 MB): the loop reads the environment's ``A_oi`` transposed and the
+sensor noise where it was drawn (no (N, …) copies); an environment ``simulate`` computed itself is dropped before the
+compiled loop (which reads only the plan's ``env`` tuple), the loop-only inputs before the telemetry is finished
+(:meth:`Plan.drop_step_inputs`), and the freed heap is returned to the OS (:func:`release_freed_heap`). The peaks
+of each stage are measured by ``python -m benchmarks.estimators --memory-only`` (docs/benchmarks.md "Estimators").
 """
 
 from __future__ import annotations
