@@ -17,6 +17,12 @@ Two paths run these stages. Without anomaly hooks and without an onboard pipelin
 stage functions from Python with the hooks in between. Both give the same telemetry (``tests/test_simulation.py``).
 Everything an environment model can give is precomputed for all N steps first
 (:func:`testbed.environment.precompute`), so the loop is lean.
+
+Memory (issue 16: a 30-orbit study worker ≤ 600 MB): the loop reads the environment's ``A_oi`` transposed and the
+sensor noise where it was drawn (no (N, …) copies); an environment ``simulate`` computed itself is dropped before the
+compiled loop (which reads only the plan's ``env`` tuple), the loop-only inputs before the telemetry is finished
+(:meth:`Plan.drop_step_inputs`), and the freed heap is returned to the OS (:func:`release_freed_heap`). The peaks
+of each stage are measured by ``python -m benchmarks.estimators --memory-only`` (docs/benchmarks.md "Estimators").
 """
 
 from __future__ import annotations
@@ -73,10 +79,12 @@ class Plan:
     """Everything a run needs before its first step: models, parameter tuples and per-step inputs.
 
     ``sens``, ``ctrl``, ``act``, ``dyn`` and ``env`` are the argument tuples of :mod:`testbed.truth_loop`.
+    ``environment`` is ``None`` once :func:`simulate` has dropped an environment it computed itself (the
+    compiled loop reads only ``env``), and :meth:`drop_step_inputs` frees the loop's own inputs after it ran.
     """
 
     scenario: Scenario
-    environment: Environment
+    environment: Environment | None
     n_steps: int
     dt_s: float
     wheels: ReactionWheels
@@ -98,6 +106,17 @@ class Plan:
     refs: dict[str, np.ndarray]
     state0: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     anomaly_seeds: np.random.SeedSequence
+
+    def drop_step_inputs(self) -> None:
+        """Free the per-step inputs that only the loop reads, once it has run: the ``env`` tuple, the direction and
+        tachometer noise and the moon geometry (~40 MB for 30 orbits), so that the telemetry is finished without
+        them (issue 16: a 30-orbit worker's peak). What the telemetry still needs stays: the star-tracker and gyro
+        noise, ``refs``, ``earth_radius``, ``r_norm``. The plan cannot run a loop afterwards."""
+        self.env = ()
+        self.direction_noise = self.noise.direction_stacked = np.empty((len(DIRECTION_SENSORS), 0, 3))
+        self.noise.direction = {}
+        self.noise.tacho = np.empty((0, self.wheels.n))
+        self.moon_o = self.moon_radius = np.empty(0)
 
 
 def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Plan:
@@ -147,11 +166,12 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
            float(wcfg.static_imbalance_kg_m), float(wcfg.dynamic_imbalance_kg_m2),
            np.asarray(wcfg.positions_m, dtype=float), e1, e2)
 
-    # per-step inputs, precomputed over all steps
-    A_oi = env.A_oi
-    A_io = np.ascontiguousarray(np.swapaxes(A_oi, 1, 2))
+    # per-step inputs, precomputed over all steps (the loop reads A_oi transposed: no (N, 3, 3) copy)
+    A_oi = np.ascontiguousarray(env.A_oi, dtype=float)
     q_oi = dcm_to_quat(A_oi)
+    q_oi0 = q_oi[0].copy()  # the initial state's; the loop takes q_io only
     q_io = quat_conj(q_oi)
+    del q_oi
     moon_rel_i = env.moon_i_m - env.r_i_m
     moon_dist = np.linalg.norm(moon_rel_i, axis=1)
     moon_o = np.einsum("nij,nj->ni", A_oi, moon_rel_i / moon_dist[:, None])
@@ -164,14 +184,14 @@ def build_plan(scenario: Scenario, env: Environment, control: bool = True) -> Pl
             "ref_mag_o": env.mag_o_ref_T / np.linalg.norm(env.mag_o_ref_T, axis=1, keepdims=True)}
     c = np.ascontiguousarray
     # Hermite interpolation at RK4 stages needs the derivative of the SGP4 position (rdot, testbed.environment)
-    env_t = (A_io, c(q_io), c(env.sun_o, dtype=float), c(env.mag_o_T, dtype=float), eclipse, eclipse,
+    env_t = (A_oi, c(q_io), c(env.sun_o, dtype=float), c(env.mag_o_T, dtype=float), eclipse, eclipse,
              refs["ref_sun_o"], c(env.omega_o_ref_rad_s, dtype=float), c(env.mag_o_ref_T, dtype=float), c(v_rel_i),
              c(env.density_kg_m3, dtype=float), c(env.r_i_m, dtype=float), c(env.rdot_i_m_s, dtype=float))
-    direction_noise = np.stack([noise.direction[s] for s in DIRECTION_SENSORS])
+    direction_noise = noise.direction_stacked  # (4, N, 3), already in the order of DIRECTION_SENSORS
 
     # initial state: q_bi = q_bo ⊗ q_oi, ω_bi = ω_bo + ω_oi
     q_bo0 = quat_normalize(np.asarray(scenario.initial.q_bo, dtype=float))
-    q_bi = quat_mul(q_bo0, q_oi[0])
+    q_bi = quat_mul(q_bo0, q_oi0)
     w = np.asarray(scenario.initial.omega_bo_b_rad_s, dtype=float) + quat_to_dcm(q_bo0)[:, 1] * (-env.omega_o_rad_s[0])
     h_w = np.asarray(scenario.initial.wheel_momentum_Nms, dtype=float).copy()
     return Plan(scenario, env, N, dt, wheels, coils, sensors, noise, direction_noise, sens, ctrl, act, dyn, env_t,
@@ -262,13 +282,13 @@ class _ReadableLoop:
     def run(self) -> None:
         p, a = self.plan, self.a
         q_bi, w, h_w, theta_w = (x.copy() for x in p.state0)
-        A_io, q_io, sun_o, mag_o, ecl, _, _, _, _, v_rel, rho, r, rdot = p.env
+        A_oi, q_io, sun_o, mag_o, ecl, _, _, _, _, v_rel, rho, r, rdot = p.env
         meas, valid = self.out[7], self.out[8]
         A_bi, A_bo, truth = np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3))
         for k in range(p.n_steps):
             a["q_bi"][k], a["omega_bi_b"][k], a["h_w"][k] = q_bi, w, h_w
             # 1. truth → body vectors, physical anomalies
-            stages.true_vectors(q_bi, A_io[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
+            stages.true_vectors(q_bi, A_oi[k], sun_o[k], mag_o[k], A_bi, A_bo, truth)
             a["sun_true_b"][k], a["nadir_true_b"][k], a["mag_true_b_T"][k] = truth[0], truth[2], truth[3]
             state = self._step_state(k, A_bo, q_bi, w, h_w, truth) if self.truth_hooks or self.plant_hooks else None
             sensed = self._truth_side(k, state, truth) if self.truth_hooks else truth
@@ -416,10 +436,15 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
     compiled = loop == "compiled" or (loop == "auto" and not hooks and onboard is None)
     if compiled and (hooks or onboard is not None):
         raise ValueError("simulate: loop='compiled' runs the reference loop only (no anomalies, no onboard)")
+    own_env = env is None
     if env is None:
         env = precompute(scenario) if orbit is None else precompute(scenario, orbit=orbit)
     plan = build_plan(scenario, env, control)
     a, out = _allocate(plan)
+    if compiled and own_env:
+        # the compiled loop reads only the plan's ``env`` tuple: the environment's other arrays (times, velocity,
+        # sun, moon, field in EIC, …; ~30 MB for 30 orbits) are freed before it runs (issue 16, memory)
+        env = plan.environment = None
     N, dt = plan.n_steps, plan.dt_s
     arng = [np.random.default_rng(s) for s in plan.anomaly_seeds.spawn(max(1, len(hooks)))]
     for i, hk in enumerate(hooks):
@@ -437,9 +462,11 @@ def simulate(scenario: Scenario, anomalies: tuple[Any, ...] | list[Any] = (), on
         rl = _ReadableLoop(plan, a, out, hooks, onboard)
         rl.run()
         labels, star_gyro_done = rl.labels, rl.needs_measurements
+    del out
+    plan.drop_step_inputs()
     _star_and_gyro(plan, a, star_gyro_done)
     tel = _telemetry(plan, a, hooks, labels, onboard is not None)
-    del plan, out
+    del plan
     release_freed_heap()
     return tel
 
