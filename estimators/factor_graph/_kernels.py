@@ -515,15 +515,18 @@ def gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_o
 
 # --------------------------------------------------------------------------------- one call per step
 # Layout of the output buffer of :func:`dyn_step_predict` / :func:`gyro_step_predict` (shape (STEP_OUT,)):
-#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1), Φ (36)]
+#   [q⁻ (4), x⁻ (3), P⁻ (36), Q_d (36), c (24; the gyro form uses the first 13), W (36), ok (1), Φ (36),
+#    R⁻ (9, row-major: the R_ob = A(q⁻)ᵀ the new state is inserted with)]
 # (one preallocated buffer instead of returned arrays: numba boxes each returned array at ~1 µs)
 STEP_Q, STEP_X, STEP_P, STEP_QD, STEP_C, STEP_W, STEP_OK = 0, 4, 7, 43, 79, 103, 139
 STEP_PHI = 140
-STEP_OUT = 176
+STEP_R = 176
+STEP_OUT = 185
 
 
 @_jit
 def _write_step(out, q_pred, x_pred, P_pred, Qd, c, Phi):
+    """Write a step's prediction into ``out`` (layout ``STEP_*``); returns ``(R⁻ (3, 3), W (6, 6), ok)``."""
     for j in range(4):
         out[STEP_Q + j] = q_pred[j]
     for j in range(3):
@@ -540,29 +543,44 @@ def _write_step(out, q_pred, x_pred, P_pred, Qd, c, Phi):
         for j in range(6):
             out[STEP_W + 6 * i + j] = W[i, j]
     out[STEP_OK] = 1.0 if ok else 0.0
+    R_pred = _dcm(q_pred).T.copy()
+    for i in range(3):
+        for j in range(3):
+            out[STEP_R + 3 * i + j] = R_pred[i, j]
+    return R_pred, W, ok
 
 
 @_jit
 def dyn_step_predict(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps, torque_psd, attitude_psd,
-                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H, out):
+                     tach_sigma, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3, nis, Y, H, out, lin, R_lin, x_lin, e_lin,
+                     H_lin):
     """:func:`dyn_time_update`, the whitening of its ``Q_d`` (:func:`process_whitening`) and
     :func:`predicted_innovations` of the step's ``n`` direction measurements against that prediction, in one
-    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok, Φ)`` into ``out`` (layout
-    ``STEP_*``) and the innovations into ``innov, S3, nis, Y, H`` as :func:`predicted_innovations` does."""
+    compiled call (the estimator's per-step path). Writes ``(q⁻, ω⁻, P⁻, Q_d, c, W, ok, Φ, R⁻)`` into ``out``
+    (layout ``STEP_*``) and the innovations into ``innov, S3, nis, Y, H`` as :func:`predicted_innovations` does.
+
+    With ``lin`` true, also the whitened process factor at the point iSAM2 will linearise it at, the previous
+    state's linearisation point ``(R_lin, x_lin)`` and the new state's inserted values ``(R⁻, ω⁻)``
+    (:func:`dyn_factor_whitened` into ``e_lin`` (6,), ``H_lin`` (4, 6, 3)), so that the factor's first
+    linearisation needs no second kernel call."""
     q_pred, w_pred, P_pred, Qd, c, Phi = dyn_time_update(q, w, P, dt, J, Jinv, dipole_b, B_o, N_w, h0, n_gg, substeps,
                                                     torque_psd, attitude_psd, tach_sigma, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    _write_step(out, q_pred, w_pred, P_pred, Qd, c, Phi)
+    R_pred, W, ok = _write_step(out, q_pred, w_pred, P_pred, Qd, c, Phi)
+    if lin and ok:
+        dyn_factor_whitened(R_lin, x_lin, R_pred, w_pred, c, J, Jinv, W, e_lin, H_lin)
 
 
 @_jit
 def gyro_step_predict(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1, Vb, Vo, sig, n, innov, S3,
-                      nis, Y, H, out):
-    """:func:`gyro_time_update`, the whitening and :func:`predicted_innovations` in one compiled call (as
-    :func:`dyn_step_predict`)."""
+                      nis, Y, H, out, lin, R_lin, x_lin, e_lin, H_lin):
+    """:func:`gyro_time_update`, the whitening and :func:`predicted_innovations` in one compiled call, and with
+    ``lin`` the whitened factor at its first linearisation point (as :func:`dyn_step_predict`)."""
     q_pred, b_pred, P_pred, Qd, c, Phi = gyro_time_update(q, beta, P, dt, g_prev, g_now, sigma_v, sigma_u, A_oi0, A_oi1)
     predicted_innovations(_dcm(q_pred), P_pred[:3, :3].copy(), Vb, Vo, sig, n, innov, S3, nis, Y, H)
-    _write_step(out, q_pred, b_pred, P_pred, Qd, c, Phi)
+    R_pred, W, ok = _write_step(out, q_pred, b_pred, P_pred, Qd, c, Phi)
+    if lin and ok:
+        gyro_factor_whitened(R_lin, x_lin, R_pred, b_pred, c, W, e_lin, H_lin)
 
 
 @_jit

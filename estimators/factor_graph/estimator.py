@@ -100,6 +100,18 @@ _EYE63B = np.vstack([np.zeros((3, 3)), np.eye(3)])
 # Smoother lag (s) while a step is added to the iSAM2 smoother (phase 1): long enough to marginalise nothing.
 _NO_MARGINALISATION_S = 1e12
 _ZERO3 = np.zeros(3)  # MagFactor1's bias: none
+# Tests set this to compare every cached first linearisation of a process factor with a fresh evaluation.
+_CHECK_CACHED_LINEARISATION = False
+
+
+def _check_cached(evaluate: Any, v: gtsam.Values, e: np.ndarray, H: np.ndarray) -> None:
+    """``AssertionError`` unless the cached ``(e, H)`` equal the process factor evaluated at ``v`` (the point
+    iSAM2 linearises it at), bit for bit: the same kernel on the same inputs."""
+    e1, H1 = np.empty(6), np.empty((4, 6, 3))
+    evaluate(v, e1, H1)
+    if not (np.array_equal(e, e1) and np.array_equal(H, H1)):
+        raise AssertionError(f"cached linearisation differs from iSAM2's point: |Δe| {np.abs(e - e1).max():.3g}, "
+                             f"|ΔH| {np.abs(H - H1).max():.3g}")
 
 
 def _symbol(c: str, k: int) -> int:
@@ -415,6 +427,8 @@ class FactorGraphEstimator(EstimatorBase):
                             o[_fk.STEP_W:_fk.STEP_W + 36].reshape((6, 6)))
         self.lin_: tuple[np.ndarray, ...] | None = None  # Jacobians the newest process/prior factor was linearised with
         self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
+        self.lin_R_ = np.eye(3)  # the same as R_ob (3, 3) and x (3,)
+        self.lin_x_ = np.zeros(3)
         self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
         self.n_marg_ = 0  # steps since the last marginalisation
         # keyframed window: constants and Q_d of the steps since the newest (key) state, its published R and P,
@@ -457,37 +471,45 @@ class FactorGraphEstimator(EstimatorBase):
             self.noise_[key] = nm
         return nm
 
-    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray, n: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    def _predict(self, dt: float, ctrl: Controls, A_oi: np.ndarray, g_now: np.ndarray, n: int, lin: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool,
+                            tuple[np.ndarray, np.ndarray] | None]:
         """Prediction ``(q⁻, x⁻, P⁻)``, the process noise ``Q_d`` (the MEKF's), the factor constants and the
         whitening of ``Q_d`` over ``dt`` (:func:`estimators.factor_graph._kernels.dyn_step_predict` /
         ``gyro_step_predict``), and the predicted innovations of the ``n`` direction rows in ``Vb_, Vo_, sig_``
         (one compiled call). ``q⁻, x⁻, P⁻, Q_d`` are views of a buffer the next step overwrites; the
-        constants and the whitening are copies (the factor keeps them)."""
+        constants and the whitening are copies (the factor keeps them). With ``lin``, the last element is the
+        process factor's whitened ``(e, H)`` (6,), (4, 6, 3) at its first linearisation point (the newest
+        state's linearisation point ``lin_R_, lin_x_`` and the prediction), computed in the same call; else
+        ``None``."""
         out = self.step_out_
+        e_lin = np.empty(6)
+        H_lin = np.empty((4, 6, 3))
         if self.mode_ == 0:
             _fk.dyn_step_predict(
                 self.q_, self.x_, self.P_, dt, self.J_, self.Jinv_, np.asarray(ctrl.dipole_b, dtype=float),
                 self.B_o_, np.asarray(ctrl.wheel_torque_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
                 self.n_gg_, self.substeps, float(self.torque_psd_Nm2s), float(self.attitude_psd_rad2_s),
                 float(self.tachometer_sigma_Nms), self.A_oi_, A_oi, self.Vb_, self.Vo_, self.sig_, n, self.innov_,
-                self.S3_, self.nis_, self.Y_, self.H_, out)
+                self.S3_, self.nis_, self.Y_, self.H_, out, lin, self.lin_R_, self.lin_x_, e_lin, H_lin)
             c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_DYN_CONST].copy()
         else:
             _fk.gyro_step_predict(self.q_, self.x_, self.P_, dt, self.g_prev_, g_now, float(self.gyro_sigma_rad_s),
                                   float(self.gyro_bias_walk_rad_s_sqrt_s), self.A_oi_, A_oi, self.Vb_, self.Vo_,
-                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_, out)
+                                  self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_, out, lin,
+                                  self.lin_R_, self.lin_x_, e_lin, H_lin)
             c = out[_fk.STEP_C:_fk.STEP_C + _fk.N_GYRO_CONST].copy()
         v = self.step_views_
+        ok = bool(out[_fk.STEP_OK] > 0.0)
         if self.keyframe_s <= dt + 1e-9:  # every step a state: the per-step graph
-            return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
+            return v[0], v[1], v[2], v[3], c, v[4].copy(), ok, (e_lin, H_lin) if lin and ok else None
         if self.kf_n_ == self.kf_cs_.shape[0]:
             self.kf_cs_ = np.vstack([self.kf_cs_, np.zeros_like(self.kf_cs_)])
         self.kf_cs_[self.kf_n_, :c.shape[0]] = c
         # Q_d from the key state to this step, Φ Q Φᵀ + Q_d step by step (kf_Q_ = 0 after a keyframe)
         self.kf_Q_ = _fk.propagate_cov(self.kf_Q_, out[_fk.STEP_PHI:_fk.STEP_PHI + 36].reshape((6, 6)), v[3])
         self.kf_n_ += 1
-        return v[0], v[1], v[2], v[3], c, v[4].copy(), bool(out[_fk.STEP_OK] > 0.0)
+        return v[0], v[1], v[2], v[3], c, v[4].copy(), ok, None
 
     def _innovations(self, q: np.ndarray, P: np.ndarray, n: int) -> None:
         """Predicted innovations of the ``n`` direction rows against ``(q, P)`` (no time update: dt = 0)."""
@@ -582,49 +604,58 @@ class FactorGraphEstimator(EstimatorBase):
         return groups
 
     def _process_factor(self, prev: _State, new: _State, Qd: np.ndarray, c: np.ndarray, W: np.ndarray,
-                        ok: bool) -> gtsam.CustomFactor:
+                        ok: bool, lin: tuple[np.ndarray, np.ndarray] | None = None) -> gtsam.CustomFactor:
         """The process factor between ``prev`` and ``new`` (``CustomFactor``, the numba residual and Jacobians).
 
         The residual is whitened in the kernel by ``W`` (:func:`_kernels.process_whitening`: as GTSAM's
         ``Gaussian.Covariance(Q_d)`` whitens, so the factor carries a shared unit noise model instead of a new
         GTSAM model per step); GTSAM's own model only if ``not ok`` (a variance not > 0: a constrained model).
         Each linearisation leaves its whitened Jacobians (views of the factor's own buffer) in ``self.lin_``
-        for the covariance recursion."""
+        for the covariance recursion. ``lin``: the whitened ``(e, H)`` at the point of the factor's first
+        linearisation, computed with the prediction (:meth:`_predict`); iSAM2's first linearisation of the new
+        factor is at that point when no variable can be relinearised in the update that adds it (the previous
+        state's linearisation point is its inserted value then, and the new state's is the prediction), and
+        the callback returns them without evaluating the kernel again (set ``_CHECK_CACHED_LINEARISATION`` to
+        compare them with a fresh evaluation, as the tests do)."""
         kx0, kv0, kx1, kv1 = prev.kx, prev.kv, new.kx, new.kv
         J, Jinv = self.J_, self.Jinv_
         if not ok:
             self.Qd_ = None  # no recursion through a constrained model: the marginal comes from iSAM2
             return self._process_factor_gtsam_noise(prev, new, Qd, c)
         self.Qd_ = _EYE6
-        e_out = np.empty(6)
-        H_out = np.empty((4, 6, 3))
+        e_out, H_out = (np.empty(6), np.empty((4, 6, 3))) if lin is None else lin
         hv = (H_out[0], H_out[1], H_out[2], H_out[3])
+        cached = lin is not None  # e_out, H_out hold the first linearisation
         if self.mode_ == 0:
             fac = _fk.dyn_factor_whitened
 
-            def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            def evaluate(v: gtsam.Values, e: np.ndarray, Hb: np.ndarray) -> None:
                 fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, J, Jinv,
-                    W, e_out, H_out)
-                if H is not None:
-                    H[0] = hv[0]
-                    H[1] = hv[1]
-                    H[2] = hv[2]
-                    H[3] = hv[3]
-                    self.lin_ = hv
-                return e_out
+                    W, e, Hb)
         else:
             fac = _fk.gyro_factor_whitened
 
-            def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
-                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, W,
-                    e_out, H_out)
-                if H is not None:
-                    H[0] = hv[0]
-                    H[1] = hv[1]
-                    H[2] = hv[2]
-                    H[3] = hv[3]
-                    self.lin_ = hv
-                return e_out
+            def evaluate(v: gtsam.Values, e: np.ndarray, Hb: np.ndarray) -> None:
+                fac(v.atRot3(kx0).matrix(), v.atVector(kv0), v.atRot3(kx1).matrix(), v.atVector(kv1), c, W, e, Hb)
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> np.ndarray:
+            nonlocal cached
+            if H is None:  # an error evaluation, not a linearisation: the buffers are left alone
+                e = np.empty(6)
+                evaluate(v, e, np.empty((4, 6, 3)))
+                return e
+            if cached:  # the first linearisation: computed with the prediction
+                cached = False
+                if _CHECK_CACHED_LINEARISATION:
+                    _check_cached(evaluate, v, e_out, H_out)
+            else:
+                evaluate(v, e_out, H_out)
+            H[0] = hv[0]
+            H[1] = hv[1]
+            H[2] = hv[2]
+            H[3] = hv[3]
+            self.lin_ = hv
+            return e_out
 
         return gtsam.CustomFactor(_UNIT6, [kx0, kv0, kx1, kv1], error)
 
@@ -828,9 +859,16 @@ class FactorGraphEstimator(EstimatorBase):
             self.Vo_[i] = v_o
             self.sig_[i] = s
         new_state = first or dt > 0.0
+        lin = None
+        R_new = None
         if new_state:
             if dt > 0.0:
-                q_pred, x_pred, P_pred, Qd, c, W, ok = self._predict(dt, ctrl, A_oi, g_now, n)
+                # the process factor's first linearisation with the prediction, when iSAM2 cannot relinearise
+                # anything in this step's update (every step a state; GNC's second update may relinearise)
+                cache = not first and isam and not self.gnc_ and not self.exact_next_ and \
+                    self.keyframe_s <= dt + 1e-9
+                q_pred, x_pred, P_pred, Qd, c, W, ok, lin = self._predict(dt, ctrl, A_oi, g_now, n, cache)
+                R_new = self.step_out_[_fk.STEP_R:_fk.STEP_R + 9].reshape((3, 3)).copy()
             else:
                 q_pred, x_pred, P_pred = self.q_, self.x_, self.P_
                 self._innovations(q_pred, P_pred, n)
@@ -846,13 +884,18 @@ class FactorGraphEstimator(EstimatorBase):
             if first:
                 graph.add(self._prior_factor(st, q_pred, x_pred, P_pred, self))
             elif self.kf_n_ <= 1:
-                graph.add(self._process_factor(self.newest_, st, Qd, c, W, ok))
+                graph.add(self._process_factor(self.newest_, st, Qd, c, W, ok, lin))
             else:
                 graph.add(self._chain_factor(self.newest_, st))
             for f in self.pending_:
                 graph.add(f)
-            values.insert(st.kx, rot3=_R_of_q(q_pred))  # by keyword: pybind11 skips the other overloads
-            values.insert(st.kv, vector=np.ascontiguousarray(x_pred))
+            if R_new is None:
+                R_new = _tk.dcm_from_quat(q_pred).T.copy()
+            # the linearisation point of the new state (iSAM2 keeps the matrix as given)
+            self.lin_R_ = R_new
+            self.lin_x_ = np.array(x_pred, dtype=float)
+            values.insert(st.kx, rot3=gtsam.Rot3(R_new))  # by keyword: pybind11 skips the other overloads
+            values.insert(st.kv, vector=self.lin_x_)
             stamps[st.kx] = t
             stamps[st.kv] = t
             self.window_.append(st)
