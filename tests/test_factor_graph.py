@@ -550,6 +550,29 @@ def test_recursive_marginal_equals_isam2s_and_grouped_marginalisation(spikes_tel
     assert max(sizes[40:]) == 21 + 4 and min(sizes[40:]) == 21
 
 
+def test_cached_first_linearisation_is_the_one_isam2_asks_for(spikes_tel, monkeypatch):
+    """The process factor's first linearisation is computed with the prediction (one kernel call per step) and
+    handed to iSAM2 by the callback; with ``_CHECK_CACHED_LINEARISATION`` the callback evaluates the kernel
+    again at the values iSAM2 passes and requires both to be equal bit for bit (the same kernel on the same
+    inputs: the previous state's linearisation point is its inserted value, the new state's the prediction).
+    Huber on 30° spikes (robust weights, relinearisations) and the gyro + star-tracker form. The cache is
+    skipped only on the steps after which iSAM2 may relinearise (the first ~20 steps of convergence and after
+    large corrections), so it must serve most steps: more than half of them."""
+    calls = []
+    check = fge._check_cached
+
+    def counting(*args):
+        calls.append(1)
+        check(*args)
+
+    monkeypatch.setattr(fge, "_CHECK_CACHED_LINEARISATION", True)
+    monkeypatch.setattr(fge, "_check_cached", counting)
+    for tel in (spikes_tel, _gyro_star_tel(150.0)):
+        calls.clear()
+        run(tel, FactorGraphEstimator(loss="huber"), np.random.default_rng(4))
+        assert len(calls) > 0.5 * tel.n_steps, (len(calls), tel.n_steps)
+
+
 def test_process_whitening_is_gtsams():
     """The kernel's whitening of Q_d equals GTSAM's ``Gaussian.Covariance`` model: the same information WᵀW
     (to 1e-12 relative) for a covariance GTSAM keeps full and for one it makes diagonal (every off-diagonal

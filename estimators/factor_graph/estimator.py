@@ -213,6 +213,23 @@ class _Rows:
         self.tail += 1
         return i
 
+    def append_directions(self, k: int, names: list[str], Vb: np.ndarray, Vo: np.ndarray, sig: np.ndarray,
+                          w: np.ndarray | None, n: int) -> None:
+        """Append ``n`` direction rows of state ``k`` at once: ``names``, ``Vb``/``Vo`` (≥ n, 3), ``sig`` (≥ n,),
+        weights ``w`` (≥ n,) or ``None`` (all 1); no factor slot yet."""
+        if self.tail + n > self.k.shape[0]:
+            self._make_room()
+        i, j = self.tail, self.tail + n
+        self.k[i:j] = k
+        self.dof[i:j] = 2
+        self.sig[i:j] = sig[:n]
+        self.w[i:j] = 1.0 if w is None else w[:n]
+        self.slot[i:j] = -1
+        self.vb[i:j] = Vb[:n]
+        self.vo[i:j] = Vo[:n]
+        self.names.extend(names)
+        self.tail = j
+
     def drop_before(self, k: int) -> None:
         """Forget the rows of states with a step index below ``k`` (they left the window)."""
         while self.head < self.tail and self.k[self.head] < k:
@@ -407,7 +424,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.n_gg_ = 0.0  # gravity-gradient rate sqrt(μ/r³) of the previous step (rad/s)
         self.A_oi_ = np.eye(3)
         self.g_prev_ = np.zeros(3)
-        self.noise_: dict[tuple[float, int], Any] = {}
+        self.noise_: dict[Any, Any] = {}  # (σ, dof) → isotropic model; σ → direction model
         self.Vb_ = np.zeros((_MAX_ROWS, 3))
         self.Vo_ = np.zeros((_MAX_ROWS, 3))
         self.sig_ = np.zeros(_MAX_ROWS)
@@ -896,16 +913,17 @@ class FactorGraphEstimator(EstimatorBase):
             self.lin_x_ = np.array(x_pred, dtype=float)
             values.insert(st.kx, rot3=gtsam.Rot3(R_new))  # by keyword: pybind11 skips the other overloads
             values.insert(st.kv, vector=self.lin_x_)
-            stamps[st.kx] = t
-            stamps[st.kv] = t
+            if not isam:
+                stamps[st.kx] = t
+                stamps[st.kv] = t
             self.window_.append(st)
             self.newest_ = st
         else:
             st = self.newest_
         names = [u[0] for u in used]
-        innovations = {nm: self.innov_[i].copy() for i, nm in enumerate(names)}
-        S = {nm: self.S3_[i].copy() for i, nm in enumerate(names)}
-        nis = {nm: float(self.nis_[i]) for i, nm in enumerate(names)}
+        innovations = dict(zip(names, self.innov_[:n].copy()))
+        S = dict(zip(names, self.S3_[:n].copy()))
+        nis = dict(zip(names, self.nis_[:n].tolist()))
         star_sigma = float(meas.star_sigma)
         if star_q is not None:
             q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
@@ -923,12 +941,13 @@ class FactorGraphEstimator(EstimatorBase):
         if between:
             self._between_rows(st, used, n, star_q, star_sigma, q_pred, A_oi, t)
         meas_graph = gtsam.NonlinearFactorGraph() if isam and not between else None  # the step's own factors
+        if not between and n:
+            rows.append_directions(st.k, names[:n], self.Vb_, self.Vo_, self.sig_, w_new, n)
         for i in range(0 if between else n):
-            nm, v_b, v_o, s = used[i]
+            _, v_b, v_o, s = used[i]
             w = 1.0 if w_new is None else float(w_new[i])
-            j = rows.append(st.k, nm, 2, s, w, vb=v_b, vo=v_o)
             if w >= W_MIN:
-                f = self._row_factor(j, st.kx)
+                f = self._direction_factor(st.kx, v_b, v_o, s, w)
                 graph.add(f)
                 if isam:
                     meas_graph.add(f)
@@ -974,7 +993,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.q_ = _q_of_R(R_k)
         self.x_ = np.ascontiguousarray(x_k)
         self.P_ = P_k
-        self.key_R_ = R_k.matrix()
+        self.key_R_ = R_k.matrix()  # (3, 3) R_ob
         self.key_P_ = P_k
         self.key_A_oi_ = A_oi
         self.t_ = t
@@ -984,7 +1003,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.g_prev_ = g_now
         weights: dict[str, float] = {}
         if self.robust_:
-            weights = self._weights(first_row, R_k.matrix())
+            weights = self._weights(first_row, self.key_R_)
         extra: dict[str, Any] = {"rejected": tuple(rejected), "model": "gyro" if self.mode_ == 1 else "dynamics"}
         if smoothed:
             extra["smoothed"] = smoothed[-1]
@@ -1006,22 +1025,29 @@ class FactorGraphEstimator(EstimatorBase):
         dof = int(rows.dof[i])
         s = float(rows.sig[i])
         if dof == 2:
-            # chordal error R_obᵀ v_o − v_b (3 rows, full sphere): docs/factor_graph.md "Direction factor"
-            if self.gnc_:
-                nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(rows.w[i]))
-            elif not cache:
-                nm = direction_noise_model(s, self.mest_[2])
-            else:
-                nm = self.noise_.get((s, "direction"))
-                if nm is None:
-                    nm = direction_noise_model(s, self.mest_[2])
-                    self.noise_[(s, "direction")] = nm
-            return gtsam.MagFactor1(kx, rows.vb[i], 1.0, gtsam.Unit3(rows.vo[i]), _ZERO3, nm)
+            return self._direction_factor(kx, rows.vb[i], rows.vo[i], s, float(rows.w[i]), cache)
         if self.gnc_:
             nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i]))
         else:
             nm = self._noise(s, dof) if cache else noise_model(s, dof, self.mest_[dof])
         return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
+
+    def _direction_factor(self, kx: int, v_b: np.ndarray, v_o: np.ndarray, s: float, w: float,
+                          cache: bool = True) -> Any:
+        """``MagFactor1`` of a direction measurement (unit ``v_b`` (3,) body, unit ``v_o`` (3,) ORC, σ ``s``) on
+        the attitude key ``kx``: the chordal error ``R_obᵀ v_o − v_b`` (3 rows, full sphere; docs/factor_graph.md
+        "Direction factor"), σ/√w with GNC weight ``w``; ``cache`` False: a new noise model (see
+        :meth:`_row_factor`)."""
+        if self.gnc_:
+            nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(w))
+        elif not cache:
+            nm = direction_noise_model(s, self.mest_[2])
+        else:
+            nm = self.noise_.get(s)
+            if nm is None:
+                nm = direction_noise_model(s, self.mest_[2])
+                self.noise_[s] = nm
+        return gtsam.MagFactor1(kx, v_b, 1.0, gtsam.Unit3(v_o), _ZERO3, nm)
 
     def _weights(self, first_row: int, R: np.ndarray) -> dict[str, float]:
         """Robust weight of each measurement factor of the newest state (rows ``first_row …``) at ``R``."""
