@@ -1,6 +1,6 @@
 """Benchmark the factor-graph estimator: CPU time per step by lag, solver, loss and marginalisation scheme.
 
-``python -m benchmarks.factor_graph [--steps 1500] [--no-batch] [--no-write] [--profile]``
+``python -m benchmarks.factor_graph [--steps 1500] [--no-batch] [--no-write] [--profile] [--only LABEL ...]``
 
 Replays the same telemetry (the thesis preset from its epoch, ``--steps`` seconds, reference loop) through
 :class:`estimators.factor_graph.FactorGraphEstimator`: iSAM2 with lags of 10, 20 and 30 s, L2 and Huber
@@ -17,7 +17,9 @@ Writes the table into ``docs/benchmarks.md`` under the heading "## Factor graph"
 untouched). Target (issue 16): iSAM2, lag 20 s, L2 and Huber, median ≤ 250 µs per step.
 
 ``--profile`` prints a cProfile of the default configuration (iSAM2, L2, lag 20 s) sorted by internal time
-instead of the table.
+instead of the table. ``--only LABEL`` (repeatable) runs only the configurations of these labels (the two
+target rows: ``--only "isam2 L2, lag 20 s" --only "isam2 huber, lag 20 s"``) and prints them without writing the
+docs (the section needs every row).
 """
 
 from __future__ import annotations
@@ -50,8 +52,8 @@ TARGET_US = 250.0  # issue 16: iSAM2, lag 20 s, L2 and Huber
 KEYFRAMES = (5.0, 10.0)  # keyframed windows compared with the per-step graph (keyframe_s)
 
 
-def configurations(batch: bool = True) -> list[tuple[str, object]]:
-    """(label, estimator) of every benchmarked configuration."""
+def configurations(batch: bool = True, only: tuple[str, ...] = ()) -> list[tuple[str, object]]:
+    """(label, estimator) of every benchmarked configuration (``only``: just those labels)."""
     out: list[tuple[str, object]] = []
     for loss in ("none", "huber"):
         name = "L2" if loss == "none" else loss
@@ -71,7 +73,7 @@ def configurations(batch: bool = True) -> list[tuple[str, object]]:
     for name in ("fg-cauchy", "fg-gnc"):
         cls, kw = FACTOR_GRAPH_CONFIGS[name]
         out.append((f"{name} (isam2, lag 20 s)", cls(**kw)))
-    return out
+    return [(label, est) for label, est in out if not only or label in only]
 
 
 def telemetry(steps: int) -> Telemetry:
@@ -79,14 +81,15 @@ def telemetry(steps: int) -> Telemetry:
     return simulate(s.replace(time=dataclasses.replace(s.time, duration_s=float(steps))))
 
 
-def bench(steps: int, batch: bool = True) -> tuple[list[dict[str, object]], int, tuple[float, float]]:
+def bench(steps: int, batch: bool = True, only: tuple[str, ...] = ()
+          ) -> tuple[list[dict[str, object]], int, tuple[float, float]]:
     tel = telemetry(steps)
     load0 = os.getloadavg()[0]
     for est in (FactorGraphEstimator(loss="gnc"), FactorGraphEstimator(loss="huber", marginalize_every=5), MEKF()):
         run(tel, est, np.random.default_rng(0), stop=30)  # numba / first-call warm-up
     rows = []
     per_step: dict[str, np.ndarray] = {}  # per-step graph's q_bo by loss, for the keyframed rows
-    for label, est in configurations(batch):
+    for label, est in configurations(batch, only):
         mekf = float(np.median(run(tel, MEKF(), np.random.default_rng(1)).cpu_s[SKIP:]))
         h = run(tel, est, np.random.default_rng(1))
         cpu = h.cpu_s[SKIP:]
@@ -95,7 +98,7 @@ def bench(steps: int, batch: bool = True) -> tuple[list[dict[str, object]], int,
         if label in ("isam2 L2, lag 20 s", "isam2 huber, lag 20 s"):
             per_step[label.split(",")[0]] = h.q_bo
         vs = float("nan")
-        if "keyframe" in label:
+        if "keyframe" in label and label.split(",")[0] in per_step:
             d = attitude_error_deg(per_step[label.split(",")[0]], h.q_bo)[SKIP:]
             vs = float(np.sqrt(np.mean(d**2)))
         rows.append({"config": label, "median_us": med * 1e6, "mean_us": float(np.mean(cpu)) * 1e6,
@@ -236,11 +239,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-batch", action="store_true", help="leave out the (slow) batch smoother")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/benchmarks.md")
     parser.add_argument("--profile", action="store_true", help="cProfile of the default configuration only")
+    parser.add_argument("--only", action="append", default=[], metavar="LABEL",
+                        help="run only this configuration (repeatable; prints, does not write the docs)")
     args = parser.parse_args(argv)
     if args.profile:
         profile(args.steps)
         return
-    rows, n, load = bench(args.steps, batch=not args.no_batch)
+    only = tuple(args.only)
+    unknown = set(only) - {label for label, _ in configurations()}
+    if unknown:
+        parser.error(f"--only: no configuration labelled {sorted(unknown)}")
+    rows, n, load = bench(args.steps, batch=not args.no_batch, only=only)
+    if only:
+        return
     body = table(rows, n, load, profile_text(args.steps))
     print()
     print(body)

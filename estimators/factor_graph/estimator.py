@@ -921,9 +921,9 @@ class FactorGraphEstimator(EstimatorBase):
         else:
             st = self.newest_
         names = [u[0] for u in used]
-        innovations = dict(zip(names, self.innov_[:n].copy()))
-        S = dict(zip(names, self.S3_[:n].copy()))
-        nis = dict(zip(names, self.nis_[:n].tolist()))
+        innovations = dict(zip(names, self.innov_[:n].copy(), strict=True))
+        S = dict(zip(names, self.S3_[:n].copy(), strict=True))
+        nis = dict(zip(names, self.nis_[:n].tolist(), strict=True))
         star_sigma = float(meas.star_sigma)
         if star_q is not None:
             q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
