@@ -159,11 +159,10 @@ def table(rows: list[dict[str, object]], n_steps: int, load: tuple[float, float]
         f"Without the profiler: an in-between step of a keyframed run does everything of a step except the iSAM2 "
         f"update, the estimate reads, the marginal and the marginalisation, and costs {kf_l2['median_us']:.0f} µs "
         f"(L2, keyframe 10 s, median), so those cost ≈ {l2['median_us'] - kf_l2['median_us']:.0f} µs of the "
-        f"per-step graph's {l2['median_us']:.0f} µs; the rest is ~60 calls of 1–5 µs each (measured in "
-        "isolation: `MagFactor1` 4.6 µs, `Unit3` 1.8 µs, a noise model 0.8–1.6 µs, a numpy 3×3 product 1.6–2.0 µs, "
-        "the prediction kernel 17 µs, the input checks of `estimators._base` ≈ 15 µs). Next step for the per-step "
-        "graph: one compiled kernel per step for the input checks, innovations, row bookkeeping and the "
-        "estimate's arrays, and the process factor as a C++ GTSAM factor instead of a `CustomFactor` callback. "
+        f"per-step graph's {l2['median_us']:.0f} µs. The process factor's first linearisation is computed with "
+        "the prediction in the same compiled call and handed to iSAM2 by the factor's callback; the breakdown of a "
+        "step measured with timing marks, and what remains against the target, are in docs/factor_graph.md "
+        "(\"Cost of a step\"). "
         f"The keyframed window reaches ≤ {TARGET_US:.0f} µs per step in mean CPU now in {len(kf_met)} of its "
         f"{len(kf)} rows ({', '.join(kf_met) if kf_met else 'none'}).",
     ]

@@ -213,23 +213,6 @@ class _Rows:
         self.tail += 1
         return i
 
-    def append_directions(self, k: int, names: list[str], Vb: np.ndarray, Vo: np.ndarray, sig: np.ndarray,
-                          w: np.ndarray | None, n: int) -> None:
-        """Append ``n`` direction rows of state ``k`` at once: ``names``, ``Vb``/``Vo`` (≥ n, 3), ``sig`` (≥ n,),
-        weights ``w`` (≥ n,) or ``None`` (all 1); no factor slot yet."""
-        if self.tail + n > self.k.shape[0]:
-            self._make_room()
-        i, j = self.tail, self.tail + n
-        self.k[i:j] = k
-        self.dof[i:j] = 2
-        self.sig[i:j] = sig[:n]
-        self.w[i:j] = 1.0 if w is None else w[:n]
-        self.slot[i:j] = -1
-        self.vb[i:j] = Vb[:n]
-        self.vo[i:j] = Vo[:n]
-        self.names.extend(names)
-        self.tail = j
-
     def drop_before(self, k: int) -> None:
         """Forget the rows of states with a step index below ``k`` (they left the window)."""
         while self.head < self.tail and self.k[self.head] < k:
@@ -920,10 +903,16 @@ class FactorGraphEstimator(EstimatorBase):
             self.newest_ = st
         else:
             st = self.newest_
-        names = [u[0] for u in used]
-        innovations = dict(zip(names, self.innov_[:n].copy(), strict=True))
-        S = dict(zip(names, self.S3_[:n].copy(), strict=True))
-        nis = dict(zip(names, self.nis_[:n].tolist(), strict=True))
+        names = []
+        innovations: dict[str, np.ndarray] = {}
+        S: dict[str, np.ndarray] = {}
+        nis: dict[str, float] = {}
+        for i in range(n):
+            nm = used[i][0]
+            names.append(nm)
+            innovations[nm] = self.innov_[i].copy()
+            S[nm] = self.S3_[i].copy()
+            nis[nm] = float(self.nis_[i])
         star_sigma = float(meas.star_sigma)
         if star_q is not None:
             q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
@@ -941,11 +930,10 @@ class FactorGraphEstimator(EstimatorBase):
         if between:
             self._between_rows(st, used, n, star_q, star_sigma, q_pred, A_oi, t)
         meas_graph = gtsam.NonlinearFactorGraph() if isam and not between else None  # the step's own factors
-        if not between and n:
-            rows.append_directions(st.k, names[:n], self.Vb_, self.Vo_, self.sig_, w_new, n)
         for i in range(0 if between else n):
-            _, v_b, v_o, s = used[i]
+            nm, v_b, v_o, s = used[i]
             w = 1.0 if w_new is None else float(w_new[i])
+            rows.append(st.k, nm, 2, s, w, vb=v_b, vo=v_o)
             if w >= W_MIN:
                 f = self._direction_factor(st.kx, v_b, v_o, s, w)
                 graph.add(f)
