@@ -86,7 +86,8 @@ def test_fast_rot3_conversion_is_rot3_module():
     for _ in range(50):
         q = quat_normalize(rng.standard_normal(4))
         R = quat_to_rot3(q)
-        assert np.allclose(fge._R_of_q(q).matrix(), R.matrix(), atol=1e-15)
+        # the new state's inserted R_ob: the prediction kernel's A(q)ᵀ (STEP_R), kept as given by gtsam.Rot3
+        assert np.allclose(gtsam.Rot3(fk._dcm(q).T.copy()).matrix(), R.matrix(), atol=1e-15)
         assert np.allclose(fge._q_of_M(R.matrix()), rot3_to_quat(R), atol=1e-15)
         assert np.allclose(fge._q_of_R(R), rot3_to_quat(R), atol=1e-15)
 

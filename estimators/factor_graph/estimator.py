@@ -118,14 +118,6 @@ def _symbol(c: str, k: int) -> int:
     return gtsam.symbol(c, k)
 
 
-def _R_of_q(q: np.ndarray) -> gtsam.Rot3:
-    """``gtsam.Rot3`` ``R_ob = A(q_bo)ᵀ`` of a unit ``q_bo`` — :func:`estimators.rot3.quat_to_rot3` through
-    GTSAM's Hamilton ``Rot3.Quaternion(w = q4, x = q1, y = q2, z = q3)`` (the scalar-last Markley ``q_bo`` and
-    the Hamilton quaternion of ``R_ob`` have the same components; ``tests/test_factor_graph.py`` checks the two
-    agree to 1e-15). 35 µs → 2 µs."""
-    return gtsam.Rot3.Quaternion(float(q[3]), float(q[0]), float(q[1]), float(q[2]))
-
-
 def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
     """``q_bo`` (scalar last, ``q4 >= 0``) of a matrix ``R_ob`` — :func:`estimators.rot3.rot3_to_quat` on the
     compiled twin of Shepperd's method (140 µs → 3 µs; checked against it in the tests)."""
@@ -134,7 +126,7 @@ def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
 
 def _q_of_R(R: gtsam.Rot3) -> np.ndarray:
     """``q_bo`` (scalar last, ``q4 >= 0``) of a ``gtsam.Rot3`` ``R_ob``: its Hamilton quaternion's
-    ``(x, y, z, w)`` are ``q_bo``'s components (the inverse of :func:`_R_of_q`; tested against
+    ``(x, y, z, w)`` are ``q_bo``'s components (the inverse of ``Rot3.Quaternion(q4, q1, q2, q3)``; tested against
     :func:`estimators.rot3.rot3_to_quat` to 1e-15). One GTSAM call instead of ``matrix()`` and Shepperd."""
     q = R.toQuaternion().coeffs()
     return -q if q[3] < 0.0 else q
