@@ -419,7 +419,7 @@ class FactorGraphEstimator(EstimatorBase):
                             o[_fk.STEP_W:_fk.STEP_W + 36].reshape((6, 6)))
         self.lin_: tuple[np.ndarray, ...] | None = None  # Jacobians the newest process/prior factor was linearised with
         self.theta_: gtsam.Values | None = None  # the newest state's linearisation point (its inserted values)
-        self.lin_R_ = np.eye(3)  # the same as R_ob (3, 3) and x (3,)
+        self.lin_R_ = np.eye(3)  # linearisation point of the newest state: its inserted R_ob (3, 3) and x (3,)
         self.lin_x_ = np.zeros(3)
         self.exact_next_ = False  # the next step's marginal from iSAM2 (its linear system may change otherwise)
         self.n_marg_ = 0  # steps since the last marginalisation
