@@ -86,7 +86,8 @@ def test_fast_rot3_conversion_is_rot3_module():
     for _ in range(50):
         q = quat_normalize(rng.standard_normal(4))
         R = quat_to_rot3(q)
-        assert np.allclose(fge._R_of_q(q).matrix(), R.matrix(), atol=1e-15)
+        # the new state's inserted R_ob: the prediction kernel's A(q)ᵀ (STEP_R), kept as given by gtsam.Rot3
+        assert np.allclose(gtsam.Rot3(fk._dcm(q).T.copy()).matrix(), R.matrix(), atol=1e-15)
         assert np.allclose(fge._q_of_M(R.matrix()), rot3_to_quat(R), atol=1e-15)
         assert np.allclose(fge._q_of_R(R), rot3_to_quat(R), atol=1e-15)
 
@@ -548,6 +549,29 @@ def test_recursive_marginal_equals_isam2s_and_grouped_marginalisation(spikes_tel
         ctrl = spikes_tel.controls(k)
         sizes.append(len(est.window_))
     assert max(sizes[40:]) == 21 + 4 and min(sizes[40:]) == 21
+
+
+def test_cached_first_linearisation_is_the_one_isam2_asks_for(spikes_tel, monkeypatch):
+    """The process factor's first linearisation is computed with the prediction (one kernel call per step) and
+    handed to iSAM2 by the callback; with ``_CHECK_CACHED_LINEARISATION`` the callback evaluates the kernel
+    again at the values iSAM2 passes and requires both to be equal bit for bit (the same kernel on the same
+    inputs: the previous state's linearisation point is its inserted value, the new state's the prediction).
+    Huber on 30° spikes (robust weights, relinearisations) and the gyro + star-tracker form. The cache is
+    skipped only on the steps after which iSAM2 may relinearise (the first ~20 steps of convergence and after
+    large corrections), so it must serve most steps: more than half of them."""
+    calls = []
+    check = fge._check_cached
+
+    def counting(*args):
+        calls.append(1)
+        check(*args)
+
+    monkeypatch.setattr(fge, "_CHECK_CACHED_LINEARISATION", True)
+    monkeypatch.setattr(fge, "_check_cached", counting)
+    for tel in (spikes_tel, _gyro_star_tel(150.0)):
+        calls.clear()
+        run(tel, FactorGraphEstimator(loss="huber"), np.random.default_rng(4))
+        assert len(calls) > 0.5 * tel.n_steps, (len(calls), tel.n_steps)
 
 
 def test_process_whitening_is_gtsams():
