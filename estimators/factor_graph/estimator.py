@@ -1074,6 +1074,43 @@ class FactorGraphEstimator(EstimatorBase):
             out.append((st.k, _q_of_R(R), self._omega_of(st, x)))
         return out
 
+    def window_information(self) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """The window's Gauss–Newton system at the current estimate (iSAM2 solver; computed on call only).
+
+        Every factor the smoother holds (the marginalised prior of the states that left the window, the process
+        factors, the measurement factors, robust ones reweighted at the estimate) is linearised at the current
+        estimate, ``½‖A δ − b‖²``; returns ``(Λ, η)`` = ``(AᵀA, Aᵀb)`` (n, n), (n,) over the window's states
+        oldest first, 6 per state (``δθ`` (rad) then ``δω`` (rad/s) or ``δβ``: the newest state is the last 6;
+        the Gauss–Newton step is ``Λ⁻¹η``) and, per sensor, the ``(Λ_s, η_s)`` of its measurement factors in the
+        window alone (same indexing). Used by :mod:`fdir.window_separation`.
+        """
+        if self.solver != "isam2":
+            raise ValueError(f"solver: window_information needs 'isam2', got {self.solver!r}")
+        sm = self.smoother_
+        lin = self.lin_
+        gfg = sm.getFactorsUnsafe().linearize(sm.calculateEstimate())
+        self.lin_ = lin  # the process factors' callbacks record their Jacobians there (the recursion's input)
+        order = gtsam.Ordering()
+        at: dict[int, int] = {}
+        for i, st in enumerate(self.window_):
+            order.push_back(st.kx)
+            order.push_back(st.kv)
+            at[st.kx] = 6 * i
+        Lam, eta = gfg.hessian(order)
+        n = Lam.shape[0]
+        parts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        rows = self.rows_
+        for i in range(rows.head, rows.tail):
+            if rows.slot[i] < 0:
+                continue
+            f = gfg.at(int(rows.slot[i]))
+            A, b = f.jacobian()
+            o = at[f.keys()[0]]
+            L_s, e_s = parts.setdefault(rows.names[i], (np.zeros((n, n)), np.zeros(n)))
+            L_s[o:o + 3, o:o + 3] += A.T @ A
+            e_s[o:o + 3] += A.T @ b
+        return Lam, eta, parts
+
     def n_factors(self) -> int:
         """Number of factor slots held by the smoother (bounded when ``findUnusedFactorSlots`` reuses them)."""
         sm = self.smoother_

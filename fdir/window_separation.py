@@ -1,0 +1,255 @@
+"""Solution separation for the factor graph's sliding window: marginal-based sub-solutions, one per sensor.
+
+A bank of sub-graphs (one factor graph per excluded sensor) costs five graphs per replay. This is the
+marginal-based equivalent for the fixed-lag window (docs/integrity.md, "Factor graph: marginal-based solution
+separation"):
+
+* **Fault hypotheses.** ``H_j``: sensor j is faulty *within the window* (the last ``lag_s`` seconds). Everything
+  older has been marginalised into the window's prior, which is common to the all-in-view solution and every
+  sub-solution: it cannot be split by sensor any more. A fault older than the lag is in that prior.
+* **System.** At each step every factor the smoother holds is linearised at the current (all-in-view) estimate
+  x̂ (:meth:`~estimators.factor_graph.estimator.FactorGraphEstimator.window_information`): the Gauss–Newton model
+  of the window cost is ``F(x̂ ⊕ δ) ≈ F(x̂) − ηᵀδ + ½ δᵀΛδ`` with ``Λ = Σ HᵢᵀRᵢ⁻¹Hᵢ`` (the prior's information
+  included) and ``η = −∇F(x̂)``; sensor j's factors contribute ``(Λ_j, η_j)``.
+* **Sub-solutions.** Without sensor j the cost is ``F − F_j``, with Hessian ``Λ − Λ_j`` and gradient
+  ``−(η − η_j)`` at x̂, so one Gauss–Newton step gives ``δ_j = (Λ − Λ_j)⁻¹(η − η_j)``; the all-in-view step is
+  ``δ₀ = Λ⁻¹η`` (≈ 0: x̂ is iSAM2's solution, off the optimum of this linearisation by its relinearisation
+  threshold's second-order terms). At the all-in-view optimum (η = 0) this is ``δ_j = −(Λ − Λ_j)⁻¹ g_j`` with
+  ``g_j = −η_j = Σ_{i∈j} HᵢᵀRᵢ⁻¹rᵢ`` the gradient of sensor j's factors.
+* **Separation.** ``Δ_j = [δ_j − δ₀]_θ`` (the newest state's attitude; both steps are tangent vectors at the same
+  x̂, so this is the angle between the two solutions to second order), covariances ``P₀ = [Λ⁻¹]``,
+  ``P_j = [(Λ − Λ_j)⁻¹]`` (newest 6×6 blocks) and ``D_j = P_j − P₀``: exact for the linearised window with L2
+  factors, because x̂₀ is the minimum-variance estimate from a superset of x̂_j's data with the same prior
+  (the orthogonality argument of Brenner 1996; :func:`fdir.integrity.separation_covariance` without C).
+* **Test and PL** are those of :class:`fdir.integrity.SolutionSeparationBank`, by the same functions
+  (:func:`~fdir.integrity.separation_statistic`, :func:`~fdir.integrity.solution_separation_pl`, the gate
+  ``χ²₃⁻¹(1 − P_fa/n)``).
+
+Robust losses: ``Λ``, ``η`` carry the weights of the robust factors at x̂ (GTSAM's reweighted linearisation), so
+the sub-solution keeps the all-in-view weights of the other sensors (it does not re-weight without j) and
+``P_j − P₀`` is no longer exact (a down-weighted estimator is not the minimum-variance one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from scipy import linalg, stats
+
+from fdir.integrity import (
+    IntegrityBudget,
+    SolutionSeparationBank,
+    covariance_pl,
+    separation_statistic,
+    solution_separation_pl,
+)
+from testbed.interfaces import Controls, Estimate, Measurements
+
+__all__ = ["WindowSeparation", "WindowSubSolutions", "window_sub_solutions"]
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowSubSolutions:
+    """The sub-solutions of one step's window (newest state; rad, rad/s).
+
+    Attributes
+    ----------
+    delta0 : ndarray (6,)
+        All-in-view Gauss–Newton step ``[Λ⁻¹η]`` of the newest state (``δθ``, ``δω``).
+    P0 : ndarray (6, 6)
+        All-in-view marginal ``[Λ⁻¹]`` of the newest state.
+    delta : list of ndarray (6,)
+        Per hypothesis ``[δ_j − δ₀]``: the separation of the sub-solution (its attitude part is ``Δ_j``).
+    P : list of ndarray (6, 6)
+        Per hypothesis ``[(Λ − Λ_j)⁻¹]``; ``inf`` everywhere when ``Λ − Λ_j`` is not positive definite.
+    D : list of ndarray (3, 3)
+        Per hypothesis the attitude separation covariance ``P_j − P₀`` (rad²).
+    """
+
+    delta0: np.ndarray
+    P0: np.ndarray
+    delta: list[np.ndarray]
+    P: list[np.ndarray]
+    D: list[np.ndarray]
+
+
+def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple[np.ndarray, np.ndarray]]
+                         ) -> WindowSubSolutions:
+    """One-step sub-solutions of a linearised window without each part's factors (module docstring).
+
+    Parameters
+    ----------
+    Lam : ndarray (n, n)
+        Information ``Λ`` of the whole window (the common prior included), newest state's 6 rows last.
+    eta : ndarray (n,)
+        ``η = Aᵀb = −∇F`` at the linearisation point (the Gauss–Newton step is ``Λ⁻¹η``).
+    parts : sequence of (ndarray (n, n), ndarray (n,))
+        ``(Λ_j, η_j)`` of the factors each hypothesis removes (an empty part: ``Λ_j = 0``, no separation).
+
+    Returns
+    -------
+    WindowSubSolutions
+    """
+    Lam = np.asarray(Lam, dtype=float)
+    eta = np.asarray(eta, dtype=float)
+    n = Lam.shape[0]
+    if Lam.shape != (n, n) or eta.shape != (n,) or n < 6:
+        raise ValueError(f"window_sub_solutions: Lam must be (n, n) and eta (n,) with n >= 6, got {Lam.shape}, "
+                         f"{eta.shape}")
+    rhs = np.zeros((n, 7))
+    rhs[:, 0] = eta
+    rhs[n - 6:, 1:] = np.eye(6)
+    c0 = linalg.cho_factor(Lam, lower=True, check_finite=True)
+    s0 = linalg.cho_solve(c0, rhs)
+    d0 = s0[n - 6:, 0].copy()
+    P0 = s0[n - 6:, 1:]
+    P0 = 0.5 * (P0 + P0.T)
+    delta, P, D = [], [], []
+    for L_j, e_j in parts:
+        rhs[:, 0] = eta - e_j
+        try:
+            c = linalg.cho_factor(Lam - L_j, lower=True, check_finite=True)
+        except linalg.LinAlgError:  # sensor j's factors carry information nothing else in the window has
+            delta.append(np.zeros(6))
+            P.append(np.full((6, 6), np.inf))
+            D.append(np.full((3, 3), np.inf))
+            continue
+        s = linalg.cho_solve(c, rhs)
+        Pj = s[n - 6:, 1:]
+        Pj = 0.5 * (Pj + Pj.T)
+        delta.append(s[n - 6:, 0] - d0)
+        P.append(Pj)
+        Dj = Pj[:3, :3] - P0[:3, :3]
+        D.append(0.5 * (Dj + Dj.T))
+    return WindowSubSolutions(d0, P0, delta, P, D)
+
+
+def _graph_of(e: Any) -> Any:
+    """The running factor graph of ``e`` (itself, or the one inside a lock-out monitor)."""
+    from estimators.factor_graph import FactorGraphEstimator
+
+    g = getattr(e, "inner_", e)
+    if not isinstance(g, FactorGraphEstimator):
+        raise ValueError(f"WindowSeparation.estimator: needs a FactorGraphEstimator (or a Monitored one), got "
+                         f"{type(g).__name__}")
+    return g
+
+
+class WindowSeparation:
+    """Solution separation of a factor graph's sliding window (an ``Estimator``; see the module docstring).
+
+    Publishes the all-in-view estimate of ``estimator`` with, in ``Estimate.extra``, the quantities of
+    :class:`fdir.integrity.SolutionSeparationBank` with the same meaning: ``pl_cov_rad`` (the covariance PL of
+    the estimator's own covariance plus the systematic part), ``pl_ss_rad`` (the solution-separation PL),
+    ``ss_alert``, ``ss_gate``, and per sensor ``ss_q_<sensor>`` (qⱼ) and ``ss_bound_<sensor>_rad`` (Tⱼ); also
+    ``ss_gn_rad``, the norm of the all-in-view Gauss–Newton step of the newest attitude (how far the published
+    estimate is from the optimum of the linearised window).
+
+    Parameters
+    ----------
+    estimator : FactorGraphEstimator or Monitored
+        The graph (iSAM2 solver, per-step graph); cloned at ``reset``.
+    sensors : tuple of str
+        The fault hypotheses (one per sensor: its factors in the window removed).
+    budget : IntegrityBudget or None
+    inertia_kg_m2 : array_like (3, 3) or None
+        Passed to the estimator (and the companion) if it has this parameter.
+    systematic : dict or None
+        The sensors' calibration uncertainty (:func:`fdir.integrity.systematic_of`). Its covariance
+        ``P_sys`` comes from a companion MEKF bank without hypotheses (``SolutionSeparationBank(companion,
+        sensors=())``, as the study's ``fg-l2`` pipeline) and is added to ``P₀`` and to every ``P_j``; the
+        separation covariance ``D_j`` gets none (docs/integrity.md: what this leaves out).
+    companion : str or None
+        Registered name of that MEKF (``None``: ``"mekf"`` for an L2 graph, ``"mekf-huber"`` otherwise).
+    """
+
+    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "systematic", "companion")
+
+    def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
+                 budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None,
+                 systematic: dict[str, dict[str, float]] | None = None, companion: str | None = None) -> None:
+        self.estimator = estimator
+        self.sensors = sensors
+        self.budget = budget
+        self.inertia_kg_m2 = inertia_kg_m2
+        self.systematic = systematic
+        self.companion = companion
+
+    def get_params(self, deep: bool = False) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    def set_params(self, **params: Any) -> WindowSeparation:
+        for k, v in params.items():
+            if k not in self._PARAMS:
+                raise ValueError(f"WindowSeparation: unknown parameter {k!r} (known: {', '.join(self._PARAMS)})")
+            setattr(self, k, v)
+        return self
+
+    def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
+        import estimators
+        from estimators._base import clone
+
+        if not self.sensors:
+            raise ValueError("WindowSeparation.sensors: need at least one fault hypothesis")
+        e = clone(self.estimator)
+        if self.inertia_kg_m2 is not None and "inertia_kg_m2" in e.get_params():
+            e.set_params(inertia_kg_m2=self.inertia_kg_m2)
+        g = getattr(e, "estimator", e)
+        _graph_of(g)
+        if g.solver != "isam2":
+            raise ValueError(f"WindowSeparation.estimator: needs solver='isam2', got {g.solver!r}")
+        e.reset(t_s, q_bo, omega_bi_b, P0)
+        self.estimator_ = e
+        self.budget_ = self.budget if self.budget is not None else IntegrityBudget()
+        self.gate_ = float(stats.chi2.isf(self.budget_.p_fa / len(self.sensors), 3))
+        self.companion_ = None
+        if self.systematic:
+            name = self.companion or ("mekf" if g.loss == "none" else "mekf-huber")
+            self.companion_ = SolutionSeparationBank(estimators.make(name), sensors=(), budget=self.budget_,
+                                                     inertia_kg_m2=self.inertia_kg_m2, systematic=self.systematic)
+            self.companion_.reset(t_s, q_bo, omega_bi_b, P0)
+
+    def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
+        if not hasattr(self, "estimator_"):
+            raise RuntimeError("WindowSeparation.step: call reset() first")
+        e0 = self.estimator_.step(k, meas, ctrl)
+        b = self.budget_
+        S = np.zeros((6, 6))
+        if self.companion_ is not None:
+            self.companion_.step(k, meas, ctrl)
+            S = self.companion_.systematic_covariances()[0]
+        extra = dict(e0.extra)
+        extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi))
+        extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
+        g = _graph_of(self.estimator_)
+        reinit = isinstance(extra.get("monitor"), dict) and bool(extra["monitor"].get("reinit", False))
+        if reinit or not g.window_:  # a fresh window after a re-initialisation: no separation to test yet
+            sub = None
+        else:
+            Lam, eta, parts = g.window_information()
+            n = Lam.shape[0]
+            zero = (np.zeros((n, n)), np.zeros(n))
+            sub = window_sub_solutions(Lam, eta, [parts.get(s, zero) for s in self.sensors])
+        self.sub_ = sub
+        if sub is None:
+            q = np.zeros(len(self.sensors))
+            pl, T = math.inf, np.full(len(self.sensors), math.inf)
+            gn = 0.0
+        else:
+            P0w = sub.P0 + S
+            pl, T, _ = solution_separation_pl(P0w, [Pj + S for Pj in sub.P], b, sub.D)
+            q = np.array([separation_statistic(d[:3], Dj) for d, Dj in zip(sub.delta, sub.D, strict=True)])
+            gn = float(np.linalg.norm(sub.delta0[:3]))
+        extra.update({
+            "pl_ss_rad": float(pl),
+            "ss_alert": bool(np.any(q > self.gate_)),
+            "ss_gate": self.gate_,
+            "ss_gn_rad": gn,
+            **{f"ss_q_{s}": float(x) for s, x in zip(self.sensors, q, strict=True)},
+            **{f"ss_bound_{s}_rad": float(t) for s, t in zip(self.sensors, T, strict=True)},
+        })
+        return dataclasses.replace(e0, extra=extra)
