@@ -1075,20 +1075,22 @@ class FactorGraphEstimator(EstimatorBase):
         return out
 
     def window_information(self) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
-        """The window's Gauss–Newton system at the current estimate (iSAM2 solver; computed on call only).
+        """The window's linear system as iSAM2 solves it (iSAM2 solver; computed on call only).
 
         Every factor the smoother holds (the marginalised prior of the states that left the window, the process
-        factors, the measurement factors, robust ones reweighted at the estimate) is linearised at the current
-        estimate, ``½‖A δ − b‖²``; returns ``(Λ, η)`` = ``(AᵀA, Aᵀb)`` (n, n), (n,) over the window's states
-        oldest first, 6 per state (``δθ`` (rad) then ``δω`` (rad/s) or ``δβ``: the newest state is the last 6;
-        the Gauss–Newton step is ``Λ⁻¹η``) and, per sensor, the ``(Λ_s, η_s)`` of its measurement factors in the
+        factors, the measurement factors, robust ones reweighted) is linearised at iSAM2's linearisation point
+        θ_lin, ``½‖A δ − b‖²`` (the marginalised prior is a Gaussian on the delta from θ_lin: it has no
+        linearisation point of its own, so θ_lin is the point where the system is consistent); returns
+        ``(Λ, η)`` = ``(AᵀA, Aᵀb)`` (n, n), (n,) over the window's states oldest first, 6 per state (``δθ``
+        (rad) then ``δω`` (rad/s) or ``δβ``; the newest state is the last 6; ``Λ⁻¹η`` is iSAM2's delta, the
+        estimate is ``θ_lin ⊕ Λ⁻¹η``) and, per sensor, the ``(Λ_s, η_s)`` of its measurement factors in the
         window alone (same indexing). Used by :mod:`fdir.window_separation`.
         """
         if self.solver != "isam2":
             raise ValueError(f"solver: window_information needs 'isam2', got {self.solver!r}")
         sm = self.smoother_
         lin = self.lin_
-        gfg = sm.getFactorsUnsafe().linearize(sm.calculateEstimate())
+        gfg = sm.getFactorsUnsafe().linearize(sm.getLinearizationPoint())
         self.lin_ = lin  # the process factors' callbacks record their Jacobians there (the recursion's input)
         order = gtsam.Ordering()
         at: dict[int, int] = {}
