@@ -223,8 +223,9 @@ class WindowSeparation:
             self.companion_.step(k, meas, ctrl)
             S = self.companion_.systematic_covariances()[0]
         extra = dict(e0.extra)
-        extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi))
         extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
+        extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi)) if self.companion_ is not None \
+            else extra["pl_cov_filter_rad"]
         g = _graph_of(self.estimator_)
         reinit = isinstance(extra.get("monitor"), dict) and bool(extra["monitor"].get("reinit", False))
         if reinit or not g.window_:  # a fresh window after a re-initialisation: no separation to test yet

@@ -56,6 +56,8 @@ PIPELINES: dict[str, tuple[str, bool]] = {
     "fg-gnc": ("fg-gnc", False),
     "ss-mekf": ("mekf", True),
     "ss-mekf-huber": ("mekf-huber", True),
+    # the factor graph's window: marginal-based sub-solutions (fdir.window_separation), no exclusion output
+    "ss-fg-l2": ("fg-l2", True),
 }
 DEFAULT_PIPELINES = ("mekf", "mekf-huber", "fg-l2", "fg-gnc", "ss-mekf", "ss-mekf-huber")
 #: nominal, single-sensor faults (a bias and a stuck magnetometer, a drifting and a spiking fine sun sensor) and
@@ -105,7 +107,17 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
     t0 = float(tel["t_s"][0])
     n = tel.n_steps
     out = {"q": np.empty((n, 4)), "pl": np.empty(n), "alert": np.zeros(n, bool)}
-    if is_bank:
+    if is_bank and base.startswith("fg"):
+        from fdir.window_separation import WindowSeparation
+
+        ws = WindowSeparation(estimators.make(base), sensors=BANK_SENSORS, budget=budget, inertia_kg_m2=inertia,
+                              systematic=systematic or None)
+        ws.reset(t0, q0, w0, P0)
+
+        def step(k: int, meas: Any, ctrl: Any) -> None:
+            x = ws.step(k, meas, ctrl)
+            out["q"][k], out["pl"][k], out["alert"][k] = x.q_bo, x.extra["pl_ss_rad"], x.extra["ss_alert"]
+    elif is_bank:
         bank = SolutionSeparationBank(estimators.make(base), sensors=BANK_SENSORS, budget=budget,
                                       inertia_kg_m2=inertia, systematic=systematic or None)
         bank.reset(t0, q0, w0, P0)
@@ -197,7 +209,7 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     row.update({f"during_{k}": v for k, v in _scores(err, pl, alert, al, mask & active, t, None).items()
                 if k.endswith(("_count", "n_epochs"))})
     row["rms_deg"] = float(np.degrees(np.sqrt(np.mean(err[mask] ** 2)))) if mask.any() else float("nan")
-    if bank:
+    if bank and "q_fde" in o:
         err_f = np.radians(attitude_error_deg(tel["q_bo"], o["q_fde"]))
         # the exclusion output's alert: only until it excludes (afterwards it publishes a fault-free solution)
         row.update(_scores(err_f, o["pl_fde"], o["alert"] & (o["excluded"] < 0), al, mask, t, onset, "fde_"))
