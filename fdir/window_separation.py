@@ -43,6 +43,7 @@ from scipy import linalg, stats
 from fdir.integrity import (
     IntegrityBudget,
     SolutionSeparationBank,
+    _systematic_jacobian,
     covariance_pl,
     separation_statistic,
     solution_separation_pl,
@@ -68,6 +69,8 @@ class WindowSubSolutions:
         Per hypothesis ``[(Λ − Λ_j)⁻¹]``; ``inf`` everywhere when ``Λ − Λ_j`` is not positive definite.
     D : list of ndarray (3, 3)
         Per hypothesis the attitude separation covariance ``P_j − P₀`` (rad²).
+    solved : list of (ndarray (6, m) or None)
+        Per hypothesis the newest state's rows of ``(Λ − Λ_j)⁻¹ G_j`` for the given right-hand sides.
     """
 
     delta0: np.ndarray
@@ -75,10 +78,11 @@ class WindowSubSolutions:
     delta: list[np.ndarray]
     P: list[np.ndarray]
     D: list[np.ndarray]
+    solved: list[np.ndarray | None]
 
 
-def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple[np.ndarray, np.ndarray]]
-                         ) -> WindowSubSolutions:
+def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple[np.ndarray, np.ndarray]],
+                         rhs: Sequence[np.ndarray | None] | None = None) -> WindowSubSolutions:
     """One-step sub-solutions of a linearised window without each part's factors (module docstring).
 
     Parameters
@@ -89,6 +93,9 @@ def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple
         ``η = Aᵀb = −∇F`` at the linearisation point (the Gauss–Newton step is ``Λ⁻¹η``).
     parts : sequence of (ndarray (n, n), ndarray (n,))
         ``(Λ_j, η_j)`` of the factors each hypothesis removes (an empty part: ``Λ_j = 0``, no separation).
+    rhs : sequence of (ndarray (n, m) or None), or None
+        Per hypothesis further right-hand sides ``G``: ``[(Λ − Λ_j)⁻¹ G]`` of the newest state is returned in
+        ``solved`` (the systematic sensitivity of the separation, :class:`WindowSeparation`).
 
     Returns
     -------
@@ -100,32 +107,37 @@ def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple
     if Lam.shape != (n, n) or eta.shape != (n,) or n < 6:
         raise ValueError(f"window_sub_solutions: Lam must be (n, n) and eta (n,) with n >= 6, got {Lam.shape}, "
                          f"{eta.shape}")
-    rhs = np.zeros((n, 7))
-    rhs[:, 0] = eta
-    rhs[n - 6:, 1:] = np.eye(6)
+    B = np.zeros((n, 7))  # [η − η_j, the newest state's unit columns]
+    B[:, 0] = eta
+    B[n - 6:, 1:] = np.eye(6)
     c0 = linalg.cho_factor(Lam, lower=True, check_finite=True)
-    s0 = linalg.cho_solve(c0, rhs)
+    s0 = linalg.cho_solve(c0, B)
     d0 = s0[n - 6:, 0].copy()
     P0 = s0[n - 6:, 1:]
     P0 = 0.5 * (P0 + P0.T)
-    delta, P, D = [], [], []
-    for L_j, e_j in parts:
-        rhs[:, 0] = eta - e_j
+    delta, P, D, solved = [], [], [], []
+    extra = list(rhs) if rhs is not None else [None] * len(parts)
+    if len(extra) != len(parts):
+        raise ValueError(f"window_sub_solutions.rhs: one per part ({len(parts)}), got {len(extra)}")
+    for (L_j, e_j), G in zip(parts, extra, strict=True):
+        B[:, 0] = eta - e_j
         try:
             c = linalg.cho_factor(Lam - L_j, lower=True, check_finite=True)
         except linalg.LinAlgError:  # sensor j's factors carry information nothing else in the window has
             delta.append(np.zeros(6))
             P.append(np.full((6, 6), np.inf))
             D.append(np.full((3, 3), np.inf))
+            solved.append(None if G is None else np.full((6, G.shape[1]), np.inf))
             continue
-        s = linalg.cho_solve(c, rhs)
-        Pj = s[n - 6:, 1:]
+        s = linalg.cho_solve(c, B if G is None else np.hstack([B, G]))
+        Pj = s[n - 6:, 1:7]
         Pj = 0.5 * (Pj + Pj.T)
         delta.append(s[n - 6:, 0] - d0)
         P.append(Pj)
         Dj = Pj[:3, :3] - P0[:3, :3]
         D.append(0.5 * (Dj + Dj.T))
-    return WindowSubSolutions(d0, P0, delta, P, D)
+        solved.append(None if G is None else s[n - 6:, 7:].copy())
+    return WindowSubSolutions(d0, P0, delta, P, D, solved)
 
 
 def _graph_of(e: Any) -> Any:
@@ -212,38 +224,128 @@ class WindowSeparation:
             self.companion_ = SolutionSeparationBank(estimators.make(name), sensors=(), budget=self.budget_,
                                                      inertia_kg_m2=self.inertia_kg_m2, systematic=self.systematic)
             self.companion_.reset(t_s, q_bo, omega_bi_b, P0)
+        self.hist_: dict[int, tuple[np.ndarray, dict[int, np.ndarray]]] = {}
+
+    def _record_systematic(self, k: int, meas: Measurements, ctrl: Controls) -> np.ndarray:
+        """Step the companion; keep its sensitivity ``M`` (n_c, 6, 3) and each parameter's vector error per unit
+        ``J`` (:func:`fdir.integrity._systematic_jacobian`) of step ``k``; return its ``P_sys`` (6, 6)."""
+        comp = self.companion_
+        comp.step(k, meas, ctrl)
+        J = {}
+        for c, (sensor, kind, _) in enumerate(comp.sys_):
+            if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
+                J[c] = _systematic_jacobian(meas, sensor, kind)
+        self.hist_[int(k)] = (np.array(comp.M_[0]), J, float(meas.t_s))
+        return comp.systematic_covariances()[0]
+
+    def _window_sensitivity(self, g: Any, Lam: np.ndarray, factors: dict, prior: np.ndarray) -> np.ndarray:
+        """``E`` (n, 3 n_c): the all-in-view window solution's sensitivity to each calibration parameter
+        (estimate relative to the truth, so ``δθ = −E c`` at every window state), from the linear system:
+        ``E = Λ⁻¹ [Λ_p e_p + Σᵢ Aᵢᵀ Wᵢ J_c,ᵢ]`` with the prior's error ``e_p = −M⁻`` (the prior is the
+        prediction of the state from the data before it: the companion's sensitivity at the step before,
+        propagated by the kinematics ``δθ⁻ = δθ + dt δω``) and the window's measurement rows of each
+        parameter's sensor (``Wᵢ = ‖Aᵢ‖_F/√2``)."""
+        sys_ = self.companion_.sys_
+        n = Lam.shape[0]
+        B = np.zeros((n, 3 * len(sys_)))
+        for i, st in enumerate(g.window_):
+            cols = prior[:, 6 * i:6 * i + 6]
+            if not cols.any():
+                continue
+            h = self.hist_.get(st.k - 1)
+            if h is None:
+                continue
+            dt = st.t - h[2]
+            for c in range(len(sys_)):
+                Mp = h[0][c].copy()  # predicted to the state: δθ⁻ = δθ + dt δω (δω held over the step)
+                Mp[:3] += dt * Mp[3:]
+                B[:, 3 * c:3 * c + 3] -= cols @ Mp
+        for c, (s_c, _, _) in enumerate(sys_):
+            for k, off, A, _ in factors.get(s_c, ()):
+                h = self.hist_.get(k)
+                if h is not None and c in h[1]:
+                    w = float(np.linalg.norm(A)) / math.sqrt(2.0)
+                    B[off:off + 3, 3 * c:3 * c + 3] += w * (A.T @ h[1][c])
+        return linalg.cho_solve(linalg.cho_factor(Lam, lower=True), B)
+
+    def _systematic_rhs(self, n: int, rows: list[tuple[int, int, np.ndarray, np.ndarray]], sensor: str,
+                        E: np.ndarray) -> np.ndarray:
+        """``G_j`` (n, 3 n_c): per parameter c, ``−Σ_{i∈j} Aᵢᵀ(Aᵢ M_c,ᵢ + Wᵢ J_c,ᵢ)`` at the rows of sensor j
+        (``M_c,ᵢ = −E_c`` the δθ sensitivity of the row's state, ``Wᵢ = ‖Aᵢ‖_F/√2``, the whitening of a
+        direction row, whose unwhitened Jacobian ``[b×]`` has ``‖[b×]‖_F = √2``; ``J`` only for sensor j's
+        own parameters), so that ``[(Λ − Λ_j)⁻¹ G_j]`` is the separation's sensitivity ``∂Δⱼ/∂c``."""
+        sys_ = self.companion_.sys_
+        G = np.zeros((n, 3 * len(sys_)))
+        for k, off, A, _ in rows:
+            h = self.hist_.get(k)
+            AtA = A.T @ A
+            w = float(np.linalg.norm(A)) / math.sqrt(2.0)
+            for c, (s_c, _, _) in enumerate(sys_):
+                g = -AtA @ E[off:off + 3, 3 * c:3 * c + 3]
+                if s_c == sensor and h is not None and c in h[1]:
+                    g = g + w * (A.T @ h[1][c])
+                G[off:off + 3, 3 * c:3 * c + 3] -= g
+        return G
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         if not hasattr(self, "estimator_"):
             raise RuntimeError("WindowSeparation.step: call reset() first")
         e0 = self.estimator_.step(k, meas, ctrl)
         b = self.budget_
-        S = np.zeros((6, 6))
-        if self.companion_ is not None:
-            self.companion_.step(k, meas, ctrl)
-            S = self.companion_.systematic_covariances()[0]
+        S = self._record_systematic(k, meas, ctrl) if self.companion_ is not None else np.zeros((6, 6))
         extra = dict(e0.extra)
         extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
         extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi)) if self.companion_ is not None \
             else extra["pl_cov_filter_rad"]
         g = _graph_of(self.estimator_)
         reinit = isinstance(extra.get("monitor"), dict) and bool(extra["monitor"].get("reinit", False))
-        if reinit or not g.window_:  # a fresh window after a re-initialisation: no separation to test yet
-            sub = None
-        else:
-            Lam, eta, parts = g.window_information()
+        sub = None
+        n_h = len(self.sensors)
+        if not reinit and g.window_:  # (a fresh window after a re-initialisation: no separation to test yet)
+            Lam, eta, factors, prior = g.window_information()
             n = Lam.shape[0]
-            zero = (np.zeros((n, n)), np.zeros(n))
-            sub = window_sub_solutions(Lam, eta, [parts.get(s, zero) for s in self.sensors])
+            E = self._window_sensitivity(g, Lam, factors, prior) if self.companion_ is not None else None
+            parts, rhs = [], []
+            for s in self.sensors:
+                L_s, e_s = np.zeros((n, n)), np.zeros(n)
+                for _, off, A, bb in factors.get(s, ()):
+                    L_s[off:off + 3, off:off + 3] += A.T @ A
+                    e_s[off:off + 3] += A.T @ bb
+                parts.append((L_s, e_s))
+                if self.companion_ is not None:
+                    rhs.append(self._systematic_rhs(n, factors[s], s, E) if s in factors else None)
+            sub = window_sub_solutions(Lam, eta, parts, rhs if self.companion_ is not None else None)
+            if self.companion_ is not None:
+                k_old = g.window_[0].k
+                for kk in [kk for kk in self.hist_ if kk < k_old - 1]:  # (k_old − 1: the prior's)
+                    del self.hist_[kk]
         self.sub_ = sub
         if sub is None:
-            q = np.zeros(len(self.sensors))
-            pl, T = math.inf, np.full(len(self.sensors), math.inf)
+            q = np.zeros(n_h)
+            pl, T = math.inf, np.full(n_h, math.inf)
             gn = 0.0
         else:
-            P0w = sub.P0 + S
-            pl, T, _ = solution_separation_pl(P0w, [Pj + S for Pj in sub.P], b, sub.D)
-            q = np.array([separation_statistic(d[:3], Dj) for d, Dj in zip(sub.delta, sub.D, strict=True)])
+            P0 = sub.P0[:3, :3].copy()
+            M0 = []  # the newest attitude's δθ sensitivity to each calibration parameter (3, 3)
+            if E is not None:
+                for c, (_, _, sig) in enumerate(self.companion_.sys_):
+                    M0.append(-E[n - 6:n - 3, 3 * c:3 * c + 3])
+                    P0 += sig * sig * (M0[c] @ M0[c].T)
+            self.M0_ = M0
+            Ps, D = [], []
+            for Pj, Dj, a in zip(sub.P, sub.D, sub.solved, strict=True):
+                Pj = Pj[:3, :3] + (P0 - sub.P0[:3, :3])
+                if a is not None:  # the separation's response to the calibration errors, a_c = ∂Δⱼ/∂c
+                    Pj = Pj - (P0 - sub.P0[:3, :3])
+                    for c, (_, _, sig) in enumerate(self.companion_.sys_):
+                        a_c = a[:3, 3 * c:3 * c + 3]
+                        Dj = Dj + sig * sig * (a_c @ a_c.T)
+                        m = M0[c] - a_c  # the sub-solution's sensitivity (δθⱼ = δθ₀ − Δⱼ)
+                        Pj = Pj + sig * sig * (m @ m.T)
+                Ps.append(Pj)
+                D.append(Dj)
+            pl, T, _ = solution_separation_pl(P0, Ps, b, D)
+            q = np.array([separation_statistic(d[:3], Dj) for d, Dj in zip(sub.delta, D, strict=True)])
             gn = float(np.linalg.norm(sub.delta0[:3]))
         extra.update({
             "pl_ss_rad": float(pl),

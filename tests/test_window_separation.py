@@ -267,3 +267,54 @@ def test_nominal_separation_statistic_is_chi2_3():
         assert q.size >= 600, s
         assert 1.84 <= q.mean() <= 4.16, (s, q.mean())
         assert np.mean(q > q95) <= 0.153, (s, np.mean(q > q95))
+
+
+def test_window_systematic_sensitivity_against_an_injected_misalignment():
+    """Oracle for the systematic part: the same sunlit telemetry replayed with its magnetometer vectors turned by
+    a 5e-4 rad misalignment θ (the same truth, noise and controls: an open-loop injection), against the
+    unchanged replay. The all-in-view window's sensitivity E (fdir.window_separation: the window's linear
+    system, with the companion MEKF's sensitivity standing in for the data in the prior) must predict the
+    change of the smoothed error at every window state, −E θ, within 5 % of its size: the bound
+    tests/test_integrity.py sets for the same first-order model (its neglected second-order terms are
+    ~|Eθ|·|θ| here, far below; the rest is the companion's sensitivity standing in for the graph's own in
+    the prior)."""
+    from scipy.spatial.transform import Rotation
+
+    import estimators
+    from fdir.window_separation import _graph_of
+    from testbed.attitude import attitude_error
+    from testbed.replay import replay
+
+    theta = np.array([5e-4, 0.0, 0.0])
+    base = _run(1500.0, 260.0)
+    arr = dict(base.arrays)
+    arr["meas_mag"] = Rotation.from_rotvec(theta).apply(arr["meas_mag"])
+    mis = dataclasses.replace(base, arrays=arr)
+    sys_ = {"mag": {"misalignment_rad": 0.002}}
+    rec = {}
+    for name, tel in (("base", base), ("mis", mis)):
+        ws = WindowSeparation(estimators.make("fg-l2"), sensors=SENSORS, systematic=sys_)
+        q0, w0, P0 = _start(tel)
+        ws.reset(0.0, q0, w0, P0)
+        got = {}
+
+        def step(k, m, c, ws=ws, got=got, tel=tel):
+            e = ws.step(k, m, c)
+            if k in (150, 259):
+                fg = _graph_of(ws.estimator_)
+                Lam, _, factors, prior = fg.window_information()
+                E = ws._window_sensitivity(fg, Lam, factors, prior)
+                err = np.array([attitude_error(tel["q_bo"][kk], q) for kk, q, _ in fg.window_estimates()])
+                got[k] = (E, err)
+            return e
+
+        replay(tel, step)
+        rec[name] = got
+    for k in (150, 259):
+        E, err_b = rec["base"][k]
+        _, err_m = rec["mis"][k]
+        for i in range(err_b.shape[0]):
+            pred = -E[6 * i:6 * i + 3, 0:3] @ theta
+            d = err_m[i] - err_b[i]
+            assert np.linalg.norm(d) > 0.05 * theta[0]  # the misalignment does move the window
+            assert np.linalg.norm(d - pred) < 0.05 * np.linalg.norm(d), (k, i)

@@ -1074,7 +1074,8 @@ class FactorGraphEstimator(EstimatorBase):
             out.append((st.k, _q_of_R(R), self._omega_of(st, x)))
         return out
 
-    def window_information(self) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    def window_information(self) -> tuple[np.ndarray, np.ndarray, dict[str, list[tuple[int, int, np.ndarray,
+                                                                                    np.ndarray]]], np.ndarray]:
         """The window's linear system as iSAM2 solves it (iSAM2 solver; computed on call only).
 
         Every factor the smoother holds (the marginalised prior of the states that left the window, the process
@@ -1083,14 +1084,17 @@ class FactorGraphEstimator(EstimatorBase):
         linearisation point of its own, so θ_lin is the point where the system is consistent); returns
         ``(Λ, η)`` = ``(AᵀA, Aᵀb)`` (n, n), (n,) over the window's states oldest first, 6 per state (``δθ``
         (rad) then ``δω`` (rad/s) or ``δβ``; the newest state is the last 6; ``Λ⁻¹η`` is iSAM2's delta, the
-        estimate is ``θ_lin ⊕ Λ⁻¹η``) and, per sensor, the ``(Λ_s, η_s)`` of its measurement factors in the
-        window alone (same indexing). Used by :mod:`fdir.window_separation`.
+        estimate is ``θ_lin ⊕ Λ⁻¹η``) and, per sensor, its measurement factors in the window as
+        ``(k, offset, A (3, 3), b (3,))``: step index, index of the state's ``δθ`` in ``Λ``, the whitened
+        Jacobian on ``δθ`` and right-hand side; last, the information (n, n) of the marginalised prior alone.
+        Used by :mod:`fdir.window_separation`.
         """
         if self.solver != "isam2":
             raise ValueError(f"solver: window_information needs 'isam2', got {self.solver!r}")
         sm = self.smoother_
         lin = self.lin_
-        gfg = sm.getFactorsUnsafe().linearize(sm.getLinearizationPoint())
+        held = sm.getFactorsUnsafe()
+        gfg = held.linearize(sm.getLinearizationPoint())
         self.lin_ = lin  # the process factors' callbacks record their Jacobians there (the recursion's input)
         order = gtsam.Ordering()
         at: dict[int, int] = {}
@@ -1098,20 +1102,26 @@ class FactorGraphEstimator(EstimatorBase):
             order.push_back(st.kx)
             order.push_back(st.kv)
             at[st.kx] = 6 * i
+            at[st.kv] = 6 * i + 3
         Lam, eta = gfg.hessian(order)
-        n = Lam.shape[0]
-        parts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        prior = np.zeros_like(Lam)
+        marg = gtsam.GaussianFactorGraph()
+        keys: set[int] = set()
+        for i in range(held.size()):
+            if isinstance(held.at(i), gtsam.LinearContainerFactor):
+                marg.push_back(gfg.at(i))
+                keys.update(gfg.at(i).keys())
+        if keys:
+            idx = np.concatenate([np.arange(at[k], at[k] + 3) for k in sorted(keys, key=at.__getitem__)])
+            prior[np.ix_(idx, idx)] = marg.hessian(order)[0]
+        factors: dict[str, list[tuple[int, int, np.ndarray, np.ndarray]]] = {}
         rows = self.rows_
         for i in range(rows.head, rows.tail):
-            if rows.slot[i] < 0:
-                continue
-            f = gfg.at(int(rows.slot[i]))
-            A, b = f.jacobian()
-            o = at[f.keys()[0]]
-            L_s, e_s = parts.setdefault(rows.names[i], (np.zeros((n, n)), np.zeros(n)))
-            L_s[o:o + 3, o:o + 3] += A.T @ A
-            e_s[o:o + 3] += A.T @ b
-        return Lam, eta, parts
+            if rows.slot[i] >= 0:
+                f = gfg.at(int(rows.slot[i]))
+                A, b = f.jacobian()
+                factors.setdefault(rows.names[i], []).append((int(rows.k[i]), at[f.keys()[0]], A, b))
+        return Lam, eta, factors, prior
 
     def n_factors(self) -> int:
         """Number of factor slots held by the smoother (bounded when ``findUnusedFactorSlots`` reuses them)."""
