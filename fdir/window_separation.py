@@ -14,8 +14,9 @@ separation"):
 * **Sub-solutions.** Without sensor j the cost is ``F − F_j``, with Hessian ``Λ − Λ_j`` and gradient
   ``−(η − η_j)`` at x̂, so one Gauss–Newton step gives ``δ_j = (Λ − Λ_j)⁻¹(η − η_j)``; the all-in-view step is
   ``δ₀ = Λ⁻¹η`` (≈ 0: x̂ is iSAM2's solution, off the optimum of this linearisation by its relinearisation
-  threshold's second-order terms). At the all-in-view optimum (η = 0) this is ``δ_j = −(Λ − Λ_j)⁻¹ g_j`` with
-  ``g_j = −η_j = Σ_{i∈j} HᵢᵀRᵢ⁻¹rᵢ`` the gradient of sensor j's factors.
+  threshold's second-order terms). Relative to the all-in-view solution, ``δ_j − δ₀ = (Λ − Λ_j)⁻¹ g_j`` with
+  ``g_j = Λ_jδ₀ − η_j = Σ_{i∈j} HᵢᵀRᵢ⁻¹rᵢ`` the gradient of sensor j's factors there, i.e. one Gauss–Newton
+  step ``−(Λ − Λ_j)⁻¹ ∇(F − F_j)`` on the remaining cost (whose gradient at the optimum is ``−g_j``).
 * **Separation.** ``Δ_j = [δ_j − δ₀]_θ`` (the newest state's attitude; both steps are tangent vectors at the same
   x̂, so this is the angle between the two solutions to second order), covariances ``P₀ = [Λ⁻¹]``,
   ``P_j = [(Λ − Λ_j)⁻¹]`` (newest 6×6 blocks) and ``D_j = P_j − P₀``: exact for the linearised window with L2
@@ -171,10 +172,12 @@ class WindowSeparation:
     inertia_kg_m2 : array_like (3, 3) or None
         Passed to the estimator (and the companion) if it has this parameter.
     systematic : dict or None
-        The sensors' calibration uncertainty (:func:`fdir.integrity.systematic_of`). Its covariance
-        ``P_sys`` comes from a companion MEKF bank without hypotheses (``SolutionSeparationBank(companion,
-        sensors=())``, as the study's ``fg-l2`` pipeline) and is added to ``P₀`` and to every ``P_j``; the
-        separation covariance ``D_j`` gets none (docs/integrity.md: what this leaves out).
+        The sensors' calibration uncertainty (:func:`fdir.integrity.systematic_of`). A companion MEKF bank
+        without hypotheses (``SolutionSeparationBank(companion, sensors=())``, as the study's ``fg-l2``
+        pipeline) carries the sensitivity of the data before the window; the window's own linear system gives
+        the all-in-view sensitivity ``E`` at every window state and the separation's, ``a_j = ∂Δⱼ/∂c``; then
+        ``P₀ += Σ σ² M₀M₀ᵀ``, ``P_j += Σ σ² (M₀ − a_j)(M₀ − a_j)ᵀ``, ``D_j += Σ σ² a_j a_jᵀ`` (docs/integrity.md).
+        ``pl_cov_rad`` uses the companion's ``P_sys`` (as ``fg-l2``).
     companion : str or None
         Registered name of that MEKF (``None``: ``"mekf"`` for an L2 graph, ``"mekf-huber"`` otherwise).
     """
@@ -228,63 +231,70 @@ class WindowSeparation:
 
     def _record_systematic(self, k: int, meas: Measurements, ctrl: Controls) -> np.ndarray:
         """Step the companion; keep its sensitivity ``M`` (n_c, 6, 3) and each parameter's vector error per unit
-        ``J`` (:func:`fdir.integrity._systematic_jacobian`) of step ``k``; return its ``P_sys`` (6, 6)."""
+        ``J`` (n_c, 3, 3; :func:`fdir.integrity._systematic_jacobian`, zero where its sensor is not valid) of
+        step ``k``; return its ``P_sys`` (6, 6)."""
         comp = self.companion_
         comp.step(k, meas, ctrl)
-        J = {}
+        J = np.zeros((len(comp.sys_), 3, 3))
         for c, (sensor, kind, _) in enumerate(comp.sys_):
             if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
                 J[c] = _systematic_jacobian(meas, sensor, kind)
         self.hist_[int(k)] = (np.array(comp.M_[0]), J, float(meas.t_s))
         return comp.systematic_covariances()[0]
 
-    def _window_sensitivity(self, g: Any, Lam: np.ndarray, factors: dict, prior: np.ndarray) -> np.ndarray:
+    def _rows(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A sensor's window rows as arrays: state offsets (m,), ``A`` (m, 3, 3), the row whitening
+        ``W = ‖A‖_F/√2`` (m,) (a direction row's unwhitened Jacobian ``[b×]`` has ``‖[b×]‖_F = √2``) and the
+        recorded ``J`` of the row's step (m, n_c, 3, 3)."""
+        n_c = len(self.companion_.sys_)
+        off = np.array([r[1] for r in rows], dtype=np.int64)
+        A = np.array([r[2] for r in rows])
+        W = np.linalg.norm(A, axis=(1, 2)) / math.sqrt(2.0)
+        zero = np.zeros((n_c, 3, 3))
+        J = np.array([self.hist_[r[0]][1] if r[0] in self.hist_ else zero for r in rows])
+        return off, A, W, J
+
+    def _window_sensitivity(self, g: Any, Lam: np.ndarray, rows: dict, prior: np.ndarray) -> np.ndarray:
         """``E`` (n, 3 n_c): the all-in-view window solution's sensitivity to each calibration parameter
         (estimate relative to the truth, so ``δθ = −E c`` at every window state), from the linear system:
         ``E = Λ⁻¹ [Λ_p e_p + Σᵢ Aᵢᵀ Wᵢ J_c,ᵢ]`` with the prior's error ``e_p = −M⁻`` (the prior is the
         prediction of the state from the data before it: the companion's sensitivity at the step before,
         propagated by the kinematics ``δθ⁻ = δθ + dt δω``) and the window's measurement rows of each
-        parameter's sensor (``Wᵢ = ‖Aᵢ‖_F/√2``)."""
+        parameter's sensor (``rows``: :meth:`_rows` per sensor)."""
         sys_ = self.companion_.sys_
+        n_c = len(sys_)
         n = Lam.shape[0]
-        B = np.zeros((n, 3 * len(sys_)))
+        B = np.zeros((n, 3 * n_c))
         for i, st in enumerate(g.window_):
             cols = prior[:, 6 * i:6 * i + 6]
-            if not cols.any():
-                continue
             h = self.hist_.get(st.k - 1)
-            if h is None:
+            if h is None or not cols.any():
                 continue
-            dt = st.t - h[2]
-            for c in range(len(sys_)):
-                Mp = h[0][c].copy()  # predicted to the state: δθ⁻ = δθ + dt δω (δω held over the step)
-                Mp[:3] += dt * Mp[3:]
-                B[:, 3 * c:3 * c + 3] -= cols @ Mp
+            Mp = h[0].copy()  # (n_c, 6, 3), predicted to the state
+            Mp[:, :3] += (st.t - h[2]) * Mp[:, 3:]
+            B -= cols @ np.concatenate(list(Mp), axis=1)
         for c, (s_c, _, _) in enumerate(sys_):
-            for k, off, A, _ in factors.get(s_c, ()):
-                h = self.hist_.get(k)
-                if h is not None and c in h[1]:
-                    w = float(np.linalg.norm(A)) / math.sqrt(2.0)
-                    B[off:off + 3, 3 * c:3 * c + 3] += w * (A.T @ h[1][c])
+            if s_c in rows:
+                off, A, W, J = rows[s_c]
+                v = W[:, None, None] * np.einsum("mji,mjk->mik", A, J[:, c])  # Aᵢᵀ Wᵢ J_c,ᵢ
+                idx = off[:, None] + np.arange(3)
+                np.add.at(B[:, 3 * c:3 * c + 3], idx, v)
         return linalg.cho_solve(linalg.cho_factor(Lam, lower=True), B)
 
-    def _systematic_rhs(self, n: int, rows: list[tuple[int, int, np.ndarray, np.ndarray]], sensor: str,
-                        E: np.ndarray) -> np.ndarray:
+    def _systematic_rhs(self, n: int, rows: tuple, sensor: str, E: np.ndarray) -> np.ndarray:
         """``G_j`` (n, 3 n_c): per parameter c, ``−Σ_{i∈j} Aᵢᵀ(Aᵢ M_c,ᵢ + Wᵢ J_c,ᵢ)`` at the rows of sensor j
-        (``M_c,ᵢ = −E_c`` the δθ sensitivity of the row's state, ``Wᵢ = ‖Aᵢ‖_F/√2``, the whitening of a
-        direction row, whose unwhitened Jacobian ``[b×]`` has ``‖[b×]‖_F = √2``; ``J`` only for sensor j's
-        own parameters), so that ``[(Λ − Λ_j)⁻¹ G_j]`` is the separation's sensitivity ``∂Δⱼ/∂c``."""
-        sys_ = self.companion_.sys_
-        G = np.zeros((n, 3 * len(sys_)))
-        for k, off, A, _ in rows:
-            h = self.hist_.get(k)
-            AtA = A.T @ A
-            w = float(np.linalg.norm(A)) / math.sqrt(2.0)
-            for c, (s_c, _, _) in enumerate(sys_):
-                g = -AtA @ E[off:off + 3, 3 * c:3 * c + 3]
-                if s_c == sensor and h is not None and c in h[1]:
-                    g = g + w * (A.T @ h[1][c])
-                G[off:off + 3, 3 * c:3 * c + 3] -= g
+        (``M_c,ᵢ = −E_c`` the δθ sensitivity of the row's state; ``J`` only for sensor j's own parameters), so
+        that ``[(Λ − Λ_j)⁻¹ G_j]`` is the separation's sensitivity ``∂Δⱼ/∂c``."""
+        off, A, W, J = rows
+        idx = off[:, None] + np.arange(3)
+        AtA = np.einsum("mji,mjk->mik", A, A)
+        g = np.einsum("mij,mjk->mik", AtA, E[idx])  # Aᵢᵀ Aᵢ E (m, 3, 3 n_c) = −Aᵢᵀ Aᵢ M
+        for c, (s_c, _, _) in enumerate(self.companion_.sys_):
+            if s_c == sensor:
+                g[:, :, 3 * c:3 * c + 3] -= W[:, None, None] * np.einsum("mji,mjk->mik", A, J[:, c])
+        G = np.zeros((n, E.shape[1]))
+        np.add.at(G, idx, g)  # −Σ Aᵀ(A M + W J)
         return G
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
@@ -304,7 +314,10 @@ class WindowSeparation:
         if not reinit and g.window_:  # (a fresh window after a re-initialisation: no separation to test yet)
             Lam, eta, factors, prior = g.window_information()
             n = Lam.shape[0]
-            E = self._window_sensitivity(g, Lam, factors, prior) if self.companion_ is not None else None
+            E = None
+            if self.companion_ is not None:
+                arrs = {s: self._rows(r) for s, r in factors.items()}
+                E = self._window_sensitivity(g, Lam, arrs, prior)
             parts, rhs = [], []
             for s in self.sensors:
                 L_s, e_s = np.zeros((n, n)), np.zeros(n)
@@ -313,7 +326,7 @@ class WindowSeparation:
                     e_s[off:off + 3] += A.T @ bb
                 parts.append((L_s, e_s))
                 if self.companion_ is not None:
-                    rhs.append(self._systematic_rhs(n, factors[s], s, E) if s in factors else None)
+                    rhs.append(self._systematic_rhs(n, arrs[s], s, E) if s in factors else None)
             sub = window_sub_solutions(Lam, eta, parts, rhs if self.companion_ is not None else None)
             if self.companion_ is not None:
                 k_old = g.window_[0].k

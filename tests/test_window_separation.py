@@ -303,7 +303,7 @@ def test_window_systematic_sensitivity_against_an_injected_misalignment():
             if k in (150, 259):
                 fg = _graph_of(ws.estimator_)
                 Lam, _, factors, prior = fg.window_information()
-                E = ws._window_sensitivity(fg, Lam, factors, prior)
+                E = ws._window_sensitivity(fg, Lam, {s: ws._rows(r) for s, r in factors.items()}, prior)
                 err = np.array([attitude_error(tel["q_bo"][kk], q) for kk, q, _ in fg.window_estimates()])
                 got[k] = (E, err)
             return e
