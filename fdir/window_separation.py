@@ -34,6 +34,7 @@ the sub-solution keeps the all-in-view weights of the other sensors (it does not
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -139,6 +140,16 @@ def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple
         D.append(0.5 * (Dj + Dj.T))
         solved.append(None if G is None else s[n - 6:, 7:].copy())
     return WindowSubSolutions(d0, P0, delta, P, D, solved)
+
+
+@functools.cache
+def _blas() -> Any:
+    """The BLAS thread-pool controller (threadpoolctl): the window's 126-state solves run single-threaded —
+    OpenBLAS's threads on these small matrices cost 2–4× the CPU on this loaded 2-core machine (400 steps of
+    a dispersed replay: 7.0–13.4 CPU-s threaded, 3.2–3.4 CPU-s single-threaded)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 def _graph_of(e: Any) -> Any:
@@ -297,21 +308,10 @@ class WindowSeparation:
         np.add.at(G, idx, g)  # −Σ Aᵀ(A M + W J)
         return G
 
-    def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
-        if not hasattr(self, "estimator_"):
-            raise RuntimeError("WindowSeparation.step: call reset() first")
-        e0 = self.estimator_.step(k, meas, ctrl)
-        b = self.budget_
-        S = self._record_systematic(k, meas, ctrl) if self.companion_ is not None else np.zeros((6, 6))
-        extra = dict(e0.extra)
-        extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
-        extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi)) if self.companion_ is not None \
-            else extra["pl_cov_filter_rad"]
-        g = _graph_of(self.estimator_)
-        reinit = isinstance(extra.get("monitor"), dict) and bool(extra["monitor"].get("reinit", False))
-        sub = None
-        n_h = len(self.sensors)
-        if not reinit and g.window_:  # (a fresh window after a re-initialisation: no separation to test yet)
+    def _sub_solutions(self, g: Any) -> tuple[WindowSubSolutions, np.ndarray | None]:
+        """The step's sub-solutions and (with ``systematic``) the window sensitivity ``E``, single-threaded
+        BLAS (:func:`_blas`)."""
+        with _blas().limit(limits=1, user_api="blas"):
             Lam, eta, factors, prior = g.window_information()
             n = Lam.shape[0]
             E = None
@@ -332,6 +332,24 @@ class WindowSeparation:
                 k_old = g.window_[0].k
                 for kk in [kk for kk in self.hist_ if kk < k_old - 1]:  # (k_old − 1: the prior's)
                     del self.hist_[kk]
+        return sub, E
+
+    def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
+        if not hasattr(self, "estimator_"):
+            raise RuntimeError("WindowSeparation.step: call reset() first")
+        e0 = self.estimator_.step(k, meas, ctrl)
+        b = self.budget_
+        S = self._record_systematic(k, meas, ctrl) if self.companion_ is not None else np.zeros((6, 6))
+        extra = dict(e0.extra)
+        extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
+        extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi)) if self.companion_ is not None \
+            else extra["pl_cov_filter_rad"]
+        g = _graph_of(self.estimator_)
+        reinit = isinstance(extra.get("monitor"), dict) and bool(extra["monitor"].get("reinit", False))
+        sub, E = None, None
+        n_h = len(self.sensors)
+        if not reinit and g.window_:  # (a fresh window after a re-initialisation: no separation to test yet)
+            sub, E = self._sub_solutions(g)
         self.sub_ = sub
         if sub is None:
             q = np.zeros(n_h)
@@ -342,7 +360,7 @@ class WindowSeparation:
             M0 = []  # the newest attitude's δθ sensitivity to each calibration parameter (3, 3)
             if E is not None:
                 for c, (_, _, sig) in enumerate(self.companion_.sys_):
-                    M0.append(-E[n - 6:n - 3, 3 * c:3 * c + 3])
+                    M0.append(-E[-6:-3, 3 * c:3 * c + 3])
                     P0 += sig * sig * (M0[c] @ M0[c].T)
             self.M0_ = M0
             Ps, D = [], []
