@@ -48,8 +48,12 @@ from testbed.interfaces import Controls, Estimate, Measurements
 
 __all__ = [
     "SEPARATION_INFLATION",
+    "SYSTEMATIC_KINDS",
+    "AlbedoHead",
     "IntegrityBudget",
     "SolutionSeparationBank",
+    "albedo_head_of",
+    "albedo_jacobian",
     "covariance_pl",
     "integrity_state",
     "rate_ci",
@@ -299,22 +303,30 @@ class SolutionSeparationBank:
         named: 1).
     systematic : dict or None
         The calibration uncertainty of each sensor, ``{sensor: {kind: σ}}`` with kinds ``"misalignment_rad"``
-        (body rotation vector, σ per component), ``"bias"`` (added to the unit vector, σ per component) and
-        ``"residual_field_T"`` (magnetometer, σ per component, T): constant errors the filters do not model
-        (e.g. the ``[dispersions]`` table's, :func:`systematic_of`). Each member carries the linearised
-        sensitivity ``M`` (6×3) of its error to each such constant (``M⁺ = A Φ M − Gᵢ Jᵢ``, ``Jᵢ`` the vector
-        error per unit parameter), so ``P_sys = Σ σ² M Mᵀ`` is added to every covariance and cross-covariance
-        of the integrity formulas (``"cross"`` only). ``None``: none. ``sensors = ()`` with ``systematic`` gives
-        the covariance PL of the estimator with its systematic errors (``extra["pl_cov_rad"]``) and no
-        solution separation.
+        (body rotation vector, σ per component), ``"bias"`` (added to the unit vector, σ per component),
+        ``"residual_field_T"`` (magnetometer, σ per component, T) and ``"albedo"`` (``sun_coarse``: the Earth's
+        albedo coefficient a, a scalar; σ is the root of the second moment it is bounded by, ``a_max``):
+        constant errors the filters do not model (e.g. the ``[dispersions]`` table's, :func:`systematic_of`).
+        Each member carries the linearised sensitivity ``M`` (6×m, m the parameter's dimension: 3, or 1 for
+        the albedo) of its error to each such constant (``M⁺ = A Φ M − Gᵢ Jᵢ``, ``Jᵢ`` the vector error per
+        unit parameter), so ``P_sys = Σ σ² M Mᵀ`` is added to every covariance and cross-covariance of the
+        integrity formulas (``"cross"`` only). ``None``: none. ``sensors = ()`` with ``systematic`` gives the
+        covariance PL of the estimator with its systematic errors (``extra["pl_cov_rad"]``) and no solution
+        separation.
+    albedo_head : AlbedoHead or None
+        The coarse sun sensor's photodiode head and albedo grid (:func:`albedo_head_of`); needed when
+        ``systematic`` has an ``"albedo"`` term (its Jacobian :func:`albedo_jacobian` is evaluated each step at
+        the all-in-view estimate's attitude and the onboard orbit and sun).
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic")
+    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic",
+               "albedo_head")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
                  inflation: dict[str, float] | None = None,
-                 systematic: dict[str, dict[str, float]] | None = None) -> None:
+                 systematic: dict[str, dict[str, float]] | None = None,
+                 albedo_head: AlbedoHead | None = None) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
@@ -322,6 +334,7 @@ class SolutionSeparationBank:
         self.separation = separation
         self.inflation = inflation
         self.systematic = systematic
+        self.albedo_head = albedo_head
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -381,8 +394,11 @@ class SolutionSeparationBank:
                     self.sys_.append((sensor, kind, float(sig)))
         if self.sys_ and self.separation != "cross":
             raise ValueError("SolutionSeparationBank.systematic: needs separation='cross'")
+        if any(kind == "albedo" for _, kind, _ in self.sys_) and not isinstance(self.albedo_head, AlbedoHead):
+            raise ValueError("SolutionSeparationBank.albedo_head: an 'albedo' systematic term needs the coarse sun "
+                             f"sensor's AlbedoHead (albedo_head_of(scenario)), got {self.albedo_head!r}")
         n_m = len(self.sensors) + 1
-        self.M_ = [[np.zeros((6, 3)) for _ in self.sys_] for _ in range(n_m)]
+        self.M_ = [[np.zeros((6, SYSTEMATIC_KINDS[kind])) for _, kind, _ in self.sys_] for _ in range(n_m)]
 
     # -------------------------------------------------------------------------------- cross-covariance
     @staticmethod
@@ -447,7 +463,13 @@ class SolutionSeparationBank:
         J = {}
         for i, (sensor, kind, _) in enumerate(self.sys_):
             if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
-                J[i] = _systematic_jacobian(meas, sensor, kind)
+                if kind == "albedo":
+                    # the onboard geometry at the all-in-view estimate: nadir and sun in body, orbit radius
+                    A = quat_to_dcm(ests[0].q_bo)
+                    J[i] = albedo_jacobian(self.albedo_head, A @ np.asarray(meas.refs_o["nadir"], float),
+                                           A @ np.asarray(meas.refs_o[sensor], float), float(meas.orbit_radius_m))
+                else:
+                    J[i] = _systematic_jacobian(meas, sensor, kind)
         for f, (Phi, _, A, G) in enumerate(lin):
             M = self.M_[f]
             for i, (sensor, _, _) in enumerate(self.sys_):
@@ -508,7 +530,80 @@ class SolutionSeparationBank:
         return dataclasses.replace(e0, extra=extra)
 
 
-SYSTEMATIC_KINDS = ("misalignment_rad", "bias", "residual_field_T")
+#: systematic parameter kinds and their dimension (docs/integrity.md "Calibration uncertainty", "Earth albedo")
+SYSTEMATIC_KINDS: dict[str, int] = {"misalignment_rad": 3, "bias": 3, "residual_field_T": 3, "albedo": 1}
+
+
+@dataclass(frozen=True)
+class AlbedoHead:
+    """The coarse sun sensor's photodiode head and albedo grid, as the onboard software knows them (design data).
+
+    Attributes
+    ----------
+    normals : ndarray (K, 3)
+        Unit diode normals, body frame (:func:`testbed.sensors.photodiode_head`).
+    solve : ndarray (3, K)
+        The head's linear solve ``N⁺``.
+    face : ndarray (3,)
+        Outward normal of the body face the sensor sits on (cells behind it are blocked).
+    has_face : bool
+    radius_m : float
+        Earth radius (m) of the albedo model.
+    n_rings, n_azimuth : int
+        Grid over the visible cap (``environment.albedo``).
+    """
+
+    normals: np.ndarray
+    solve: np.ndarray
+    face: np.ndarray
+    has_face: bool
+    radius_m: float
+    n_rings: int
+    n_azimuth: int
+
+
+def albedo_head_of(scenario: Any) -> AlbedoHead:
+    """The :class:`AlbedoHead` of a scenario's coarse sun sensor: the head and face of the simulator
+    (:func:`testbed.sensors.photodiode_head`, :func:`testbed.sensors.mount_face_normal`) and the albedo grid of
+    ``environment.albedo`` (not its albedo value: that is the per-run truth the onboard software does not know)."""
+    from testbed.environment.eclipse import R_EARTH_M
+    from testbed.sensors import mount_face_normal, photodiode_head
+
+    cs = scenario.sensors.coarse_sun
+    normals, solve = photodiode_head(cs.boresight_b, scenario.sensors.coarse_sun_head)
+    face = mount_face_normal(cs.position_m, scenario.spacecraft.body_size_m)
+    cfg = scenario.environment.albedo
+    return AlbedoHead(normals, solve, np.ascontiguousarray(face, dtype=float), True, float(R_EARTH_M),
+                      int(cfg.n_rings), int(cfg.n_azimuth))
+
+
+def albedo_jacobian(head: AlbedoHead, nadir_b: np.ndarray, sun_b: np.ndarray, r_m: float) -> np.ndarray:
+    """Coarse-sun direction error per unit albedo coefficient, ``J_a`` (3, 1), body frame.
+
+    The truth's sensor sees ``v = s + a·d`` with ``d = N⁺ ΔI(a = 1)`` (:func:`testbed.sensors.albedo_offset`,
+    the same kernel the simulator's sensor stage calls; ``ΔI`` is linear in ``a``), then normalises:
+    ``v/|v| = s + a (I − s sᵀ) d + O(a²|d|²)``, so ``J_a = (I − s sᵀ) d``.
+
+    Parameters
+    ----------
+    head : AlbedoHead
+    nadir_b, sun_b : ndarray (3,)
+        Unit nadir and sun directions in body (onboard: the orbit-frame references through the estimated
+        attitude).
+    r_m : float
+        Orbit radius (m).
+    """
+    from testbed.sensors import albedo_offset
+
+    s = np.ascontiguousarray(sun_b, dtype=float)
+    s = s / np.linalg.norm(s)
+    n = np.ascontiguousarray(nadir_b, dtype=float)
+    n = n / np.linalg.norm(n)
+    currents = np.empty(head.normals.shape[0])
+    d = np.empty(3)
+    albedo_offset(n, s, float(r_m), head.normals, head.solve, head.face, bool(head.has_face), 1.0,
+                  float(head.radius_m), int(head.n_rings), int(head.n_azimuth), currents, d)
+    return ((np.eye(3) - np.outer(s, s)) @ d)[:, None]
 
 
 def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarray:
@@ -527,10 +622,23 @@ def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarr
 
 def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
     """The sensors' calibration uncertainty from a scenario's ``[dispersions]`` table (σ per component), in the
-    form of :class:`SolutionSeparationBank`'s ``systematic`` (``{}`` without dispersions)."""
+    form of :class:`SolutionSeparationBank`'s ``systematic``.
+
+    With the Earth's albedo on (``environment.albedo.enabled``) the coarse sun sensor also gets an ``"albedo"``
+    term whose σ is the largest albedo the onboard software must allow for: the upper end of
+    ``dispersions.albedo`` when the scenario draws it, else the scenario's ``environment.albedo.albedo``. The
+    albedo's error is not zero-mean (a ≥ 0), so σ bounds its second moment, ``E[a²] ≤ a_max²``
+    (docs/integrity.md "Earth albedo"). ``{}`` without dispersions and albedo.
+    """
     d = getattr(scenario, "dispersions", None)
+    alb = getattr(getattr(scenario, "environment", None), "albedo", None)
+    albedo_on = bool(alb is not None and alb.enabled)
+    a_max = 0.0
+    if albedo_on:
+        drawn = d is not None and d.enabled and d.albedo is not None
+        a_max = float(d.albedo[1]) if drawn else float(alb.albedo)
     if d is None or not d.enabled:
-        return {}
+        return {"sun_coarse": {"albedo": a_max}} if a_max > 0 else {}
     out: dict[str, dict[str, float]] = {}
     for attr, name in (("fine_sun", "sun_fine"), ("coarse_sun", "sun_coarse"), ("nadir", "nadir"),
                        ("magnetometer", "mag")):
@@ -538,6 +646,8 @@ def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
         k = {"misalignment_rad": math.radians(sd.misalignment_deg), "bias": float(sd.bias)}
         if name == "mag":
             k["residual_field_T"] = float(d.sensors.residual_field_nT) * 1e-9
+        if name == "sun_coarse":
+            k["albedo"] = a_max
         out[name] = {a: v for a, v in k.items() if v > 0}
     return {a: v for a, v in out.items() if v}
 

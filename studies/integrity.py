@@ -94,7 +94,7 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
     bounded by its own covariance PL)."""
     import estimators
     from estimators.run import scenario_of
-    from fdir.integrity import SolutionSeparationBank, covariance_pl
+    from fdir.integrity import SolutionSeparationBank, albedo_head_of, covariance_pl
     from testbed.replay import initial_estimate, replay
 
     base, is_bank = PIPELINES[name]
@@ -102,12 +102,14 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
     inertia = scen.spacecraft.onboard_inertia_kg_m2 or scen.spacecraft.inertia_kg_m2
     init = scen.initial
     q0, w0, P0 = initial_estimate(tel, rng, init.estimate_attitude_error_deg, init.estimate_rate_error_deg_s)
+    # the coarse sensor's head and the albedo grid are design data (the drawn albedo value is not read)
+    head = albedo_head_of(scen) if any("albedo" in k for k in (systematic or {}).values()) else None
     t0 = float(tel["t_s"][0])
     n = tel.n_steps
     out = {"q": np.empty((n, 4)), "pl": np.empty(n), "alert": np.zeros(n, bool)}
     if is_bank:
         bank = SolutionSeparationBank(estimators.make(base), sensors=BANK_SENSORS, budget=budget,
-                                      inertia_kg_m2=inertia, systematic=systematic or None)
+                                      inertia_kg_m2=inertia, systematic=systematic or None, albedo_head=head)
         bank.reset(t0, q0, w0, P0)
         out.update({"q_fde": np.empty((n, 4)), "pl_fde": np.empty(n), "excluded": np.full(n, -1)})
         excluded = -1  # once a hypothesis is excluded, its sub-solution is published from then on
@@ -133,7 +135,7 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
         comp = None
         if systematic:
             comp = SolutionSeparationBank(estimators.make(COMPANION[base]), sensors=(), budget=budget,
-                                          inertia_kg_m2=inertia, systematic=systematic)
+                                          inertia_kg_m2=inertia, systematic=systematic, albedo_head=head)
             comp.reset(t0, q0, w0, P0)
 
         def step(k: int, meas: Any, ctrl: Any) -> None:

@@ -283,3 +283,111 @@ def test_nominal_dispersed_mi_rate_within_budget():
         n += int(m.sum())
     lo, _ = rate_ci(k, n)
     assert n >= 500 and lo <= budget.p_hmi, (k, n)
+
+
+# ---------------------------------------------------------------------------------------------- Earth albedo
+def _albedo_run(albedo: float | None, noise_free_coarse: bool, duration_s: float = 400.0):
+    """The first ``duration_s`` of the thesis preset (the slew from the initial attitude: the coarse sun sensor is
+    valid for steps 0–342 and its diodes face the sunlit Earth), with the Earth's albedo on at ``albedo`` or off
+    (``None``); same seed, so the same noise draws either way."""
+    import dataclasses
+
+    from testbed.scenario import thesis
+    from testbed.simulator import simulate
+
+    s = thesis(duration_s=duration_s)
+    alb = dataclasses.replace(s.environment.albedo, enabled=albedo is not None,
+                              albedo=0.3 if albedo is None else albedo)
+    s = s.replace(environment=dataclasses.replace(s.environment, albedo=alb))
+    if noise_free_coarse:
+        cs = dataclasses.replace(s.sensors.coarse_sun, noise_free=True)
+        s = s.replace(sensors=dataclasses.replace(s.sensors, coarse_sun=cs))
+    return s, simulate(s)
+
+
+def test_albedo_jacobian_against_the_truth_sensor():
+    """J_a (fdir.integrity.albedo_jacobian) against a finite difference of the truth sensor model: the same
+    noise-free coarse sun sensor simulated with the albedo at a = 0.05 and off; on every valid step the measured
+    direction changes by a·J_a (J_a at the true nadir, sun and radius) up to the second-order terms of the
+    normalisation, |normalise(s + ε) − s − (I − ssᵀ)ε| ≤ 2|ε|² (ε = a N⁺ΔI, |ε| ≈ the measured change; the head
+    solve N⁺ΔI itself is linear in a, so nothing else is neglected): tolerance 2.5|Δ|² + 1e-9."""
+    from fdir.integrity import albedo_head_of, albedo_jacobian
+
+    a = 0.05
+    scen, on = _albedo_run(a, True)
+    _, off = _albedo_run(None, True)
+    v = on["valid_sun_coarse"]
+    np.testing.assert_array_equal(v, off["valid_sun_coarse"])  # the albedo does not change validity
+    assert v.sum() > 300
+    head = albedo_head_of(scen)
+    worst = 0.0
+    for k in np.flatnonzero(v):
+        J = albedo_jacobian(head, on["nadir_true_b"][k], on["sun_true_b"][k], float(on["r_ref_m"][k]))
+        assert J.shape == (3, 1)
+        d = on["meas_sun_coarse"][k] - off["meas_sun_coarse"][k]
+        n = np.linalg.norm(d)
+        assert np.linalg.norm(d - a * J[:, 0]) <= 2.5 * n * n + 1e-9, k
+        worst = max(worst, n)
+    assert worst > math.radians(1.0)  # the albedo does move the sensor (by more than 5σ of its 3e-3 noise)
+
+
+def test_systematic_sensitivity_against_an_injected_albedo():
+    """Oracle of the albedo term: the same run (same noise) with the albedo at a = 0.1 and off; the MEKF's error
+    difference is its response to a, which the bank's sensitivity M (6×1, propagated with J_a at the estimated
+    attitude and the onboard orbit and sun) predicts as M·a. The response reaches ~2.7° here, so the neglected
+    second-order terms are a few % of it (measured 0.5–2.5 %; they scale as a²: at a = 0.3 the response reaches
+    7.7° and the residual 6 %): tolerance 5 % of |M a| while the coarse sensor is valid."""
+    from fdir.integrity import albedo_head_of
+    from testbed.attitude import attitude_error
+
+    a = 0.1
+    scen, on = _albedo_run(a, False)
+    _, off = _albedo_run(None, False)
+    sys_ = {"sun_coarse": {"albedo": a}}
+    head = albedo_head_of(scen)
+    import estimators
+    from testbed.replay import initial_estimate, replay
+
+    def run(tel):
+        bank = SolutionSeparationBank(estimators.make("mekf"), sensors=(), systematic=sys_, albedo_head=head)
+        q0, w0, P0 = initial_estimate(tel, np.random.default_rng(1), 1.0, 0.01)
+        bank.reset(0.0, q0, w0, P0)
+        rec = []
+
+        def step(k, m, c):
+            e = bank.step(k, m, c)
+            rec.append((e.q_bo, bank.M_[0][0].copy()))
+            return e
+
+        replay(tel, step)
+        return rec
+
+    rb, rm = run(off), run(on)
+    assert rb[0][1].shape == (6, 1)
+    for k in (50, 150, 250, 325):
+        d = attitude_error(on["q_bo"][k], rm[k][0]) - attitude_error(off["q_bo"][k], rb[k][0])
+        pred = rb[k][1][:3, 0] * a
+        assert np.linalg.norm(pred) > math.radians(0.5)
+        assert np.linalg.norm(d - pred) < 0.05 * np.linalg.norm(pred), k
+
+
+def test_systematic_of_albedo_and_the_head_it_needs():
+    """systematic_of: the dispersed preset draws a ~ U(0.25, 0.40), so the coarse sensor's albedo σ is a_max =
+    0.40 (the second-moment bound); the thesis preset has no albedo; a fixed albedo gives its value. A bank
+    with an albedo term and no head is refused by name."""
+    import dataclasses
+
+    import estimators
+    from fdir.integrity import systematic_of
+    from testbed.dispersions import dispersed
+    from testbed.scenario import thesis
+
+    assert systematic_of(dispersed())["sun_coarse"]["albedo"] == pytest.approx(0.40)
+    assert systematic_of(thesis()) == {}
+    t = thesis()
+    t = t.replace(environment=dataclasses.replace(
+        t.environment, albedo=dataclasses.replace(t.environment.albedo, enabled=True, albedo=0.3)))
+    assert systematic_of(t) == {"sun_coarse": {"albedo": 0.3}}
+    bank = SolutionSeparationBank(estimators.make("mekf"), sensors=(), systematic={"sun_coarse": {"albedo": 0.4}})
+    with pytest.raises(ValueError, match=r"SolutionSeparationBank\.albedo_head"):
+        bank.reset(0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
