@@ -141,7 +141,8 @@ def covariance_pl(P: np.ndarray, p: float) -> np.ndarray:
 
 
 def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: IntegrityBudget,
-                           Dsub: Sequence[np.ndarray] | None = None) -> tuple[float, np.ndarray, float]:
+                           Dsub: Sequence[np.ndarray] | None = None, per_hypothesis: bool = False,
+                           ) -> tuple[float, np.ndarray, Any]:
     """Protection level of one epoch from the all-in-view and sub-solution covariances.
 
     Parameters
@@ -154,6 +155,8 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
     budget : IntegrityBudget
     Dsub : sequence of ndarray (3, 3) or None
         Separation covariances ``cov(x̂₀ − x̂ⱼ)`` (:func:`separation_covariance`); ``None``: ``Pⱼ − P₀``.
+    per_hypothesis : bool
+        Return the hypotheses' terms ``Tⱼ + sqrt(λ_max(Pⱼ) χ²₃⁻¹(1 − P_md,ⱼ))`` (n,) in place of ``pl0``.
 
     Returns
     -------
@@ -161,14 +164,14 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
         Protection level (rad).
     thresholds : ndarray (n,)
         Detection thresholds ``Tⱼ`` (rad) on the separation angle.
-    pl0 : float
-        The fault-free term (rad).
+    pl0 : float or ndarray (n,)
+        The fault-free term (rad); with ``per_hypothesis`` each hypothesis's term (rad).
     """
     n = len(Psub)
     p_hmi_j = budget.p_hmi / (n + 1)
     pl0 = float(covariance_pl(P0, p_hmi_j))
     if n == 0:
-        return pl0, np.zeros(0), pl0
+        return pl0, np.zeros(0), (np.zeros(0) if per_hypothesis else pl0)
     if Dsub is None:
         Dsub = [separation_covariance(P0, Pj) for Pj in Psub]
     k_fa2 = stats.chi2.isf(budget.p_fa / n, 3)
@@ -181,7 +184,7 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
         lam_d = float(_lam_max(Dj)) if np.isfinite(lam_j) else np.inf
         T[j] = np.sqrt(lam_d * k_fa2)
         pls[j] = T[j] + np.sqrt(lam_j * k_md2)
-    return float(max(pl0, pls.max())), T, pl0
+    return float(max(pl0, pls.max())), T, (pls if per_hypothesis else pl0)
 
 
 def separation_statistic(delta: np.ndarray, D: np.ndarray) -> float:
@@ -317,16 +320,21 @@ class SolutionSeparationBank:
         The coarse sun sensor's photodiode head and albedo grid (:func:`albedo_head_of`); needed when
         ``systematic`` has an ``"albedo"`` term (its Jacobian :func:`albedo_jacobian` is evaluated each step at
         the all-in-view estimate's attitude and the onboard orbit and sun).
+    sub_params : dict of str to dict, or None
+        Estimator parameters of the sub-filter that excludes a sensor, ``{sensor: {parameter: value}}`` (e.g. a
+        larger ``torque_psd_Nm2s``: a sub-filter that coasts on the dynamics about one vector needs more
+        process noise to stay consistent than the all-in-view filter, docs/integrity.md "False alerts"); the
+        all-in-view member keeps the base estimator's. ``None``: every member the same.
     """
 
     _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic",
-               "albedo_head")
+               "albedo_head", "sub_params")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
                  inflation: dict[str, float] | None = None,
                  systematic: dict[str, dict[str, float]] | None = None,
-                 albedo_head: AlbedoHead | None = None) -> None:
+                 albedo_head: AlbedoHead | None = None, sub_params: dict[str, dict[str, Any]] | None = None) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
@@ -335,6 +343,7 @@ class SolutionSeparationBank:
         self.inflation = inflation
         self.systematic = systematic
         self.albedo_head = albedo_head
+        self.sub_params = sub_params
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -346,7 +355,7 @@ class SolutionSeparationBank:
             setattr(self, k, v)
         return self
 
-    def _member(self) -> Any:
+    def _member(self, excluded: str | None = None) -> Any:
         from estimators._base import clone
 
         e = clone(self.estimator)
@@ -362,6 +371,8 @@ class SolutionSeparationBank:
                                  "use separation='difference'")
         if self.inertia_kg_m2 is not None and "inertia_kg_m2" in getattr(e, "get_params", dict)():
             e.set_params(inertia_kg_m2=self.inertia_kg_m2)
+        if excluded is not None and self.sub_params and excluded in self.sub_params:
+            e.set_params(**self.sub_params[excluded])
         return e
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
@@ -375,8 +386,12 @@ class SolutionSeparationBank:
                 raise ValueError(f"SolutionSeparationBank.inflation[{s!r}]: must be a finite number >= 1, got {v!r}")
         self.inflation_ = np.array([float(infl.get(s, 1.0)) for s in self.sensors])
         self.budget_ = self.budget if self.budget is not None else IntegrityBudget()
+        unknown = set(self.sub_params or {}) - set(self.sensors)
+        if unknown:
+            raise ValueError(f"SolutionSeparationBank.sub_params: sensors {sorted(unknown)} are not hypotheses "
+                             f"{self.sensors}")
         self.main_ = self._member()
-        self.subs_ = [self._member() for _ in self.sensors]
+        self.subs_ = [self._member(s) for s in self.sensors]
         for e in (self.main_, *self.subs_):
             e.reset(t_s, q_bo, omega_bi_b, P0)
         P = np.asarray(P0, dtype=float)
@@ -515,7 +530,7 @@ class SolutionSeparationBank:
             return dataclasses.replace(e0, extra=extra)
         D = [self.inflation_[j] ** 2 * separation_covariance(P0, Pj, Cj)
              for j, (Pj, Cj) in enumerate(zip(Ps, Cs, strict=True))]
-        pl, T, _ = solution_separation_pl(P0, Ps, b, D)
+        pl, T, pl_j = solution_separation_pl(P0, Ps, b, D, per_hypothesis=True)
         gate = float(stats.chi2.isf(b.p_fa / n, 3))
         q = np.array([separation_statistic(attitude_error(e0.q_bo, e.q_bo), Dj) for e, Dj in zip(subs, D,
                                                                                                    strict=True)])
@@ -526,6 +541,7 @@ class SolutionSeparationBank:
             "ss_gate": gate,
             **{f"ss_q_{s}": float(x) for s, x in zip(self.sensors, q, strict=True)},
             **{f"ss_bound_{s}_rad": float(t) for s, t in zip(self.sensors, T, strict=True)},
+            **{f"ss_pl_{s}_rad": float(x) for s, x in zip(self.sensors, pl_j, strict=True)},
         })
         return dataclasses.replace(e0, extra=extra)
 

@@ -87,17 +87,175 @@ COMPANION = {"mekf": "mekf", "mekf-huber": "mekf-huber", "fg-l2": "mekf", "fg-hu
              "fg-gnc": "mekf-huber"}
 
 
+#: Replays that give several pipelines' rows (docs/integrity.md "Cost"): bank -> the pipelines it also serves.
+#: The bank's all-in-view member is the L2 MEKF itself (same estimator, initial error and measurements), so
+#: ``ss-mekf`` publishes the ``mekf`` pipeline's estimate and covariance PL (``pl_cov_rad``); and the companion MEKF
+#: of a covariance-PL pipeline (:data:`COMPANION`) *is* the bank's all-in-view member (a bank strips the monitor,
+#: as it does for its own members), so those pipelines take the systematic part from the bank and run only their own
+#: estimator. Only pipelines whose companion is the bank's base are listed.
+SHARED: dict[str, tuple[str, ...]] = {"ss-mekf": ("mekf", "fg-l2"),
+                                      "ss-mekf-huber": ("mekf-huber", "fg-huber", "fg-gnc")}
+#: the guest whose estimate is the bank's all-in-view estimate itself (no replay of its own)
+ALL_IN_VIEW = {"ss-mekf": "mekf"}
+
+
+#: The separation monitor's tuning per bank pipeline and excluded sensor: the sub-filter's torque-noise PSD as a
+#: multiple of the base estimator's (``torque_scale``: a sub-filter coasting on the dynamics about one vector
+#: needs more process noise to stay consistent) and the σ inflation of the separation that still remains needed
+#: (``inflation``). Chosen on nominal runs of the *tuning* stream (dispersions drawn in ``stream = "tuning"``,
+#: seeds TUNING_SEED_OFFSET + i: no geometry shared with the evaluation runs) by :func:`tune_separation`;
+#: regenerate with ``python -m studies.integrity --tune-separation`` (docs/integrity.md "False alerts").
+#: A bank or sensor not listed, or ``--separation-tuning none``: scale 1, inflation 1.
+SEPARATION_TUNED: dict[str, dict[str, dict[str, float]]] = {}
+#: the grid of sub-filter torque-noise scales the tuning searches
+SUB_TORQUE_SCALES = (1.0, 10.0, 100.0, 1000.0)
+#: the tuning set: seeds TUNING_SEED_OFFSET + 0 … TUNING_SEEDS − 1 in the ``tuning`` stream, DEFAULT_ORBITS long
+TUNING_SEED_OFFSET = 1000
+TUNING_SEEDS = 8
+
+
+def _torque_psd(estimator: str) -> float:
+    import estimators
+
+    return float(estimators.make(estimator).get_params()["torque_psd_Nm2s"])
+
+
+def separation_config(pipeline: str, mode: str = "tuned",
+                      table: dict[str, dict[str, dict[str, float]]] | None = None) -> dict[str, Any]:
+    """The bank's ``inflation`` and ``sub_params`` (:class:`fdir.integrity.SolutionSeparationBank`) from
+    :data:`SEPARATION_TUNED` (or ``table``) for ``mode = "tuned"``; none (``{}``, ``{}``) for ``"none"``."""
+    if mode not in ("tuned", "none"):
+        raise ValueError(f"separation_config.mode: 'tuned' or 'none', got {mode!r}")
+    tab = (SEPARATION_TUNED if table is None else table).get(pipeline, {}) if mode == "tuned" else {}
+    psd = _torque_psd(PIPELINES[pipeline][0]) if tab else 0.0
+    return {"inflation": {s: float(v.get("inflation", 1.0)) for s, v in tab.items()},
+            "sub_params": {s: {"torque_psd_Nm2s": psd * float(v["torque_scale"])} for s, v in tab.items()
+                           if float(v.get("torque_scale", 1.0)) != 1.0}}
+
+
+def inflation_from_statistics(q: dict[str, np.ndarray], p_fa: float, n: int | None = None) -> dict[str, float]:
+    """The smallest σ inflation per hypothesis whose test meets its share of the false-alert budget on the given
+    fault-free epochs: ``sⱼ = max(1, sqrt(Q_{1 − P_fa/n}(qⱼ) / g))`` with ``g = χ²₃⁻¹(1 − P_fa/n)`` the gate and
+    ``Q`` the empirical quantile (``method = "higher"``: an observed value), so that at most a share P_fa/n of the
+    epochs has ``qⱼ/sⱼ² > g`` (the inflation divides qⱼ by sⱼ²). Rounded up to 0.01.
+
+    Parameters
+    ----------
+    q : dict of str to ndarray (N,)
+        The separation statistic of each hypothesis (uninflated) on the fault-free epochs.
+    p_fa : float
+        The false-alert budget per epoch, split over the ``n`` hypotheses.
+    n : int or None
+        The bank's number of hypotheses (``None``: ``len(q)``).
+    """
+    from scipy import stats
+
+    n = len(q) if n is None else int(n)
+    gate = float(stats.chi2.isf(p_fa / n, 3))
+    out = {}
+    for s, x in q.items():
+        x = np.asarray(x, float)
+        if x.size == 0 or not np.all(np.isfinite(x)):
+            raise ValueError(f"inflation_from_statistics.q[{s!r}]: need finite statistics, got {x.size} epochs")
+        Q = float(np.quantile(x, 1.0 - p_fa / n, method="higher"))
+        out[s] = max(1.0, math.ceil(100.0 * math.sqrt(Q / gate)) / 100.0)
+    return out
+
+
+def tuning_cells(base: Any, seeds: int = TUNING_SEEDS, orbits: float = DEFAULT_ORBITS) -> list[Cell]:
+    """Nominal cells of the tuning set: dispersions drawn in the ``tuning`` stream, seeds offset by
+    :data:`TUNING_SEED_OFFSET` (DESIGN.md "Version 2": run sets split by generator stream)."""
+    import dataclasses
+
+    if base.dispersions is None or not base.dispersions.enabled:
+        raise ValueError("tuning_cells.base: the tuning set needs a dispersed scenario (a [dispersions] table)")
+    tbase = base.replace(dispersions=dataclasses.replace(base.dispersions, stream="tuning"))
+    return build_cells(["nominal"], seeds, orbits, base=tbase, seed_offset=TUNING_SEED_OFFSET)
+
+
+def tune_separation(cells: list[Cell], banks: tuple[str, ...], budget: Any, systematic: dict[str, dict[str, float]],
+                    scales: tuple[float, ...] = SUB_TORQUE_SCALES) -> tuple[dict[str, Any], pd.DataFrame]:
+    """Choose each bank's sub-filter torque scale and residual inflation per hypothesis on nominal ``cells`` (the
+    tuning set, :func:`tuning_cells`).
+
+    For every scale of ``scales`` each bank is replayed with all its sub-filters at that scale and no inflation
+    (a hypothesis's statistic qⱼ, bound Tⱼ and PL term depend on the all-in-view filter and sub-filter j only);
+    per hypothesis the inflation sⱼ that meets P_fa/n on the tuning epochs is :func:`inflation_from_statistics`,
+    and its PL term becomes ``sⱼ Tⱼ + (PLⱼ − Tⱼ)`` (the inflation scales Tⱼ). The chosen scale is the one of the
+    lowest median PL term over the tuning epochs (the tightest protection at the false-alert budget; ties: the
+    smaller scale). Returns ``({bank: {sensor: {"torque_scale", "inflation"}}}, every trial's row)``.
+    """
+    import pandas as pd
+
+    rec: dict[tuple[str, float], dict[str, dict[str, list[np.ndarray]]]] = {}
+    for cell in cells:
+        if cell.case != "nominal":
+            raise ValueError(f"tune_separation.cells: fault-free (nominal) runs only, got {cell.case!r}")
+        tel = simulate_cell(cell)
+        mask = tel["t_s"] >= BURN_IN_S
+        for b in banks:
+            psd = _torque_psd(PIPELINES[b][0])
+            for sc_ in scales:
+                cfg = {"inflation": {}, "sub_params": {s: {"torque_psd_Nm2s": psd * sc_} for s in BANK_SENSORS}
+                       if sc_ != 1.0 else {}}
+                o = _replay(tel, b, budget, systematic, np.random.default_rng([cell.seed, 0x5EED]), cfg)
+                r = rec.setdefault((b, sc_), {s: {"q": [], "T": [], "pl": []} for s in BANK_SENSORS})
+                for s in BANK_SENSORS:
+                    for k, key in (("q", "q"), ("T", "T"), ("pl", "plj")):
+                        r[s][k].append(o[f"{key}_{s}"][mask])
+    rows, chosen = [], {}
+    for (b, sc_), r in rec.items():
+        infl = inflation_from_statistics({s: np.concatenate(v["q"]) for s, v in r.items()}, budget.p_fa)
+        for s, v in r.items():
+            T, pl = np.concatenate(v["T"]), np.concatenate(v["pl"])
+            term = np.median(infl[s] * T + (pl - T))
+            rows.append({"pipeline": b, "sensor": s, "torque_scale": sc_, "inflation": infl[s],
+                         "median_pl_term_deg": float(np.degrees(term)), "epochs": int(T.size)})
+    df = pd.DataFrame(rows)
+    for (b, s), g in df.groupby(["pipeline", "sensor"], sort=False):
+        g = g.sort_values("torque_scale")
+        best = g.loc[g["median_pl_term_deg"].idxmin()]
+        chosen.setdefault(b, {})[s] = {"torque_scale": float(best["torque_scale"]),
+                                       "inflation": float(best["inflation"])}
+    df["chosen"] = [chosen[r.pipeline][r.sensor]["torque_scale"] == r.torque_scale for r in df.itertuples()]
+    return chosen, df
+
+
+def replay_groups(pipes: list[str]) -> list[tuple[str, tuple[str, ...]]]:
+    """``[(host, guests)]``: every pipeline of ``pipes`` exactly once, the guests of :data:`SHARED` with their bank
+    when both are requested; the others alone (``guests = ()``)."""
+    groups, taken = [], set()
+    for host, gs in SHARED.items():
+        if host in pipes:
+            g = tuple(x for x in gs if x in pipes)
+            groups.append((host, g))
+            taken |= {host, *g}
+    groups += [(p, ()) for p in pipes if p not in taken]
+    return groups
+
+
 def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[str, float]],
-            rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Replay one pipeline; per step the published attitude, PL and alert (and, for a bank, the exclusion
-    output: after the first alert, the sub-solution of the hypothesis with the largest separation statistic,
-    bounded by its own covariance PL)."""
+            rng: np.random.Generator, separation: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+    """Replay one pipeline (:func:`_replay_group` alone)."""
+    return _replay_group(tel, name, (), budget, systematic, rng, separation)[name]
+
+
+def _replay_group(tel: Telemetry, name: str, guests: tuple[str, ...], budget: Any,
+                  systematic: dict[str, dict[str, float]], rng: np.random.Generator,
+                  separation: dict[str, Any] | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Replay pipeline ``name`` (and, for a bank, its ``guests``: :data:`SHARED`) in one pass; per pipeline and
+    step the published attitude, PL and alert (for a bank also the separation statistics ``q_<sensor>`` and the
+    exclusion output: after the first alert, the sub-solution of the hypothesis with the largest separation
+    statistic, bounded by its own covariance PL). ``separation``: the bank's ``inflation`` and ``sub_params``
+    (:func:`separation_config`; ``None``: none)."""
     import estimators
     from estimators.run import scenario_of
     from fdir.integrity import SolutionSeparationBank, albedo_head_of, covariance_pl
     from testbed.replay import initial_estimate, replay
 
     base, is_bank = PIPELINES[name]
+    if guests and (not is_bank or any(g not in SHARED.get(name, ()) for g in guests)):
+        raise ValueError(f"_replay_group.guests: {name!r} can serve {SHARED.get(name, ())}, got {guests}")
     scen = scenario_of(tel)
     inertia = scen.spacecraft.onboard_inertia_kg_m2 or scen.spacecraft.inertia_kg_m2
     init = scen.initial
@@ -106,12 +264,35 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
     head = albedo_head_of(scen) if any("albedo" in k for k in (systematic or {}).values()) else None
     t0 = float(tel["t_s"][0])
     n = tel.n_steps
-    out = {"q": np.empty((n, 4)), "pl": np.empty(n), "alert": np.zeros(n, bool)}
+
+    def series() -> dict[str, np.ndarray]:
+        return {"q": np.empty((n, 4)), "pl": np.empty(n), "alert": np.zeros(n, bool)}
+
+    def own(est_name: str) -> Any:
+        est = estimators.make(est_name)
+        if est.get_params().get("inertia_kg_m2", 0) is None:
+            est.set_params(inertia_kg_m2=inertia)
+        est.reset(t0, q0, w0, P0)
+        return est
+
+    def covariance_row(o: dict[str, np.ndarray], k: int, e: Any, S: Any) -> None:
+        P = e.P[:3, :3] if S is None else e.P[:3, :3] + S
+        o["q"][k], o["pl"][k] = e.q_bo, float(covariance_pl(P, budget.p_hmi))
+        mon = e.extra.get("monitor") if isinstance(e.extra, dict) else None
+        o["alert"][k] = bool(mon.get("reinit", False)) if isinstance(mon, dict) else False
+
+    outs = {name: series()}
     if is_bank:
         bank = SolutionSeparationBank(estimators.make(base), sensors=BANK_SENSORS, budget=budget,
-                                      inertia_kg_m2=inertia, systematic=systematic or None, albedo_head=head)
+                                      inertia_kg_m2=inertia, systematic=systematic or None, albedo_head=head,
+                                      inflation=dict((separation or {}).get("inflation") or {}),
+                                      sub_params=dict((separation or {}).get("sub_params") or {}) or None)
         bank.reset(t0, q0, w0, P0)
-        out.update({"q_fde": np.empty((n, 4)), "pl_fde": np.empty(n), "excluded": np.full(n, -1)})
+        out = outs[name]
+        out.update({"q_fde": np.empty((n, 4)), "pl_fde": np.empty(n), "excluded": np.full(n, -1),
+                    **{f"{v}_{s}": np.empty(n) for s in BANK_SENSORS for v in ("q", "T", "plj")}})
+        gest = {g: (None if ALL_IN_VIEW.get(name) == g else own(PIPELINES[g][0])) for g in guests}
+        outs.update({g: series() for g in guests})
         excluded = -1  # once a hypothesis is excluded, its sub-solution is published from then on
 
         def step(k: int, meas: Any, ctrl: Any) -> None:
@@ -119,6 +300,9 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
             e = bank.step(k, meas, ctrl)
             x = e.extra
             out["q"][k], out["pl"][k], out["alert"][k] = e.q_bo, x["pl_ss_rad"], x["ss_alert"]
+            for s in BANK_SENSORS:
+                out[f"q_{s}"][k], out[f"T_{s}"][k] = x[f"ss_q_{s}"], x[f"ss_bound_{s}_rad"]
+                out[f"plj_{s}"][k] = x[f"ss_pl_{s}_rad"]
             if excluded < 0 and x["ss_alert"]:
                 excluded = int(np.argmax([x[f"ss_q_{s}"] for s in BANK_SENSORS]))
             if excluded < 0:
@@ -127,11 +311,16 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
                 out["q_fde"][k] = bank.subs_[excluded].q_
                 out["pl_fde"][k] = float(covariance_pl(bank.P_int_[excluded + 1], budget.p_hmi))
             out["excluded"][k] = excluded
+            if gest:
+                S0 = bank.systematic_covariances()[0][:3, :3] if bank.sys_ else None
+                for g, est in gest.items():
+                    o = outs[g]
+                    if est is None:  # the bank's all-in-view member is this pipeline
+                        o["q"][k], o["pl"][k], o["alert"][k] = e.q_bo, x["pl_cov_rad"], False
+                    else:
+                        covariance_row(o, k, est.step(k, meas, ctrl), S0)
     else:
-        est = estimators.make(base)
-        if est.get_params().get("inertia_kg_m2", 0) is None:
-            est.set_params(inertia_kg_m2=inertia)
-        est.reset(t0, q0, w0, P0)
+        est = own(base)
         comp = None
         if systematic:
             comp = SolutionSeparationBank(estimators.make(COMPANION[base]), sensors=(), budget=budget,
@@ -140,16 +329,14 @@ def _replay(tel: Telemetry, name: str, budget: Any, systematic: dict[str, dict[s
 
         def step(k: int, meas: Any, ctrl: Any) -> None:
             e = est.step(k, meas, ctrl)
-            P = e.P
+            S = None
             if comp is not None:
                 comp.step(k, meas, ctrl)
-                P = P[:3, :3] + comp.systematic_covariances()[0][:3, :3]
-            out["q"][k], out["pl"][k] = e.q_bo, float(covariance_pl(P, budget.p_hmi))
-            mon = e.extra.get("monitor") if isinstance(e.extra, dict) else None
-            out["alert"][k] = bool(mon.get("reinit", False)) if isinstance(mon, dict) else False
+                S = comp.systematic_covariances()[0][:3, :3]
+            covariance_row(outs[name], k, e, S)
 
     replay(tel, step)
-    return out
+    return outs
 
 
 def _scores(err: np.ndarray, pl: np.ndarray, alert: np.ndarray, al: float, mask: np.ndarray, t: np.ndarray,
@@ -179,10 +366,11 @@ def _scores(err: np.ndarray, pl: np.ndarray, alert: np.ndarray, al: float, mask:
 
 
 def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Path | None = None) -> dict[str, Any]:
-    """Replay one pipeline on one telemetry and score its integrity (one result row)."""
+    """Replay one pipeline on one telemetry and score its integrity (one result row). A bank that serves other
+    pipelines (``pipeline.params["guests"]``, :data:`SHARED`) scores them from the same replay: their rows are in
+    ``row["guest_rows"]`` (:func:`explode_guests` makes them rows of their own)."""
     from testbed.metrics import attitude_error_deg
 
-    bank = PIPELINES[pipeline.name][1]
     budget = budget_of(pipeline.params)
     al = math.radians(budget.alert_limit_deg)
     rng = np.random.default_rng([cell.seed, 0x5EED])  # the same initial error for every pipeline of the cell
@@ -190,26 +378,67 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     mask = t >= BURN_IN_S
     win = sc.window(cell)
     onset = win[0] if win is not None else None
-    o = _replay(tel, pipeline.name, budget, pipeline.params.get("systematic") or {}, rng)
-    err = np.radians(attitude_error_deg(tel["q_bo"], o["q"]))
-    pl, alert = o["pl"], o["alert"]
-    row = _scores(err, pl, alert, al, mask, t, onset)
+    guests = tuple(pipeline.params.get("guests") or ())
+    outs = _replay_group(tel, pipeline.name, guests, budget, pipeline.params.get("systematic") or {}, rng,
+                         {k: pipeline.params.get(k) for k in ("inflation", "sub_params")})
     labels = [tel[f"label_{n}"] for n in tel.label_names]
     active = np.any(labels, axis=0) if labels else np.zeros(len(t), bool)
-    row.update({f"during_{k}": v for k, v in _scores(err, pl, alert, al, mask & active, t, None).items()
-                if k.endswith(("_count", "n_epochs"))})
-    row["rms_deg"] = float(np.degrees(np.sqrt(np.mean(err[mask] ** 2)))) if mask.any() else float("nan")
-    if bank:
-        err_f = np.radians(attitude_error_deg(tel["q_bo"], o["q_fde"]))
-        # the exclusion output's alert: only until it excludes (afterwards it publishes a fault-free solution)
-        row.update(_scores(err_f, o["pl_fde"], o["alert"] & (o["excluded"] < 0), al, mask, t, onset, "fde_"))
-        ex = o["excluded"][mask]
-        row["fde_excluded"] = BANK_SENSORS[int(ex[-1])] if ex.size and ex[-1] >= 0 else ""
-    if series_dir is not None:
-        series_dir.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(series_dir / f"{cell.key}__{pipeline.name}.npz", err_deg=np.degrees(err).astype(np.float32),
-                            pl_deg=np.degrees(pl).astype(np.float32), alert=alert, mask=mask, active=active)
+    rows = {}
+    for name, o in outs.items():
+        err = np.radians(attitude_error_deg(tel["q_bo"], o["q"]))
+        pl, alert = o["pl"], o["alert"]
+        row = _scores(err, pl, alert, al, mask, t, onset)
+        row.update({f"during_{k}": v for k, v in _scores(err, pl, alert, al, mask & active, t, None).items()
+                    if k.endswith(("_count", "n_epochs"))})
+        row["rms_deg"] = float(np.degrees(np.sqrt(np.mean(err[mask] ** 2)))) if mask.any() else float("nan")
+        if PIPELINES[name][1]:
+            err_f = np.radians(attitude_error_deg(tel["q_bo"], o["q_fde"]))
+            # the exclusion output's alert: only until it excludes (afterwards it publishes a fault-free solution)
+            row.update(_scores(err_f, o["pl_fde"], o["alert"] & (o["excluded"] < 0), al, mask, t, onset, "fde_"))
+            ex = o["excluded"][mask]
+            row["fde_excluded"] = BANK_SENSORS[int(ex[-1])] if ex.size and ex[-1] >= 0 else ""
+            for s in BANK_SENSORS:  # the separation statistics' upper tail (the inflation tuning reads them)
+                qs = o[f"q_{s}"][mask]
+                row[f"q_max_{s}"] = float(qs.max()) if qs.size else float("nan")
+        if series_dir is not None:
+            series_dir.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(series_dir / f"{cell.key}__{name}.npz", err_deg=np.degrees(err).astype(np.float32),
+                                pl_deg=np.degrees(pl).astype(np.float32), alert=alert, mask=mask, active=active)
+        rows[name] = row
+    row = rows.pop(pipeline.name)
+    if guests:
+        row["guest_rows"] = rows
     return row
+
+
+def explode_guests(df: pd.DataFrame, params: dict[str, dict[str, Any]]) -> pd.DataFrame:
+    """One row per pipeline: the guest rows a shared replay carried (``guest_rows``) become rows of their own,
+    with the cell's columns, their own ``params``, and the replay's wall and CPU time split equally over the
+    pipelines it served (column ``shared_replay``: the bank whose replay gave the row)."""
+    import json
+
+    import pandas as pd
+
+    if "guest_rows" not in df.columns:
+        return df
+    out = []
+    for _, r in df.iterrows():
+        g = r["guest_rows"]
+        g = json.loads(g) if isinstance(g, str) else g
+        base = r.drop(labels=["guest_rows"]).to_dict()
+        if not isinstance(g, dict) or not g:
+            out.append(base)
+            continue
+        share = len(g) + 1
+        for k in ("wall_s", "cpu_s"):
+            if k in base and base[k] == base[k]:
+                base[k] = base[k] / share
+        base["shared_replay"] = r["pipeline"]
+        out.append(base)
+        for name, metrics in g.items():
+            out.append({**base, **metrics, "pipeline": name,
+                        "params": json.dumps(params.get(name, {}), sort_keys=True, default=str)})
+    return pd.DataFrame(out)
 
 
 class _Evaluate:
@@ -396,6 +625,18 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-systematic", action="store_true",
                     help="leave the sensors' calibration uncertainty (the [dispersions] σ of misalignment, bias, "
                          "residual field) out of the protection levels (default: in)")
+    ap.add_argument("--separation-tuning", choices=("tuned", "none"), default="tuned",
+                    help="the banks' sub-filter torque noise and separation inflation per excluded sensor: 'tuned' "
+                         "(SEPARATION_TUNED, chosen on the tuning stream: docs/integrity.md) or 'none'")
+    ap.add_argument("--tune-separation", action="store_true",
+                    help="choose the banks' sub-filter torque scale and inflation on the tuning set (nominal runs "
+                         "of --orbits in the tuning stream, --tuning-seeds of them) and print them (for "
+                         "SEPARATION_TUNED); no study")
+    ap.add_argument("--tuning-seeds", type=int, default=TUNING_SEEDS,
+                    help=f"runs in the tuning set of --tune-separation (default {TUNING_SEEDS})")
+    ap.add_argument("--no-shared-replays", action="store_true",
+                    help="replay every pipeline on its own (default: a bank's replay also gives the rows of the "
+                         "pipelines in SHARED)")
     ap.add_argument("--out", type=Path, default=Path("out/integrity"))
     return ap
 
@@ -425,22 +666,49 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
     budget = {"p_hmi": args.p_hmi, "p_fa": args.p_fa, "p_fault": args.p_fault, "alert_limit_deg": args.alert_limit_deg}
     # the onboard calibration knowledge: the σ of the sensors' constant errors the dispersions draw
     systematic = {} if args.no_systematic else systematic_of(base)
+    if args.tune_separation:
+        banks = tuple(p for p in pipes if PIPELINES[p][1])
+        if not banks or args.tuning_seeds < 1:
+            ap.error("--tune-separation: needs a bank pipeline among --pipelines and --tuning-seeds >= 1")
+        t0 = time.perf_counter()
+        tuned, trials = tune_separation(tuning_cells(base, args.tuning_seeds, orbits), banks, budget_of(budget),
+                                        systematic)
+        args.out.mkdir(parents=True, exist_ok=True)
+        trials.to_csv(args.out / "separation_tuning.csv", index=False)
+        print(to_markdown(trials, index=False))
+        print(f"\ntuned on {args.tuning_seeds} nominal run(s) of {orbits:g} orbit in the tuning stream (seeds "
+              f"{TUNING_SEED_OFFSET}…{TUNING_SEED_OFFSET + args.tuning_seeds - 1}), P_fa = {args.p_fa:g}, "
+              f"{time.perf_counter() - t0:.0f} s wall:\nSEPARATION_TUNED = {tuned!r}")
+        return trials.assign(status="ok")
     cells = build_cells(cases, seeds, orbits, base=base)
-    pipelines = []
-    for p in pipes:
+
+    def params_of(p: str) -> dict[str, Any]:
         est, bank = PIPELINES[p]
         params = {**sc.estimator_params(est), **budget, "solution_separation": bank, "systematic": systematic}
         if bank:
-            params.update({"bank_sensors": list(BANK_SENSORS), "separation": "cross"})
-        pipelines.append(PipelineSpec(p, params))
+            params.update({"bank_sensors": list(BANK_SENSORS), "separation": "cross",
+                           **separation_config(p, args.separation_tuning)})
+        return params
+
+    own_params = {p: params_of(p) for p in pipes}
+    pipelines = []
+    for host, guests in (replay_groups(pipes) if not args.no_shared_replays else [(p, ()) for p in pipes]):
+        params = dict(own_params[host])
+        if guests:
+            params["guests"] = {g: own_params[g] for g in guests}
+        pipelines.append(PipelineSpec(host, params))
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     df = run_study(cells, pipelines, simulate_cell, _Evaluate(args.out / "series"), args.out,
                    warm=sc.warm_up(cells, pipelines, simulate_cell, evaluate), **sc.runner_kwargs(args))
+    df = explode_guests(df, own_params)
     wall = time.perf_counter() - t0
     dispersed = base.dispersions is not None and base.dispersions.enabled
+    guest = (df["shared_replay"].notna() & (df["pipeline"] != df["shared_replay"])) if "shared_replay" in df else []
+    n_rep = len(df) - int(np.sum(guest))
     header = (f"## Attitude integrity, scenario `{base.name}`{' (dispersed runs)' if dispersed else ''}: "
-              f"{orbits:g} orbit(s), n = {seeds} run(s) per case; {len(df)} replays, {sc.run_time(df, args.jobs)}; "
+              f"{orbits:g} orbit(s), n = {seeds} run(s) per case; {len(df)} rows from {n_rep} replays, "
+              f"{sc.run_time(df, args.jobs)}; "
               f"this invocation {wall:.0f} s wall\n\n"
               f"Budget per epoch: P_HMI = {args.p_hmi:g}, P_fa = {args.p_fa:g}, P_fault = {args.p_fault:g} per "
               f"sensor, AL = {args.alert_limit_deg:g}°; epochs after the {BURN_IN_S:g} s burn-in. "

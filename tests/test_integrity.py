@@ -123,12 +123,14 @@ def sunlit_runs():
             _run(1500.0, {"name": "drift", "target": "sun_fine", "rate_per_s": 3e-4, "onset_s": 300.0}))
 
 
-def _replay_bank(tel):
+def _replay_bank(tel, separation=None):
     import estimators
     from testbed.replay import initial_estimate, replay
 
+    sep = separation or {}
     bank = SolutionSeparationBank(estimators.make("mekf"), sensors=("nadir", "mag", "sun_fine", "sun_coarse"),
-                                  budget=IntegrityBudget(p_hmi=1e-5, p_fa=1e-3, p_fault=1e-3, alert_limit_deg=5.0))
+                                  budget=IntegrityBudget(p_hmi=1e-5, p_fa=1e-3, p_fault=1e-3, alert_limit_deg=5.0),
+                                  inflation=sep.get("inflation"), sub_params=sep.get("sub_params") or None)
     q0, w0, P0 = initial_estimate(tel, np.random.default_rng(1), 1.0, 0.01)
     bank.reset(0.0, q0, w0, P0)
     out, _ = replay(tel, bank.step)
@@ -156,18 +158,22 @@ def test_solution_separation_bank_on_a_replay(eclipse_run):
     assert alert.dtype == bool
 
 
-def test_solution_separation_alerts_on_a_fine_sun_sensor_fault(sunlit_runs):
+@pytest.mark.parametrize("tuning", ["none", "tuned"])
+def test_solution_separation_alerts_on_a_fine_sun_sensor_fault(sunlit_runs, tuning):
     """In sunlight the coarse sun sensor measures the fine one's direction again, so the sub-filter without
     the fine sensor keeps the attitude: a fault on the fine sensor pulls the all-in-view solution away from it
     and the monitor alerts. A step that large moves the estimate past the alert limit within a few
     steps, faster than any test can (the stated fraction of such runs is a study result); a slowly growing
-    fault (a 3e-4/s drift) is flagged before the error reaches the alert limit (5°)."""
+    fault (a 3e-4/s drift) is flagged before the error reaches the alert limit (5°). Both with the bare bank
+    and with the study's tuning (studies.integrity.SEPARATION_TUNED: sub-filter torque noise and inflation)."""
+    from studies.integrity import separation_config
     from testbed.metrics import attitude_error_deg
 
     step_fault, drift = sunlit_runs
     onset = 300
+    sep = separation_config("ss-mekf", tuning)
     for tel, must_precede in ((step_fault, False), (drift, True)):
-        out = _replay_bank(tel)
+        out = _replay_bank(tel, sep)
         err = attitude_error_deg(tel["q_bo"], np.array([e.q_bo for e in out]))
         alert = np.array([e.extra["ss_alert"] for e in out])
         assert not alert[200:onset].any()
@@ -391,3 +397,110 @@ def test_systematic_of_albedo_and_the_head_it_needs():
     bank = SolutionSeparationBank(estimators.make("mekf"), sensors=(), systematic={"sun_coarse": {"albedo": 0.4}})
     with pytest.raises(ValueError, match=r"SolutionSeparationBank\.albedo_head"):
         bank.reset(0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
+
+
+# ---------------------------------------------------------------------------------------------- the study's replays
+def _dispersed_nominal(seeds: int, duration_s: float, stream: str = "evaluation"):
+    """Nominal dispersed cells of ``duration_s`` (the study's evaluation seeds 0…, or the tuning set)."""
+    import dataclasses
+
+    from studies._common import build_cells
+    from studies.integrity import tuning_cells
+    from testbed.dispersions import dispersed
+
+    base = dispersed()
+    base = base.replace(time=dataclasses.replace(base.time, duration_s=duration_s, n_orbits=None))
+    if stream == "tuning":
+        return base, tuning_cells(base, seeds, duration_s / 5670.0)
+    return base, build_cells(["nominal"], seeds, duration_s / 5670.0, base=base)
+
+
+def test_shared_replay_gives_the_standalone_rows():
+    """One replay of a bank also gives the rows of the pipelines it serves (studies.integrity.SHARED): the L2
+    bank's all-in-view member is the `mekf` pipeline (same estimator, initial error and measurements), and the
+    companion MEKF that gives a covariance-PL pipeline its systematic part is the bank's all-in-view member; so
+    the shared rows equal the pipelines replayed alone, to rounding (1e-12 rad: the same arithmetic in another
+    order at most)."""
+    from fdir.integrity import systematic_of
+    from studies._common import simulate_cell
+    from studies.integrity import _replay, _replay_group, replay_groups
+
+    base, cells = _dispersed_nominal(1, 420.0)
+    tel = simulate_cell(cells[0])
+    budget, sys_ = IntegrityBudget(), systematic_of(base)
+    assert "albedo" in sys_["sun_coarse"]
+
+    def rng():
+        return np.random.default_rng([cells[0].seed, 0x5EED])
+
+    for host, guests in (("ss-mekf", ("mekf", "fg-l2")), ("ss-mekf-huber", ("mekf-huber",))):
+        shared = _replay_group(tel, host, guests, budget, sys_, rng())
+        for g in (host, *guests):
+            alone = _replay(tel, g, budget, sys_, rng())
+            np.testing.assert_allclose(shared[g]["q"], alone["q"], rtol=0, atol=1e-12, err_msg=g)
+            np.testing.assert_allclose(shared[g]["pl"], alone["pl"], rtol=1e-12, atol=1e-15, err_msg=g)
+            np.testing.assert_array_equal(shared[g]["alert"], alone["alert"], err_msg=g)
+    assert replay_groups(["mekf", "fg-gnc", "ss-mekf", "fg-l2"]) == [("ss-mekf", ("mekf", "fg-l2")),
+                                                                       ("fg-gnc", ())]
+    with pytest.raises(ValueError, match=r"_replay_group\.guests"):
+        _replay_group(tel, "ss-mekf", ("fg-gnc",), budget, sys_, rng())
+
+
+def test_inflation_from_statistics_is_the_smallest_that_meets_the_budget():
+    """On given fault-free statistics the chosen sⱼ leaves at most a share P_fa/n of epochs above the gate
+    (qⱼ/sⱼ² > g), and 1 % less inflation would not (the minimality of the rule); statistics already within
+    the budget get 1."""
+    from studies.integrity import inflation_from_statistics
+
+    rng = np.random.default_rng(3)
+    p_fa, n = 1e-3, 2
+    gate = stats.chi2.isf(p_fa / n, 3)
+    q = {"a": 9.0 * rng.chisquare(3, 20_000), "b": 0.5 * rng.chisquare(3, 20_000)}
+    s = inflation_from_statistics(q, p_fa)
+    assert s["b"] == 1.0
+    assert np.mean(q["a"] / s["a"] ** 2 > gate) <= p_fa / n
+    assert np.mean(q["a"] / (0.99 * s["a"]) ** 2 > gate) > p_fa / n
+    assert s["a"] == pytest.approx(3.0, rel=0.15)  # q = 9 χ²₃ needs s ≈ 3
+    with pytest.raises(ValueError, match=r"inflation_from_statistics\.q"):
+        inflation_from_statistics({"a": np.array([np.nan])}, p_fa)
+
+
+def test_tuning_set_shares_no_run_with_the_evaluation():
+    """The inflation's tuning set is nominal runs of its own seeds with the dispersions drawn in the `tuning`
+    stream: no seed, scenario, epoch or albedo in common with the evaluation runs (DESIGN.md "Version 2")."""
+    _, ev = _dispersed_nominal(8, 600.0)
+    _, tu = _dispersed_nominal(8, 600.0, "tuning")
+    assert all(c.scenario.dispersions.stream == "tuning" for c in tu)
+    assert {c.seed for c in ev}.isdisjoint({c.seed for c in tu})
+    assert {c.scenario.content_hash() for c in ev}.isdisjoint({c.scenario.content_hash() for c in tu})
+    for key in ("albedo",):
+        assert {dict(c.extra)[key] for c in ev}.isdisjoint({dict(c.extra)[key] for c in tu})
+    assert {c.scenario.time.start_jd for c in ev}.isdisjoint({c.scenario.time.start_jd for c in tu})
+
+
+def test_separation_false_alert_rate_within_budget():
+    """The separation monitor on nominal dispersed runs of the evaluation stream (the preset's misalignments,
+    biases, residual field and Earth albedo drawn per run), with the tuning chosen on the tuning stream
+    (studies.integrity.SEPARATION_TUNED: the sub-filters' torque noise and the separation inflation): the
+    false-alert rate per epoch must be within the continuity budget P_fa = 1e-3 by its Clopper–Pearson 95 %
+    interval (with 1263 epochs: at most 4 alert epochs per bank). Without the tuning the monitor alerts on
+    34–47 % of nominal epochs (docs/integrity.md), so the test can fail. Three 12-min runs (421 epochs after
+    the burn-in each)."""
+    from fdir.integrity import systematic_of
+    from studies._common import simulate_cell
+    from studies.integrity import SEPARATION_TUNED, _replay, separation_config
+
+    base, cells = _dispersed_nominal(3, 720.0)
+    budget, sys_ = IntegrityBudget(), systematic_of(base)
+    tels = [simulate_cell(c) for c in cells]
+    for bank in ("ss-mekf", "ss-mekf-huber"):
+        assert bank in SEPARATION_TUNED  # tuned values exist
+        sep = separation_config(bank)
+        k = n = 0
+        for cell, tel in zip(cells, tels, strict=True):
+            o = _replay(tel, bank, budget, sys_, np.random.default_rng([cell.seed, 0x5EED]), sep)
+            m = tel["t_s"] >= 300.0
+            k += int(o["alert"][m].sum())
+            n += int(m.sum())
+        lo, _ = rate_ci(k, n)
+        assert n >= 1200 and lo <= budget.p_fa, (bank, k, n)
