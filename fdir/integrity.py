@@ -424,8 +424,11 @@ class SolutionSeparationBank:
 
     @staticmethod
     def _linearisation(e: Any, pre: tuple, meas: Measurements, ctrl: Controls, est: Estimate,
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """(Φ, Q, A, {sensor: G}) of one member's step, recomputed from its public state with its own kernels."""
+                       prm_common: np.ndarray | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """(Φ, Q, A, {sensor: G}, Q_c) of one member's step, recomputed from its public state with its own
+        kernels; ``Q_c`` is its process noise with the noise parameters ``prm_common`` (the all-in-view filter's:
+        the part of the process noise that is common to both errors), ``Q`` when they are its own."""
         q, x2, P, B_o, n_gg, A_oi0, t0 = pre
         if e.mode_ != 0:
             raise ValueError("SolutionSeparationBank.separation: 'cross' needs the MEKF's dynamics form (the "
@@ -443,8 +446,17 @@ class SolutionSeparationBank:
                                                  np.asarray(ctrl.wheel_h_b, float), n_gg, e.substeps, prm[0], prm[1],
                                                  prm[2], prm[3], prm[4], A_oi0, np.asarray(meas.A_oi, float))
             Q = Pm - Phi @ P @ Phi.T
+            Qc = Q
+            if prm_common is not None and not np.array_equal(prm_common, prm):
+                pc = prm_common
+                _, _, Pmc = k.mekf_propagate_dynamics(q, x2, P, dt, e.J_, e.Jinv_, np.asarray(ctrl.dipole_b, float),
+                                                      B_o, np.asarray(ctrl.wheel_torque_b, float),
+                                                      np.asarray(ctrl.wheel_h_b, float), n_gg, e.substeps, pc[0],
+                                                      pc[1], pc[2], pc[3], pc[4], A_oi0, np.asarray(meas.A_oi, float))
+                Qc = Pmc - Phi @ P @ Phi.T
         else:
             Phi, Q, Pm = np.eye(6), np.zeros((6, 6)), P
+            Qc = Q
         A = np.linalg.solve(Pm.T, Pp.T).T  # P⁺ (P⁻)⁻¹
         G = {}
         for s in est.nis:
@@ -460,15 +472,18 @@ class SolutionSeparationBank:
             H3t = np.zeros((6, 3))
             H3t[:3, :] = -skew(b)  # [b×]ᵀ = −[b×]
             G[s] = w / float(meas.sigma[s]) ** 2 * (Pp @ H3t)
-        return Phi, Q, A, G
+        return Phi, Q, A, G, Qc
 
     def _propagate_cross(self, pres: list, meas_list: list, ctrl: Controls, ests: list) -> None:
-        lin = [self._linearisation(e, p, m, ctrl, est) for e, p, m, est in zip(
-            (self.main_, *self.subs_), pres, meas_list, ests, strict=True)]
-        Phi0, Q0, A0, G0 = lin[0]
+        prm0 = self.main_.prm_
+        lin = [self._linearisation(e, p, m, ctrl, est, None if i == 0 else prm0) for i, (e, p, m, est) in enumerate(
+            zip((self.main_, *self.subs_), pres, meas_list, ests, strict=True))]
+        Phi0, Q0, A0, G0, _ = lin[0]
         meas = meas_list[0]
-        for j, (Phij, Qj, Aj, Gj) in enumerate(lin[1:]):
-            C = Phi0 @ self.C_[j] @ Phij.T + 0.5 * (Q0 + Qj)
+        for j, (Phij, _, Aj, Gj, Qcj) in enumerate(lin[1:]):
+            # the process noise common to both errors: the all-in-view filter's model of the true disturbance,
+            # linearised at each member's state; a sub-filter's extra noise (sub_params) is its own overbound
+            C = Phi0 @ self.C_[j] @ Phij.T + 0.5 * (Q0 + Qcj)
             C = A0 @ C @ Aj.T
             for s in G0.keys() & Gj.keys():
                 C = C + float(meas.sigma[s]) ** 2 * (G0[s] @ Gj[s].T)
@@ -485,7 +500,7 @@ class SolutionSeparationBank:
                                            A @ np.asarray(meas.refs_o[sensor], float), float(meas.orbit_radius_m))
                 else:
                     J[i] = _systematic_jacobian(meas, sensor, kind)
-        for f, (Phi, _, A, G) in enumerate(lin):
+        for f, (Phi, _, A, G, _) in enumerate(lin):
             M = self.M_[f]
             for i, (sensor, _, _) in enumerate(self.sys_):
                 m = A @ (Phi @ M[i])

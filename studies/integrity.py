@@ -108,7 +108,7 @@ ALL_IN_VIEW = {"ss-mekf": "mekf"}
 #: A bank or sensor not listed, or ``--separation-tuning none``: scale 1, inflation 1.
 SEPARATION_TUNED: dict[str, dict[str, dict[str, float]]] = {}
 #: the grid of sub-filter torque-noise scales the tuning searches
-SUB_TORQUE_SCALES = (1.0, 10.0, 100.0, 1000.0)
+SUB_TORQUE_SCALES = (1.0, 10.0, 100.0)
 #: the tuning set: seeds TUNING_SEED_OFFSET + 0 … TUNING_SEEDS − 1 in the ``tuning`` stream, DEFAULT_ORBITS long
 TUNING_SEED_OFFSET = 1000
 TUNING_SEEDS = 8
@@ -411,32 +411,45 @@ def evaluate(cell: Cell, pipeline: PipelineSpec, tel: Telemetry, series_dir: Pat
     return row
 
 
+#: the columns of a result row that belong to the cell and the run, not to one pipeline's scores (a guest row
+#: of a shared replay takes these from its bank's row; :func:`testbed.runner.run_study`)
+RUN_COLUMNS = ("case", "seed", "cell_key", "scenario_hash", "config_hash", "code_fingerprint", "result_key",
+               "versions", "status", "failed", "error", "traceback", "wall_s", "cpu_s", "stale")
+
+
 def explode_guests(df: pd.DataFrame, params: dict[str, dict[str, Any]]) -> pd.DataFrame:
     """One row per pipeline: the guest rows a shared replay carried (``guest_rows``) become rows of their own,
-    with the cell's columns, their own ``params``, and the replay's wall and CPU time split equally over the
-    pipelines it served (column ``shared_replay``: the bank whose replay gave the row)."""
+    with the cell's and the run's columns (:data:`RUN_COLUMNS`, ``disp_*``), their own ``params``, and the
+    replay's wall and CPU time split equally over the pipelines it served (column ``shared_replay``: the bank
+    whose replay gave the row). A failed shared replay gives a failed row for each of its guests."""
     import json
 
     import pandas as pd
 
-    if "guest_rows" not in df.columns:
+    if df.empty or "params" not in df.columns:
         return df
     out = []
     for _, r in df.iterrows():
-        g = r["guest_rows"]
+        row = r.to_dict()
+        g = row.pop("guest_rows", None)
         g = json.loads(g) if isinstance(g, str) else g
-        base = r.drop(labels=["guest_rows"]).to_dict()
-        if not isinstance(g, dict) or not g:
-            out.append(base)
+        try:
+            names = list(json.loads(str(row["params"])).get("guests") or {})
+        except (TypeError, ValueError):
+            names = []
+        if not names:
+            out.append(row)
             continue
-        share = len(g) + 1
+        share = len(names) + 1
         for k in ("wall_s", "cpu_s"):
-            if k in base and base[k] == base[k]:
-                base[k] = base[k] / share
-        base["shared_replay"] = r["pipeline"]
-        out.append(base)
-        for name, metrics in g.items():
-            out.append({**base, **metrics, "pipeline": name,
+            if k in row and row[k] == row[k]:
+                row[k] = row[k] / share
+        row["shared_replay"] = row["pipeline"]
+        out.append(row)
+        run = {k: v for k, v in row.items() if k in RUN_COLUMNS or k.startswith("disp_") or k == "shared_replay"}
+        for name in names:
+            metrics = g.get(name, {}) if isinstance(g, dict) else {}
+            out.append({**run, **metrics, "pipeline": name,
                         "params": json.dumps(params.get(name, {}), sort_keys=True, default=str)})
     return pd.DataFrame(out)
 

@@ -459,7 +459,8 @@ def test_inflation_from_statistics_is_the_smallest_that_meets_the_budget():
     s = inflation_from_statistics(q, p_fa)
     assert s["b"] == 1.0
     assert np.mean(q["a"] / s["a"] ** 2 > gate) <= p_fa / n
-    assert np.mean(q["a"] / (0.99 * s["a"]) ** 2 > gate) > p_fa / n
+    # 0.01 less (the rounding step) lets more epochs through: no smaller inflation on the grid would do
+    assert np.sum(q["a"] / (s["a"] - 0.01) ** 2 > gate) > np.sum(q["a"] / s["a"] ** 2 > gate)
     assert s["a"] == pytest.approx(3.0, rel=0.15)  # q = 9 χ²₃ needs s ≈ 3
     with pytest.raises(ValueError, match=r"inflation_from_statistics\.q"):
         inflation_from_statistics({"a": np.array([np.nan])}, p_fa)
@@ -468,14 +469,16 @@ def test_inflation_from_statistics_is_the_smallest_that_meets_the_budget():
 def test_tuning_set_shares_no_run_with_the_evaluation():
     """The inflation's tuning set is nominal runs of its own seeds with the dispersions drawn in the `tuning`
     stream: no seed, scenario, epoch or albedo in common with the evaluation runs (DESIGN.md "Version 2")."""
+    from testbed.dispersions import quantity_rng
+
     _, ev = _dispersed_nominal(8, 600.0)
     _, tu = _dispersed_nominal(8, 600.0, "tuning")
-    assert all(c.scenario.dispersions.stream == "tuning" for c in tu)
+    for c in tu:  # the drawn albedo is the tuning stream's draw for that seed
+        assert dict(c.extra)["albedo"] == quantity_rng(c.seed, "tuning", "albedo").uniform(0.25, 0.40)
     assert {c.seed for c in ev}.isdisjoint({c.seed for c in tu})
     assert {c.scenario.content_hash() for c in ev}.isdisjoint({c.scenario.content_hash() for c in tu})
-    for key in ("albedo",):
-        assert {dict(c.extra)[key] for c in ev}.isdisjoint({dict(c.extra)[key] for c in tu})
-    assert {c.scenario.time.start_jd for c in ev}.isdisjoint({c.scenario.time.start_jd for c in tu})
+    for key in ("albedo", "epoch_shift_days", "raan_deg", "mean_anomaly_deg"):
+        assert {dict(c.extra)[key] for c in ev}.isdisjoint({dict(c.extra)[key] for c in tu}), key
 
 
 def test_separation_false_alert_rate_within_budget():
@@ -504,3 +507,31 @@ def test_separation_false_alert_rate_within_budget():
             n += int(m.sum())
         lo, _ = rate_ci(k, n)
         assert n >= 1200 and lo <= budget.p_fa, (bank, k, n)
+
+
+def test_explode_guests_rows():
+    """A shared replay's row becomes one row per pipeline: the guests get the cell's and the run's columns and
+    their own scores only (no exclusion-output columns of the bank), the replay's time is split over the
+    pipelines it served, and a failed replay gives a failed row for each guest."""
+    import json
+
+    import pandas as pd
+
+    from studies.integrity import explode_guests
+
+    params = {"ss-mekf": {"guests": {"mekf": {}, "fg-l2": {}}}, "mekf": {"estimator": "mekf"}, "fg-l2": {}}
+    host = {"case": "nominal", "seed": 0, "pipeline": "ss-mekf", "cell_key": "k", "status": "ok", "cpu_s": 9.0,
+            "wall_s": 3.0, "disp_albedo": 0.3, "params": json.dumps(params["ss-mekf"]), "mi_count": 1,
+            "fde_mi_count": 5, "guest_rows": {"mekf": {"mi_count": 2}, "fg-l2": {"mi_count": 3}}}
+    failed = {**host, "seed": 1, "status": "error", "error": "boom", "guest_rows": float("nan")}
+    plain = {"case": "nominal", "seed": 0, "pipeline": "fg-gnc", "cell_key": "k", "status": "ok", "cpu_s": 2.0,
+             "wall_s": 1.0, "params": "{}", "mi_count": 0}
+    df = explode_guests(pd.DataFrame([host, failed, plain]), params)
+    assert "guest_rows" not in df.columns and len(df) == 7
+    ok = df[df["seed"] == 0].set_index("pipeline")
+    assert ok.loc["mekf", "mi_count"] == 2 and ok.loc["fg-l2", "mi_count"] == 3 and ok.loc["ss-mekf", "mi_count"] == 1
+    assert pd.isna(ok.loc["mekf", "fde_mi_count"]) and ok.loc["ss-mekf", "fde_mi_count"] == 5
+    assert ok.loc["mekf", "disp_albedo"] == 0.3 and ok.loc["mekf", "cpu_s"] == pytest.approx(3.0)
+    assert ok.loc["fg-gnc", "cpu_s"] == 2.0 and pd.isna(ok.loc["fg-gnc", "shared_replay"])
+    bad = df[df["seed"] == 1]
+    assert set(bad["pipeline"]) == {"ss-mekf", "mekf", "fg-l2"} and (bad["status"] == "error").all()
