@@ -274,7 +274,9 @@ class SolutionSeparationBank:
     ``"cross"`` (default)
         The exact linearised cross-covariance ``C₀ⱼ = E[e₀ eⱼᵀ]`` of the all-in-view and each sub-filter,
         propagated beside the filters (Joerger & Pervan 2013, Eqs. 20–25) and recomputed from every member's
-        public state: ``C⁻ = Φ₀ C Φⱼᵀ + ½(Q₀ + Qⱼ)`` (the same process noise drives both errors),
+        public state: ``C⁻ = Φ₀ C Φⱼᵀ + ½(Q₀ + Q_c,ⱼ)`` (the same process noise drives both errors; ``Q_c,ⱼ`` is
+        the sub-filter's process noise at the all-in-view filter's noise parameters, so extra torque noise given
+        to a sub-filter by ``sub_params`` is its own and enters the separation covariance),
         ``C⁺ = A₀ C⁻ Aⱼᵀ + Σᵢ G₀ᵢ σᵢ² Gⱼᵢᵀ`` over the sensors i both used, with the update operator
         ``A = P⁺ (P⁻)⁻¹`` (= ∏(I − KᵢHᵢ) of the sequential updates) and the noise gain
         ``Gᵢ = wᵢ P⁺ H₃ᵢᵀ / σᵢ²`` (``H₃ᵢ = [[bᵢ×], 0]``, ``wᵢ`` the member's robust weight, 1 for L2): both follow

@@ -106,7 +106,17 @@ ALL_IN_VIEW = {"ss-mekf": "mekf"}
 #: seeds TUNING_SEED_OFFSET + i: no geometry shared with the evaluation runs) by :func:`tune_separation`;
 #: regenerate with ``python -m studies.integrity --tune-separation`` (docs/integrity.md "False alerts").
 #: A bank or sensor not listed, or ``--separation-tuning none``: scale 1, inflation 1.
-SEPARATION_TUNED: dict[str, dict[str, dict[str, float]]] = {}
+SEPARATION_TUNED: dict[str, dict[str, dict[str, float]]] = {
+    # python -m studies.integrity --tune-separation --pipelines ss-mekf (and ss-mekf-huber) --orbits 0.2:
+    # 8 tuning runs of 0.2 orbit (seeds 1000…1007, tuning stream), P_fa = 1e-3, scales (1, 10, 100)
+    "ss-mekf": {"mag": {"torque_scale": 1.0, "inflation": 7.22}, "nadir": {"torque_scale": 1.0, "inflation": 2.61},
+                "sun_fine": {"torque_scale": 10.0, "inflation": 1.0},
+                "sun_coarse": {"torque_scale": 1.0, "inflation": 1.01}},
+    "ss-mekf-huber": {"mag": {"torque_scale": 1.0, "inflation": 2.29},
+                      "nadir": {"torque_scale": 1.0, "inflation": 1.0},
+                      "sun_fine": {"torque_scale": 1.0, "inflation": 1.22},
+                      "sun_coarse": {"torque_scale": 1.0, "inflation": 1.0}},
+}
 #: the grid of sub-filter torque-noise scales the tuning searches
 SUB_TORQUE_SCALES = (1.0, 10.0, 100.0)
 #: the tuning set: seeds TUNING_SEED_OFFSET + 0 … TUNING_SEEDS − 1 in the ``tuning`` stream, DEFAULT_ORBITS long

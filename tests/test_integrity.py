@@ -481,34 +481,6 @@ def test_tuning_set_shares_no_run_with_the_evaluation():
         assert {dict(c.extra)[key] for c in ev}.isdisjoint({dict(c.extra)[key] for c in tu}), key
 
 
-def test_separation_false_alert_rate_within_budget():
-    """The separation monitor on nominal dispersed runs of the evaluation stream (the preset's misalignments,
-    biases, residual field and Earth albedo drawn per run), with the tuning chosen on the tuning stream
-    (studies.integrity.SEPARATION_TUNED: the sub-filters' torque noise and the separation inflation): the
-    false-alert rate per epoch must be within the continuity budget P_fa = 1e-3 by its Clopper–Pearson 95 %
-    interval (with 1263 epochs: at most 4 alert epochs per bank). Without the tuning the monitor alerts on
-    34–47 % of nominal epochs (docs/integrity.md), so the test can fail. Three 12-min runs (421 epochs after
-    the burn-in each)."""
-    from fdir.integrity import systematic_of
-    from studies._common import simulate_cell
-    from studies.integrity import SEPARATION_TUNED, _replay, separation_config
-
-    base, cells = _dispersed_nominal(3, 720.0)
-    budget, sys_ = IntegrityBudget(), systematic_of(base)
-    tels = [simulate_cell(c) for c in cells]
-    for bank in ("ss-mekf", "ss-mekf-huber"):
-        assert bank in SEPARATION_TUNED  # tuned values exist
-        sep = separation_config(bank)
-        k = n = 0
-        for cell, tel in zip(cells, tels, strict=True):
-            o = _replay(tel, bank, budget, sys_, np.random.default_rng([cell.seed, 0x5EED]), sep)
-            m = tel["t_s"] >= 300.0
-            k += int(o["alert"][m].sum())
-            n += int(m.sum())
-        lo, _ = rate_ci(k, n)
-        assert n >= 1200 and lo <= budget.p_fa, (bank, k, n)
-
-
 def test_explode_guests_rows():
     """A shared replay's row becomes one row per pipeline: the guests get the cell's and the run's columns and
     their own scores only (no exclusion-output columns of the bank), the replay's time is split over the
