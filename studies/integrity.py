@@ -2,7 +2,8 @@
 
 ``python -m studies.integrity [--scenario dispersed|thesis|FILE] [--orbits X] [--seeds N] [--epochs N]
 [--pipelines a,b,…] [--anomalies a,b,…] [--alert-limit-deg AL] [--p-hmi P] [--p-fa P] [--p-fault P]
-[--jobs J] [--plugin module,…] [--reuse-stale] [--keep-failed] [--out DIR]``
+[--separation-tuning tuned|none] [--no-shared-replays] [--tune-separation [--tuning-seeds N]] [--jobs J]
+[--plugin module,…] [--reuse-stale] [--keep-failed] [--out DIR]``
 
 Every pipeline replays identical dispersed telemetry (one run per case and seed, :func:`studies._common.
 build_cells`) from the same seeded initial error, and bounds its attitude error angle by a protection level
@@ -14,7 +15,13 @@ build_cells`) from the same seeded initial error, and bounds its attitude error 
 * ``ss-mekf``, ``ss-mekf-huber`` — the solution-separation bank (all-in-view + one sub-filter per excluded
   sensor, exact cross-covariance) around the L2 and the Huber MEKF: PL_ss and the separation alert. Each row
   also scores the *exclusion* output (``fde_*`` columns): after an alert the bank publishes the sub-solution of
-  the hypothesis with the largest normalised separation, bounded by its own covariance PL.
+  the hypothesis with the largest normalised separation, bounded by its own covariance PL. The banks' sub-filter
+  torque noise and separation inflation per hypothesis are :data:`SEPARATION_TUNED`, chosen on nominal runs of the
+  *tuning* stream (``--tune-separation``, :func:`tune_separation`).
+
+Every covariance carries the sensors' calibration uncertainty and the Earth's albedo on the coarse sun sensor
+(:func:`fdir.integrity.systematic_of`). One bank replay also gives the rows of the pipelines it serves
+(:data:`SHARED`: its all-in-view member is ``mekf``, and it is the companion MEKF of the covariance-PL pipelines).
 
 Per run (after the 300 s burn-in): availability (PL < AL), misleading information (error > PL) and hazardous
 misleading information (error > AL while PL < AL and no alert) counts and rates per epoch, the alert rate, the

@@ -32,7 +32,13 @@ def test_every_cell_filled_and_written(result):
     figs = sorted(p.name for p in (out / "figures").iterdir())
     assert {"stanford_mekf_nominal.png", "stanford_ss-mekf_sensor_faults.png"} <= set(figs)
     assert all((out / "figures" / f).stat().st_size > 5000 for f in figs)
-    assert len(list((out / "runs").glob("*.json"))) == 4  # results written run by run
+    # results written run by run, one file per replay: the bank's replay carries the mekf row (studies.integrity.
+    # SHARED), whose estimate is the bank's all-in-view one
+    assert len(list((out / "runs").glob("*.json"))) == 2
+    assert (df.loc[df["pipeline"] == "mekf", "shared_replay"] == "ss-mekf").all()
+    both = df.set_index(["case", "pipeline"])["rms_deg"]
+    for case in ("nominal", "drift_sun_fine"):
+        assert both[(case, "mekf")] == both[(case, "ss-mekf")]
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -40,6 +46,7 @@ def test_every_cell_filled_and_written(result):
     (["--anomalies", "glare"], "unknown anomalies"),
     (["--p-hmi", "2"], "--p-hmi"),
     (["--alert-limit-deg", "0"], "--alert-limit-deg"),
+    (["--tune-separation", "--pipelines", "mekf"], "--tune-separation"),
 ])
 def test_usage_errors(args, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
