@@ -322,6 +322,11 @@ class SolutionSeparationBank:
         The coarse sun sensor's photodiode head and albedo grid (:func:`albedo_head_of`); needed when
         ``systematic`` has an ``"albedo"`` term (its Jacobian :func:`albedo_jacobian` is evaluated each step at
         the all-in-view estimate's attitude and the onboard orbit and sun).
+    second_order_per_rad : float
+        c ≥ 0 (1/rad): the systematic part's first-order model is off by at most c·r² (rad) in any direction for a
+        response of r (rad) (measured: docs/integrity.md), carried as an isotropic attitude variance (c r²)² per
+        parameter in each member's own systematic covariance (not in the cross terms: conservative for the
+        separation). 0: first order only.
     sub_params : dict of str to dict, or None
         Estimator parameters of the sub-filter that excludes a sensor, ``{sensor: {parameter: value}}`` (e.g. a
         larger ``torque_psd_Nm2s``: a sub-filter that coasts on the dynamics about one vector needs more
@@ -330,13 +335,14 @@ class SolutionSeparationBank:
     """
 
     _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic",
-               "albedo_head", "sub_params")
+               "albedo_head", "sub_params", "second_order_per_rad")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
                  inflation: dict[str, float] | None = None,
                  systematic: dict[str, dict[str, float]] | None = None,
-                 albedo_head: AlbedoHead | None = None, sub_params: dict[str, dict[str, Any]] | None = None) -> None:
+                 albedo_head: AlbedoHead | None = None, sub_params: dict[str, dict[str, Any]] | None = None,
+                 second_order_per_rad: float = 0.0) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
@@ -346,6 +352,7 @@ class SolutionSeparationBank:
         self.systematic = systematic
         self.albedo_head = albedo_head
         self.sub_params = sub_params
+        self.second_order_per_rad = second_order_per_rad
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -518,8 +525,21 @@ class SolutionSeparationBank:
                 out += sig * sig * (x @ y.T)
             return out
 
+        def floor(M: list[np.ndarray]) -> np.ndarray:
+            # the linearisation's residual, bounded by c·|response|² (rad) in any direction: an isotropic attitude
+            # variance (c r²)² per parameter, r = σ|M_att| (own errors only: not in the cross terms, which makes
+            # the separation covariance larger, i.e. conservative)
+            out = np.zeros((6, 6))
+            c = float(self.second_order_per_rad or 0.0)
+            if c > 0.0:
+                for (_, _, sig), x in zip(self.sys_, M, strict=True):
+                    r2 = sig * sig * float(np.sum(x[:3] ** 2))
+                    out[:3, :3] += np.eye(3) * (c * r2) ** 2
+            return out
+
         M0 = self.M_[0]
-        return (cov(M0, M0), [cov(Mj, Mj) for Mj in self.M_[1:]], [cov(M0, Mj) for Mj in self.M_[1:]])
+        return (cov(M0, M0) + floor(M0), [cov(Mj, Mj) + floor(Mj) for Mj in self.M_[1:]],
+                [cov(M0, Mj) for Mj in self.M_[1:]])
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         cross = self.separation == "cross"

@@ -94,6 +94,12 @@ COMPANION = {"mekf": "mekf", "mekf-huber": "mekf-huber", "fg-l2": "mekf", "fg-hu
              "fg-gnc": "mekf-huber"}
 
 
+#: c (1/rad) of the systematic part's second-order residual bound c·r² (fdir.integrity.SolutionSeparationBank
+#: ``second_order_per_rad``), from the two first-order oracles (tests/test_integrity.py, docs/integrity.md): the
+#: albedo's filter response is off by 0.44 r² at r = 7.7° (a = 0.3), a magnetometer misalignment's by ~1.9 r² at
+#: r = 6° (θ = 0.01 rad); the larger, rounded up. Used by every bank and companion of the study.
+SECOND_ORDER_PER_RAD = 2.0
+
 #: Replays that give several pipelines' rows (docs/integrity.md "Cost"): bank -> the pipelines it also serves.
 #: The bank's all-in-view member is the L2 MEKF itself (same estimator, initial error and measurements), so
 #: ``ss-mekf`` publishes the ``mekf`` pipeline's estimate and covariance PL (``pl_cov_rad``); and the companion MEKF
@@ -302,6 +308,7 @@ def _replay_group(tel: Telemetry, name: str, guests: tuple[str, ...], budget: An
     if is_bank:
         bank = SolutionSeparationBank(estimators.make(base), sensors=BANK_SENSORS, budget=budget,
                                       inertia_kg_m2=inertia, systematic=systematic or None, albedo_head=head,
+                                      second_order_per_rad=SECOND_ORDER_PER_RAD,
                                       inflation=dict((separation or {}).get("inflation") or {}),
                                       sub_params=dict((separation or {}).get("sub_params") or {}) or None)
         bank.reset(t0, q0, w0, P0)
@@ -341,7 +348,8 @@ def _replay_group(tel: Telemetry, name: str, guests: tuple[str, ...], budget: An
         comp = None
         if systematic:
             comp = SolutionSeparationBank(estimators.make(COMPANION[base]), sensors=(), budget=budget,
-                                          inertia_kg_m2=inertia, systematic=systematic, albedo_head=head)
+                                          inertia_kg_m2=inertia, systematic=systematic, albedo_head=head,
+                                          second_order_per_rad=SECOND_ORDER_PER_RAD)
             comp.reset(t0, q0, w0, P0)
 
         def step(k: int, meas: Any, ctrl: Any) -> None:
@@ -714,7 +722,8 @@ def main(argv: list[str] | None = None) -> pd.DataFrame:
 
     def params_of(p: str) -> dict[str, Any]:
         est, bank = PIPELINES[p]
-        params = {**sc.estimator_params(est), **budget, "solution_separation": bank, "systematic": systematic}
+        params = {**sc.estimator_params(est), **budget, "solution_separation": bank, "systematic": systematic,
+                  "second_order_per_rad": SECOND_ORDER_PER_RAD}
         if bank:
             params.update({"bank_sensors": list(BANK_SENSORS), "separation": "cross",
                            **separation_config(p, args.separation_tuning)})

@@ -507,3 +507,28 @@ def test_explode_guests_rows():
     assert ok.loc["fg-gnc", "cpu_s"] == 2.0 and pd.isna(ok.loc["fg-gnc", "shared_replay"])
     bad = df[df["seed"] == 1]
     assert set(bad["pipeline"]) == {"ss-mekf", "mekf", "fg-l2"} and (bad["status"] == "error").all()
+
+
+def test_second_order_floor_of_the_systematic_part():
+    """With c = second_order_per_rad, each member's own systematic covariance gains the isotropic attitude variance
+    (c r²)² per parameter (r² = σ²|M_att|², the bound c·r² of the first-order model's residual in any direction),
+    and the cross terms do not (so the separation covariance only grows); c = 0 leaves σ² M Mᵀ."""
+    import estimators
+
+    c, sig = 2.0, 0.01
+    for cc in (0.0, c):
+        bank = SolutionSeparationBank(estimators.make("mekf"), sensors=("nadir",),
+                                      systematic={"mag": {"misalignment_rad": sig}}, second_order_per_rad=cc)
+        bank.reset(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
+        M0 = np.arange(18, dtype=float).reshape(6, 3) / 10.0
+        Mj = M0[::-1].copy()
+        bank.M_ = [[M0], [Mj]]
+        S0, Sj, Sc = bank.systematic_covariances()
+        r2 = sig**2 * np.sum(M0[:3] ** 2)
+        floor = np.zeros((6, 6))
+        floor[:3, :3] = np.eye(3) * (cc * r2) ** 2
+        np.testing.assert_allclose(S0, sig**2 * M0 @ M0.T + floor, rtol=1e-12)
+        np.testing.assert_allclose(Sc[0], sig**2 * M0 @ Mj.T, rtol=1e-12)
+        rj = sig**2 * np.sum(Mj[:3] ** 2)
+        np.testing.assert_allclose(Sj[0][:3, :3] - sig**2 * (Mj @ Mj.T)[:3, :3], np.eye(3) * (cc * rj) ** 2,
+                                   rtol=1e-12, atol=1e-18)
