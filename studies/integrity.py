@@ -95,10 +95,10 @@ COMPANION = {"mekf": "mekf", "mekf-huber": "mekf-huber", "fg-l2": "mekf", "fg-hu
 
 
 #: c (1/rad) of the systematic part's second-order residual bound c·r² (fdir.integrity.SolutionSeparationBank
-#: ``second_order_per_rad``), from the two first-order oracles (tests/test_integrity.py, docs/integrity.md): the
-#: albedo's filter response is off by 0.44 r² at r = 7.7° (a = 0.3), a magnetometer misalignment's by ~1.9 r² at
-#: r = 6° (θ = 0.01 rad); the larger, rounded up. Used by every bank and companion of the study.
-SECOND_ORDER_PER_RAD = 2.0
+#: ``second_order_per_rad``), used by every bank and companion of the study. The oracles measure c ≈ 0.44 (albedo)
+#: and ≈ 1.9 (misalignment), but c = 2 made the separation monitor worse on nominal and fault runs
+#: (docs/integrity.md "second-order floor"), so the study uses the first-order model (0).
+SECOND_ORDER_PER_RAD = 0.0
 
 #: Replays that give several pipelines' rows (docs/integrity.md "Cost"): bank -> the pipelines it also serves.
 #: The bank's all-in-view member is the L2 MEKF itself (same estimator, initial error and measurements), so
@@ -121,7 +121,8 @@ ALL_IN_VIEW = {"ss-mekf": "mekf"}
 #: A bank or sensor not listed, or ``--separation-tuning none``: scale 1, inflation 1.
 SEPARATION_TUNED: dict[str, dict[str, dict[str, float]]] = {
     # python -m studies.integrity --tune-separation --pipelines ss-mekf (and ss-mekf-huber) --orbits 0.2:
-    # 8 tuning runs of 0.2 orbit (seeds 1000…1007, tuning stream), P_fa = 1e-3, scales (1, 10, 100)
+    # 8 tuning runs of 0.2 orbit (seeds 1000…1007, tuning stream), P_fa = 1e-3, scales (1, 10, 100),
+    # SECOND_ORDER_PER_RAD = 0
     "ss-mekf": {"mag": {"torque_scale": 1.0, "inflation": 7.22}, "nadir": {"torque_scale": 1.0, "inflation": 2.61},
                 "sun_fine": {"torque_scale": 10.0, "inflation": 1.0},
                 "sun_coarse": {"torque_scale": 1.0, "inflation": 1.01}},
