@@ -34,6 +34,7 @@ Integrity state of a step (:func:`integrity_state`)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,15 +49,22 @@ from testbed.interfaces import Controls, Estimate, Measurements
 
 __all__ = [
     "SEPARATION_INFLATION",
+    "SYSTEMATIC_KINDS",
+    "AlbedoHead",
     "IntegrityBudget",
     "SolutionSeparationBank",
+    "albedo_head_of",
+    "albedo_jacobian",
+    "chi2_3_isf",
     "covariance_pl",
     "integrity_state",
     "rate_ci",
     "separation_covariance",
+    "separation_gate",
     "separation_statistic",
     "snapshot_covariance",
     "solution_separation_pl",
+    "systematic_jacobian",
     "systematic_of",
 ]
 
@@ -116,6 +124,19 @@ def _lam_max(P: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def chi2_3_isf(p: float) -> float:
+    """``χ²₃⁻¹(1 − p)``, the 3-dof chi-square quantile with upper-tail probability ``p`` (cached: the integrity
+    formulas ask for the same few quantiles at every step, and ``scipy.stats.chi2.isf`` costs ~0.2 ms a call)."""
+    return float(stats.chi2.isf(float(p), 3))
+
+
+def separation_gate(p_fa: float, n: int) -> float:
+    """The separation test's threshold on ``qⱼ``: ``χ²₃⁻¹(1 − P_fa/n)``, the false-alert budget ``p_fa`` per
+    epoch split over ``n`` hypotheses."""
+    return chi2_3_isf(p_fa / int(n))
+
+
 def covariance_pl(P: np.ndarray, p: float) -> np.ndarray:
     """Covariance protection level (rad) of the attitude error angle at exceedance probability ``p``.
 
@@ -133,11 +154,12 @@ def covariance_pl(P: np.ndarray, p: float) -> np.ndarray:
     """
     if not 0.0 < p < 1.0:
         raise ValueError(f"covariance_pl.p: must lie in (0, 1), got {p!r}")
-    return np.sqrt(_lam_max(P) * stats.chi2.isf(p, 3))
+    return np.sqrt(_lam_max(P) * chi2_3_isf(p))
 
 
 def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: IntegrityBudget,
-                           Dsub: Sequence[np.ndarray] | None = None) -> tuple[float, np.ndarray, float]:
+                           Dsub: Sequence[np.ndarray] | None = None, per_hypothesis: bool = False,
+                           ) -> tuple[float, np.ndarray, Any]:
     """Protection level of one epoch from the all-in-view and sub-solution covariances.
 
     Parameters
@@ -150,6 +172,8 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
     budget : IntegrityBudget
     Dsub : sequence of ndarray (3, 3) or None
         Separation covariances ``cov(x̂₀ − x̂ⱼ)`` (:func:`separation_covariance`); ``None``: ``Pⱼ − P₀``.
+    per_hypothesis : bool
+        Return the hypotheses' terms ``Tⱼ + sqrt(λ_max(Pⱼ) χ²₃⁻¹(1 − P_md,ⱼ))`` (n,) in place of ``pl0``.
 
     Returns
     -------
@@ -157,19 +181,19 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
         Protection level (rad).
     thresholds : ndarray (n,)
         Detection thresholds ``Tⱼ`` (rad) on the separation angle.
-    pl0 : float
-        The fault-free term (rad).
+    pl0 : float or ndarray (n,)
+        The fault-free term (rad); with ``per_hypothesis`` each hypothesis's term (rad).
     """
     n = len(Psub)
     p_hmi_j = budget.p_hmi / (n + 1)
     pl0 = float(covariance_pl(P0, p_hmi_j))
     if n == 0:
-        return pl0, np.zeros(0), pl0
+        return pl0, np.zeros(0), (np.zeros(0) if per_hypothesis else pl0)
     if Dsub is None:
         Dsub = [separation_covariance(P0, Pj) for Pj in Psub]
-    k_fa2 = stats.chi2.isf(budget.p_fa / n, 3)
+    k_fa2 = separation_gate(budget.p_fa, n)
     p_md = min(1.0 - 1e-16, p_hmi_j / budget.p_fault)
-    k_md2 = stats.chi2.isf(p_md, 3)
+    k_md2 = chi2_3_isf(p_md)
     T = np.empty(n)
     pls = np.empty(n)
     for j, (Pj, Dj) in enumerate(zip(Psub, Dsub, strict=True)):
@@ -177,7 +201,7 @@ def solution_separation_pl(P0: np.ndarray, Psub: Sequence[np.ndarray], budget: I
         lam_d = float(_lam_max(Dj)) if np.isfinite(lam_j) else np.inf
         T[j] = np.sqrt(lam_d * k_fa2)
         pls[j] = T[j] + np.sqrt(lam_j * k_md2)
-    return float(max(pl0, pls.max())), T, pl0
+    return float(max(pl0, pls.max())), T, (pls if per_hypothesis else pl0)
 
 
 def separation_statistic(delta: np.ndarray, D: np.ndarray) -> float:
@@ -267,7 +291,9 @@ class SolutionSeparationBank:
     ``"cross"`` (default)
         The exact linearised cross-covariance ``C₀ⱼ = E[e₀ eⱼᵀ]`` of the all-in-view and each sub-filter,
         propagated beside the filters (Joerger & Pervan 2013, Eqs. 20–25) and recomputed from every member's
-        public state: ``C⁻ = Φ₀ C Φⱼᵀ + ½(Q₀ + Qⱼ)`` (the same process noise drives both errors),
+        public state: ``C⁻ = Φ₀ C Φⱼᵀ + ½(Q₀ + Q_c,ⱼ)`` (the same process noise drives both errors; ``Q_c,ⱼ`` is
+        the sub-filter's process noise at the all-in-view filter's noise parameters, so extra torque noise given
+        to a sub-filter by ``sub_params`` is its own and enters the separation covariance),
         ``C⁺ = A₀ C⁻ Aⱼᵀ + Σᵢ G₀ᵢ σᵢ² Gⱼᵢᵀ`` over the sensors i both used, with the update operator
         ``A = P⁺ (P⁻)⁻¹`` (= ∏(I − KᵢHᵢ) of the sequential updates) and the noise gain
         ``Gᵢ = wᵢ P⁺ H₃ᵢᵀ / σᵢ²`` (``H₃ᵢ = [[bᵢ×], 0]``, ``wᵢ`` the member's robust weight, 1 for L2): both follow
@@ -299,22 +325,41 @@ class SolutionSeparationBank:
         named: 1).
     systematic : dict or None
         The calibration uncertainty of each sensor, ``{sensor: {kind: σ}}`` with kinds ``"misalignment_rad"``
-        (body rotation vector, σ per component), ``"bias"`` (added to the unit vector, σ per component) and
-        ``"residual_field_T"`` (magnetometer, σ per component, T): constant errors the filters do not model
-        (e.g. the ``[dispersions]`` table's, :func:`systematic_of`). Each member carries the linearised
-        sensitivity ``M`` (6×3) of its error to each such constant (``M⁺ = A Φ M − Gᵢ Jᵢ``, ``Jᵢ`` the vector
-        error per unit parameter), so ``P_sys = Σ σ² M Mᵀ`` is added to every covariance and cross-covariance
-        of the integrity formulas (``"cross"`` only). ``None``: none. ``sensors = ()`` with ``systematic`` gives
-        the covariance PL of the estimator with its systematic errors (``extra["pl_cov_rad"]``) and no
-        solution separation.
+        (body rotation vector, σ per component), ``"bias"`` (added to the unit vector, σ per component),
+        ``"residual_field_T"`` (magnetometer, σ per component, T) and ``"albedo"`` (``sun_coarse``: the Earth's
+        albedo coefficient a, a scalar; σ is the root of the second moment it is bounded by, ``a_max``):
+        constant errors the filters do not model (e.g. the ``[dispersions]`` table's, :func:`systematic_of`).
+        Each member carries the linearised sensitivity ``M`` (6×m, m the parameter's dimension: 3, or 1 for
+        the albedo) of its error to each such constant (``M⁺ = A Φ M − Gᵢ Jᵢ``, ``Jᵢ`` the vector error per
+        unit parameter), so ``P_sys = Σ σ² M Mᵀ`` is added to every covariance and cross-covariance of the
+        integrity formulas (``"cross"`` only). ``None``: none. ``sensors = ()`` with ``systematic`` gives the
+        covariance PL of the estimator with its systematic errors (``extra["pl_cov_rad"]``) and no solution
+        separation.
+    albedo_head : AlbedoHead or None
+        The coarse sun sensor's photodiode head and albedo grid (:func:`albedo_head_of`); needed when
+        ``systematic`` has an ``"albedo"`` term (its Jacobian :func:`albedo_jacobian` is evaluated each step at
+        the all-in-view estimate's attitude and the onboard orbit and sun).
+    second_order_per_rad : float
+        c ≥ 0 (1/rad): the systematic part's first-order model is off by at most c·r² (rad) in any direction for a
+        response of r (rad) (measured: docs/integrity.md), carried as an isotropic attitude variance (c r²)² per
+        parameter in each member's own systematic covariance (not in the cross terms: conservative for the
+        separation). 0: first order only.
+    sub_params : dict of str to dict, or None
+        Estimator parameters of the sub-filter that excludes a sensor, ``{sensor: {parameter: value}}`` (e.g. a
+        larger ``torque_psd_Nm2s``: a sub-filter that coasts on the dynamics about one vector needs more
+        process noise to stay consistent than the all-in-view filter, docs/integrity.md "False alerts"); the
+        all-in-view member keeps the base estimator's. ``None``: every member the same.
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic")
+    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic",
+               "albedo_head", "sub_params", "second_order_per_rad")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
                  inflation: dict[str, float] | None = None,
-                 systematic: dict[str, dict[str, float]] | None = None) -> None:
+                 systematic: dict[str, dict[str, float]] | None = None,
+                 albedo_head: AlbedoHead | None = None, sub_params: dict[str, dict[str, Any]] | None = None,
+                 second_order_per_rad: float = 0.0) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
@@ -322,6 +367,9 @@ class SolutionSeparationBank:
         self.separation = separation
         self.inflation = inflation
         self.systematic = systematic
+        self.albedo_head = albedo_head
+        self.sub_params = sub_params
+        self.second_order_per_rad = second_order_per_rad
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -333,7 +381,7 @@ class SolutionSeparationBank:
             setattr(self, k, v)
         return self
 
-    def _member(self) -> Any:
+    def _member(self, excluded: str | None = None) -> Any:
         from estimators._base import clone
 
         e = clone(self.estimator)
@@ -349,6 +397,8 @@ class SolutionSeparationBank:
                                  "use separation='difference'")
         if self.inertia_kg_m2 is not None and "inertia_kg_m2" in getattr(e, "get_params", dict)():
             e.set_params(inertia_kg_m2=self.inertia_kg_m2)
+        if excluded is not None and self.sub_params and excluded in self.sub_params:
+            e.set_params(**self.sub_params[excluded])
         return e
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
@@ -362,8 +412,12 @@ class SolutionSeparationBank:
                 raise ValueError(f"SolutionSeparationBank.inflation[{s!r}]: must be a finite number >= 1, got {v!r}")
         self.inflation_ = np.array([float(infl.get(s, 1.0)) for s in self.sensors])
         self.budget_ = self.budget if self.budget is not None else IntegrityBudget()
+        unknown = set(self.sub_params or {}) - set(self.sensors)
+        if unknown:
+            raise ValueError(f"SolutionSeparationBank.sub_params: sensors {sorted(unknown)} are not hypotheses "
+                             f"{self.sensors}")
         self.main_ = self._member()
-        self.subs_ = [self._member() for _ in self.sensors]
+        self.subs_ = [self._member(s) for s in self.sensors]
         for e in (self.main_, *self.subs_):
             e.reset(t_s, q_bo, omega_bi_b, P0)
         P = np.asarray(P0, dtype=float)
@@ -381,8 +435,11 @@ class SolutionSeparationBank:
                     self.sys_.append((sensor, kind, float(sig)))
         if self.sys_ and self.separation != "cross":
             raise ValueError("SolutionSeparationBank.systematic: needs separation='cross'")
+        if any(kind == "albedo" for _, kind, _ in self.sys_) and not isinstance(self.albedo_head, AlbedoHead):
+            raise ValueError("SolutionSeparationBank.albedo_head: an 'albedo' systematic term needs the coarse sun "
+                             f"sensor's AlbedoHead (albedo_head_of(scenario)), got {self.albedo_head!r}")
         n_m = len(self.sensors) + 1
-        self.M_ = [[np.zeros((6, 3)) for _ in self.sys_] for _ in range(n_m)]
+        self.M_ = [[np.zeros((6, SYSTEMATIC_KINDS[kind])) for _, kind, _ in self.sys_] for _ in range(n_m)]
 
     # -------------------------------------------------------------------------------- cross-covariance
     @staticmethod
@@ -393,8 +450,11 @@ class SolutionSeparationBank:
 
     @staticmethod
     def _linearisation(e: Any, pre: tuple, meas: Measurements, ctrl: Controls, est: Estimate,
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """(Φ, Q, A, {sensor: G}) of one member's step, recomputed from its public state with its own kernels."""
+                       prm_common: np.ndarray | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """(Φ, Q, A, {sensor: G}, Q_c) of one member's step, recomputed from its public state with its own
+        kernels; ``Q_c`` is its process noise with the noise parameters ``prm_common`` (the all-in-view filter's:
+        the part of the process noise that is common to both errors), ``Q`` when they are its own."""
         q, x2, P, B_o, n_gg, A_oi0, t0 = pre
         if e.mode_ != 0:
             raise ValueError("SolutionSeparationBank.separation: 'cross' needs the MEKF's dynamics form (the "
@@ -412,8 +472,17 @@ class SolutionSeparationBank:
                                                  np.asarray(ctrl.wheel_h_b, float), n_gg, e.substeps, prm[0], prm[1],
                                                  prm[2], prm[3], prm[4], A_oi0, np.asarray(meas.A_oi, float))
             Q = Pm - Phi @ P @ Phi.T
+            Qc = Q
+            if prm_common is not None and not np.array_equal(prm_common, prm):
+                pc = prm_common
+                _, _, Pmc = k.mekf_propagate_dynamics(q, x2, P, dt, e.J_, e.Jinv_, np.asarray(ctrl.dipole_b, float),
+                                                      B_o, np.asarray(ctrl.wheel_torque_b, float),
+                                                      np.asarray(ctrl.wheel_h_b, float), n_gg, e.substeps, pc[0],
+                                                      pc[1], pc[2], pc[3], pc[4], A_oi0, np.asarray(meas.A_oi, float))
+                Qc = Pmc - Phi @ P @ Phi.T
         else:
             Phi, Q, Pm = np.eye(6), np.zeros((6, 6)), P
+            Qc = Q
         A = np.linalg.solve(Pm.T, Pp.T).T  # P⁺ (P⁻)⁻¹
         G = {}
         for s in est.nis:
@@ -429,15 +498,18 @@ class SolutionSeparationBank:
             H3t = np.zeros((6, 3))
             H3t[:3, :] = -skew(b)  # [b×]ᵀ = −[b×]
             G[s] = w / float(meas.sigma[s]) ** 2 * (Pp @ H3t)
-        return Phi, Q, A, G
+        return Phi, Q, A, G, Qc
 
     def _propagate_cross(self, pres: list, meas_list: list, ctrl: Controls, ests: list) -> None:
-        lin = [self._linearisation(e, p, m, ctrl, est) for e, p, m, est in zip(
-            (self.main_, *self.subs_), pres, meas_list, ests, strict=True)]
-        Phi0, Q0, A0, G0 = lin[0]
+        prm0 = self.main_.prm_
+        lin = [self._linearisation(e, p, m, ctrl, est, None if i == 0 else prm0) for i, (e, p, m, est) in enumerate(
+            zip((self.main_, *self.subs_), pres, meas_list, ests, strict=True))]
+        Phi0, Q0, A0, G0, _ = lin[0]
         meas = meas_list[0]
-        for j, (Phij, Qj, Aj, Gj) in enumerate(lin[1:]):
-            C = Phi0 @ self.C_[j] @ Phij.T + 0.5 * (Q0 + Qj)
+        for j, (Phij, _, Aj, Gj, Qcj) in enumerate(lin[1:]):
+            # the process noise common to both errors: the all-in-view filter's model of the true disturbance,
+            # linearised at each member's state; a sub-filter's extra noise (sub_params) is its own overbound
+            C = Phi0 @ self.C_[j] @ Phij.T + 0.5 * (Q0 + Qcj)
             C = A0 @ C @ Aj.T
             for s in G0.keys() & Gj.keys():
                 C = C + float(meas.sigma[s]) ** 2 * (G0[s] @ Gj[s].T)
@@ -447,8 +519,9 @@ class SolutionSeparationBank:
         J = {}
         for i, (sensor, kind, _) in enumerate(self.sys_):
             if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
-                J[i] = _systematic_jacobian(meas, sensor, kind)
-        for f, (Phi, _, A, G) in enumerate(lin):
+                # (the albedo's at the onboard geometry through the all-in-view estimate)
+                J[i] = systematic_jacobian(meas, sensor, kind, ests[0].q_bo, self.albedo_head)
+        for f, (Phi, _, A, G, _) in enumerate(lin):
             M = self.M_[f]
             for i, (sensor, _, _) in enumerate(self.sys_):
                 m = A @ (Phi @ M[i])
@@ -464,8 +537,21 @@ class SolutionSeparationBank:
                 out += sig * sig * (x @ y.T)
             return out
 
+        def floor(M: list[np.ndarray]) -> np.ndarray:
+            # the linearisation's residual, bounded by c·|response|² (rad) in any direction: an isotropic attitude
+            # variance (c r²)² per parameter, r = σ|M_att| (own errors only: not in the cross terms, which makes
+            # the separation covariance larger, i.e. conservative)
+            out = np.zeros((6, 6))
+            c = float(self.second_order_per_rad or 0.0)
+            if c > 0.0:
+                for (_, _, sig), x in zip(self.sys_, M, strict=True):
+                    r2 = sig * sig * float(np.sum(x[:3] ** 2))
+                    out[:3, :3] += np.eye(3) * (c * r2) ** 2
+            return out
+
         M0 = self.M_[0]
-        return (cov(M0, M0), [cov(Mj, Mj) for Mj in self.M_[1:]], [cov(M0, Mj) for Mj in self.M_[1:]])
+        return (cov(M0, M0) + floor(M0), [cov(Mj, Mj) + floor(Mj) for Mj in self.M_[1:]],
+                [cov(M0, Mj) for Mj in self.M_[1:]])
 
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         cross = self.separation == "cross"
@@ -493,8 +579,8 @@ class SolutionSeparationBank:
             return dataclasses.replace(e0, extra=extra)
         D = [self.inflation_[j] ** 2 * separation_covariance(P0, Pj, Cj)
              for j, (Pj, Cj) in enumerate(zip(Ps, Cs, strict=True))]
-        pl, T, _ = solution_separation_pl(P0, Ps, b, D)
-        gate = float(stats.chi2.isf(b.p_fa / n, 3))
+        pl, T, pl_j = solution_separation_pl(P0, Ps, b, D, per_hypothesis=True)
+        gate = separation_gate(b.p_fa, n)
         q = np.array([separation_statistic(attitude_error(e0.q_bo, e.q_bo), Dj) for e, Dj in zip(subs, D,
                                                                                                    strict=True)])
         self.P_int_ = [P0, *Ps]  # the covariances the integrity formulas used (with the systematic part)
@@ -504,11 +590,85 @@ class SolutionSeparationBank:
             "ss_gate": gate,
             **{f"ss_q_{s}": float(x) for s, x in zip(self.sensors, q, strict=True)},
             **{f"ss_bound_{s}_rad": float(t) for s, t in zip(self.sensors, T, strict=True)},
+            **{f"ss_pl_{s}_rad": float(x) for s, x in zip(self.sensors, pl_j, strict=True)},
         })
         return dataclasses.replace(e0, extra=extra)
 
 
-SYSTEMATIC_KINDS = ("misalignment_rad", "bias", "residual_field_T")
+#: systematic parameter kinds and their dimension (docs/integrity.md "Calibration uncertainty", "Earth albedo")
+SYSTEMATIC_KINDS: dict[str, int] = {"misalignment_rad": 3, "bias": 3, "residual_field_T": 3, "albedo": 1}
+
+
+@dataclass(frozen=True)
+class AlbedoHead:
+    """The coarse sun sensor's photodiode head and albedo grid, as the onboard software knows them (design data).
+
+    Attributes
+    ----------
+    normals : ndarray (K, 3)
+        Unit diode normals, body frame (:func:`testbed.sensors.photodiode_head`).
+    solve : ndarray (3, K)
+        The head's linear solve ``N⁺``.
+    face : ndarray (3,)
+        Outward normal of the body face the sensor sits on (cells behind it are blocked).
+    has_face : bool
+    radius_m : float
+        Earth radius (m) of the albedo model.
+    n_rings, n_azimuth : int
+        Grid over the visible cap (``environment.albedo``).
+    """
+
+    normals: np.ndarray
+    solve: np.ndarray
+    face: np.ndarray
+    has_face: bool
+    radius_m: float
+    n_rings: int
+    n_azimuth: int
+
+
+def albedo_head_of(scenario: Any) -> AlbedoHead:
+    """The :class:`AlbedoHead` of a scenario's coarse sun sensor: the head and face of the simulator
+    (:func:`testbed.sensors.photodiode_head`, :func:`testbed.sensors.mount_face_normal`) and the albedo grid of
+    ``environment.albedo`` (not its albedo value: that is the per-run truth the onboard software does not know)."""
+    from testbed.environment.eclipse import R_EARTH_M
+    from testbed.sensors import mount_face_normal, photodiode_head
+
+    cs = scenario.sensors.coarse_sun
+    normals, solve = photodiode_head(cs.boresight_b, scenario.sensors.coarse_sun_head)
+    face = mount_face_normal(cs.position_m, scenario.spacecraft.body_size_m)
+    cfg = scenario.environment.albedo
+    return AlbedoHead(normals, solve, np.ascontiguousarray(face, dtype=float), True, float(R_EARTH_M),
+                      int(cfg.n_rings), int(cfg.n_azimuth))
+
+
+def albedo_jacobian(head: AlbedoHead, nadir_b: np.ndarray, sun_b: np.ndarray, r_m: float) -> np.ndarray:
+    """Coarse-sun direction error per unit albedo coefficient, ``J_a`` (3, 1), body frame.
+
+    The truth's sensor sees ``v = s + a·d`` with ``d = N⁺ ΔI(a = 1)`` (:func:`testbed.sensors.albedo_offset`,
+    the same kernel the simulator's sensor stage calls; ``ΔI`` is linear in ``a``), then normalises:
+    ``v/|v| = s + a (I − s sᵀ) d + O(a²|d|²)``, so ``J_a = (I − s sᵀ) d``.
+
+    Parameters
+    ----------
+    head : AlbedoHead
+    nadir_b, sun_b : ndarray (3,)
+        Unit nadir and sun directions in body (onboard: the orbit-frame references through the estimated
+        attitude).
+    r_m : float
+        Orbit radius (m).
+    """
+    from testbed.sensors import albedo_offset
+
+    s = np.ascontiguousarray(sun_b, dtype=float)
+    s = s / np.linalg.norm(s)
+    n = np.ascontiguousarray(nadir_b, dtype=float)
+    n = n / np.linalg.norm(n)
+    currents = np.empty(head.normals.shape[0])
+    d = np.empty(3)
+    albedo_offset(n, s, float(r_m), head.normals, head.solve, head.face, bool(head.has_face), 1.0,
+                  float(head.radius_m), int(head.n_rings), int(head.n_azimuth), currents, d)
+    return ((np.eye(3) - np.outer(s, s)) @ d)[:, None]
 
 
 def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarray:
@@ -525,12 +685,37 @@ def _systematic_jacobian(meas: Measurements, sensor: str, kind: str) -> np.ndarr
     return T / float(np.linalg.norm(meas.mag_ref_o_T))
 
 
+def systematic_jacobian(meas: Measurements, sensor: str, kind: str, q_bo: np.ndarray,
+                        albedo_head: AlbedoHead | None) -> np.ndarray:
+    """Vector error per unit systematic parameter of ``sensor`` at this step (3, d): (3, 3) for the vector
+    parameters (:func:`_systematic_jacobian`), (3, 1) for the albedo coefficient (:func:`albedo_jacobian` at the
+    onboard geometry through the estimate ``q_bo``: nadir and sun references in body, the orbit radius)."""
+    if kind == "albedo":
+        A = quat_to_dcm(q_bo)
+        return albedo_jacobian(albedo_head, A @ np.asarray(meas.refs_o["nadir"], float),
+                               A @ np.asarray(meas.refs_o[sensor], float), float(meas.orbit_radius_m))
+    return _systematic_jacobian(meas, sensor, kind)
+
+
 def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
     """The sensors' calibration uncertainty from a scenario's ``[dispersions]`` table (σ per component), in the
-    form of :class:`SolutionSeparationBank`'s ``systematic`` (``{}`` without dispersions)."""
+    form of :class:`SolutionSeparationBank`'s ``systematic``.
+
+    With the Earth's albedo on (``environment.albedo.enabled``) the coarse sun sensor also gets an ``"albedo"``
+    term whose σ is the largest albedo the onboard software must allow for: the upper end of
+    ``dispersions.albedo`` when the scenario draws it, else the scenario's ``environment.albedo.albedo``. The
+    albedo's error is not zero-mean (a ≥ 0), so σ bounds its second moment, ``E[a²] ≤ a_max²``
+    (docs/integrity.md "Earth albedo"). ``{}`` without dispersions and albedo.
+    """
     d = getattr(scenario, "dispersions", None)
+    alb = getattr(getattr(scenario, "environment", None), "albedo", None)
+    albedo_on = bool(alb is not None and alb.enabled)
+    a_max = 0.0
+    if albedo_on:
+        drawn = d is not None and d.enabled and d.albedo is not None
+        a_max = float(d.albedo[1]) if drawn else float(alb.albedo)
     if d is None or not d.enabled:
-        return {}
+        return {"sun_coarse": {"albedo": a_max}} if a_max > 0 else {}
     out: dict[str, dict[str, float]] = {}
     for attr, name in (("fine_sun", "sun_fine"), ("coarse_sun", "sun_coarse"), ("nadir", "nadir"),
                        ("magnetometer", "mag")):
@@ -538,6 +723,8 @@ def systematic_of(scenario: Any) -> dict[str, dict[str, float]]:
         k = {"misalignment_rad": math.radians(sd.misalignment_deg), "bias": float(sd.bias)}
         if name == "mag":
             k["residual_field_T"] = float(d.sensors.residual_field_nT) * 1e-9
+        if name == "sun_coarse":
+            k["albedo"] = a_max
         out[name] = {a: v for a, v in k.items() if v > 0}
     return {a: v for a, v in out.items() if v}
 

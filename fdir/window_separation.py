@@ -40,15 +40,17 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import linalg
 
 from fdir.integrity import (
+    AlbedoHead,
     IntegrityBudget,
     SolutionSeparationBank,
-    _systematic_jacobian,
     covariance_pl,
+    separation_gate,
     separation_statistic,
     solution_separation_pl,
+    systematic_jacobian,
 )
 from testbed.interfaces import Controls, Estimate, Measurements
 
@@ -191,18 +193,23 @@ class WindowSeparation:
         ``pl_cov_rad`` uses the companion's ``P_sys`` (as ``fg-l2``).
     companion : str or None
         Registered name of that MEKF (``None``: ``"mekf"`` for an L2 graph, ``"mekf-huber"`` otherwise).
+    albedo_head : AlbedoHead or None
+        The coarse sun sensor's head (:func:`fdir.integrity.albedo_head_of`); needed when ``systematic`` has an
+        ``"albedo"`` term (passed to the companion; the window rows use the same Jacobian).
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "systematic", "companion")
+    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "systematic", "companion", "albedo_head")
 
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None,
-                 systematic: dict[str, dict[str, float]] | None = None, companion: str | None = None) -> None:
+                 systematic: dict[str, dict[str, float]] | None = None, companion: str | None = None,
+                 albedo_head: AlbedoHead | None = None) -> None:
         self.estimator = estimator
         self.sensors = sensors
         self.budget = budget
         self.inertia_kg_m2 = inertia_kg_m2
         self.systematic = systematic
+        self.albedo_head = albedo_head
         self.companion = companion
 
     def get_params(self, deep: bool = False) -> dict[str, Any]:
@@ -231,26 +238,32 @@ class WindowSeparation:
         e.reset(t_s, q_bo, omega_bi_b, P0)
         self.estimator_ = e
         self.budget_ = self.budget if self.budget is not None else IntegrityBudget()
-        self.gate_ = float(stats.chi2.isf(self.budget_.p_fa / len(self.sensors), 3))
+        self.gate_ = separation_gate(self.budget_.p_fa, len(self.sensors))
         self.companion_ = None
         if self.systematic:
             name = self.companion or ("mekf" if g.loss == "none" else "mekf-huber")
             self.companion_ = SolutionSeparationBank(estimators.make(name), sensors=(), budget=self.budget_,
-                                                     inertia_kg_m2=self.inertia_kg_m2, systematic=self.systematic)
+                                                     inertia_kg_m2=self.inertia_kg_m2, systematic=self.systematic,
+                                                     albedo_head=self.albedo_head)
             self.companion_.reset(t_s, q_bo, omega_bi_b, P0)
         self.hist_: dict[int, tuple[np.ndarray, dict[int, np.ndarray]]] = {}
 
-    def _record_systematic(self, k: int, meas: Measurements, ctrl: Controls) -> np.ndarray:
+    def _record_systematic(self, k: int, meas: Measurements, ctrl: Controls, q_bo: np.ndarray) -> np.ndarray:
         """Step the companion; keep its sensitivity ``M`` (n_c, 6, 3) and each parameter's vector error per unit
-        ``J`` (n_c, 3, 3; :func:`fdir.integrity._systematic_jacobian`, zero where its sensor is not valid) of
+        ``J`` (n_c, 3, 3; :func:`fdir.integrity.systematic_jacobian` at the estimate ``q_bo``, zero where its sensor
+        is not valid; a scalar parameter, the albedo coefficient, in the first column, the others zero) of
         step ``k``; return its ``P_sys`` (6, 6)."""
         comp = self.companion_
         comp.step(k, meas, ctrl)
         J = np.zeros((len(comp.sys_), 3, 3))
+        M = np.zeros((len(comp.sys_), 6, 3))
         for c, (sensor, kind, _) in enumerate(comp.sys_):
+            # a scalar parameter (the albedo coefficient) fills the first column; the others stay zero
             if sensor in meas.vectors_b and bool(meas.valid.get(sensor, False)):
-                J[c] = _systematic_jacobian(meas, sensor, kind)
-        self.hist_[int(k)] = (np.array(comp.M_[0]), J, float(meas.t_s))
+                Jc = systematic_jacobian(meas, sensor, kind, q_bo, self.albedo_head)
+                J[c, :, :Jc.shape[1]] = Jc
+            M[c, :, :comp.M_[0][c].shape[1]] = comp.M_[0][c]
+        self.hist_[int(k)] = (M, J, float(meas.t_s))
         return comp.systematic_covariances()[0]
 
     def _rows(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]]
@@ -339,7 +352,7 @@ class WindowSeparation:
             raise RuntimeError("WindowSeparation.step: call reset() first")
         e0 = self.estimator_.step(k, meas, ctrl)
         b = self.budget_
-        S = self._record_systematic(k, meas, ctrl) if self.companion_ is not None else np.zeros((6, 6))
+        S = self._record_systematic(k, meas, ctrl, e0.q_bo) if self.companion_ is not None else np.zeros((6, 6))
         extra = dict(e0.extra)
         extra["pl_cov_filter_rad"] = float(covariance_pl(e0.P, b.p_hmi))
         extra["pl_cov_rad"] = float(covariance_pl(e0.P + S, b.p_hmi)) if self.companion_ is not None \

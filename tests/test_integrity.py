@@ -123,12 +123,14 @@ def sunlit_runs():
             _run(1500.0, {"name": "drift", "target": "sun_fine", "rate_per_s": 3e-4, "onset_s": 300.0}))
 
 
-def _replay_bank(tel):
+def _replay_bank(tel, separation=None):
     import estimators
     from testbed.replay import initial_estimate, replay
 
+    sep = separation or {}
     bank = SolutionSeparationBank(estimators.make("mekf"), sensors=("nadir", "mag", "sun_fine", "sun_coarse"),
-                                  budget=IntegrityBudget(p_hmi=1e-5, p_fa=1e-3, p_fault=1e-3, alert_limit_deg=5.0))
+                                  budget=IntegrityBudget(p_hmi=1e-5, p_fa=1e-3, p_fault=1e-3, alert_limit_deg=5.0),
+                                  inflation=sep.get("inflation"), sub_params=sep.get("sub_params") or None)
     q0, w0, P0 = initial_estimate(tel, np.random.default_rng(1), 1.0, 0.01)
     bank.reset(0.0, q0, w0, P0)
     out, _ = replay(tel, bank.step)
@@ -156,18 +158,22 @@ def test_solution_separation_bank_on_a_replay(eclipse_run):
     assert alert.dtype == bool
 
 
-def test_solution_separation_alerts_on_a_fine_sun_sensor_fault(sunlit_runs):
+@pytest.mark.parametrize("tuning", ["none", "tuned"])
+def test_solution_separation_alerts_on_a_fine_sun_sensor_fault(sunlit_runs, tuning):
     """In sunlight the coarse sun sensor measures the fine one's direction again, so the sub-filter without
     the fine sensor keeps the attitude: a fault on the fine sensor pulls the all-in-view solution away from it
     and the monitor alerts. A step that large moves the estimate past the alert limit within a few
     steps, faster than any test can (the stated fraction of such runs is a study result); a slowly growing
-    fault (a 3e-4/s drift) is flagged before the error reaches the alert limit (5°)."""
+    fault (a 3e-4/s drift) is flagged before the error reaches the alert limit (5°). Both with the bare bank
+    and with the study's tuning (studies.integrity.SEPARATION_TUNED: sub-filter torque noise and inflation)."""
+    from studies.integrity import separation_config
     from testbed.metrics import attitude_error_deg
 
     step_fault, drift = sunlit_runs
     onset = 300
+    sep = separation_config("ss-mekf", tuning)
     for tel, must_precede in ((step_fault, False), (drift, True)):
-        out = _replay_bank(tel)
+        out = _replay_bank(tel, sep)
         err = attitude_error_deg(tel["q_bo"], np.array([e.q_bo for e in out]))
         alert = np.array([e.extra["ss_alert"] for e in out])
         assert not alert[200:onset].any()
@@ -283,3 +289,246 @@ def test_nominal_dispersed_mi_rate_within_budget():
         n += int(m.sum())
     lo, _ = rate_ci(k, n)
     assert n >= 500 and lo <= budget.p_hmi, (k, n)
+
+
+# ---------------------------------------------------------------------------------------------- Earth albedo
+def _albedo_run(albedo: float | None, noise_free_coarse: bool, duration_s: float = 400.0):
+    """The first ``duration_s`` of the thesis preset (the slew from the initial attitude: the coarse sun sensor is
+    valid for steps 0–342 and its diodes face the sunlit Earth), with the Earth's albedo on at ``albedo`` or off
+    (``None``); same seed, so the same noise draws either way."""
+    import dataclasses
+
+    from testbed.scenario import thesis
+    from testbed.simulator import simulate
+
+    s = thesis(duration_s=duration_s)
+    alb = dataclasses.replace(s.environment.albedo, enabled=albedo is not None,
+                              albedo=0.3 if albedo is None else albedo)
+    s = s.replace(environment=dataclasses.replace(s.environment, albedo=alb))
+    if noise_free_coarse:
+        cs = dataclasses.replace(s.sensors.coarse_sun, noise_free=True)
+        s = s.replace(sensors=dataclasses.replace(s.sensors, coarse_sun=cs))
+    return s, simulate(s)
+
+
+def test_albedo_jacobian_against_the_truth_sensor():
+    """J_a (fdir.integrity.albedo_jacobian) against a finite difference of the truth sensor model: the same
+    noise-free coarse sun sensor simulated with the albedo at a = 0.05 and off; on every valid step the measured
+    direction changes by a·J_a (J_a at the true nadir, sun and radius) up to the second-order terms of the
+    normalisation, |normalise(s + ε) − s − (I − ssᵀ)ε| ≤ 2|ε|² (ε = a N⁺ΔI, |ε| ≈ the measured change; the head
+    solve N⁺ΔI itself is linear in a, so nothing else is neglected): tolerance 2.5|Δ|² + 1e-9."""
+    from fdir.integrity import albedo_head_of, albedo_jacobian
+
+    a = 0.05
+    scen, on = _albedo_run(a, True)
+    _, off = _albedo_run(None, True)
+    v = on["valid_sun_coarse"]
+    np.testing.assert_array_equal(v, off["valid_sun_coarse"])  # the albedo does not change validity
+    assert v.sum() > 300
+    head = albedo_head_of(scen)
+    worst = 0.0
+    for k in np.flatnonzero(v):
+        J = albedo_jacobian(head, on["nadir_true_b"][k], on["sun_true_b"][k], float(on["r_ref_m"][k]))
+        assert J.shape == (3, 1)
+        d = on["meas_sun_coarse"][k] - off["meas_sun_coarse"][k]
+        n = np.linalg.norm(d)
+        assert np.linalg.norm(d - a * J[:, 0]) <= 2.5 * n * n + 1e-9, k
+        worst = max(worst, n)
+    assert worst > math.radians(1.0)  # the albedo does move the sensor (by more than 5σ of its 3e-3 noise)
+
+
+def test_systematic_sensitivity_against_an_injected_albedo():
+    """Oracle of the albedo term: the same run (same noise) with the albedo at a = 0.1 and off; the MEKF's error
+    difference is its response to a, which the bank's sensitivity M (6×1, propagated with J_a at the estimated
+    attitude and the onboard orbit and sun) predicts as M·a. The response reaches ~2.7° here, so the neglected
+    second-order terms are a few % of it (measured 0.5–2.5 %; they scale as a²: at a = 0.3 the response reaches
+    7.7° and the residual 6 %): tolerance 5 % of |M a| while the coarse sensor is valid."""
+    from fdir.integrity import albedo_head_of
+    from testbed.attitude import attitude_error
+
+    a = 0.1
+    scen, on = _albedo_run(a, False)
+    _, off = _albedo_run(None, False)
+    sys_ = {"sun_coarse": {"albedo": a}}
+    head = albedo_head_of(scen)
+    import estimators
+    from testbed.replay import initial_estimate, replay
+
+    def run(tel):
+        bank = SolutionSeparationBank(estimators.make("mekf"), sensors=(), systematic=sys_, albedo_head=head)
+        q0, w0, P0 = initial_estimate(tel, np.random.default_rng(1), 1.0, 0.01)
+        bank.reset(0.0, q0, w0, P0)
+        rec = []
+
+        def step(k, m, c):
+            e = bank.step(k, m, c)
+            rec.append((e.q_bo, bank.M_[0][0].copy()))
+            return e
+
+        replay(tel, step)
+        return rec
+
+    rb, rm = run(off), run(on)
+    assert rb[0][1].shape == (6, 1)
+    for k in (50, 150, 250, 325):
+        d = attitude_error(on["q_bo"][k], rm[k][0]) - attitude_error(off["q_bo"][k], rb[k][0])
+        pred = rb[k][1][:3, 0] * a
+        assert np.linalg.norm(pred) > math.radians(0.5)
+        assert np.linalg.norm(d - pred) < 0.05 * np.linalg.norm(pred), k
+
+
+def test_systematic_of_albedo_and_the_head_it_needs():
+    """systematic_of: the dispersed preset draws a ~ U(0.25, 0.40), so the coarse sensor's albedo σ is a_max =
+    0.40 (the second-moment bound); the thesis preset has no albedo; a fixed albedo gives its value. A bank
+    with an albedo term and no head is refused by name."""
+    import dataclasses
+
+    import estimators
+    from fdir.integrity import systematic_of
+    from testbed.dispersions import dispersed
+    from testbed.scenario import thesis
+
+    assert systematic_of(dispersed())["sun_coarse"]["albedo"] == pytest.approx(0.40)
+    assert systematic_of(thesis()) == {}
+    t = thesis()
+    t = t.replace(environment=dataclasses.replace(
+        t.environment, albedo=dataclasses.replace(t.environment.albedo, enabled=True, albedo=0.3)))
+    assert systematic_of(t) == {"sun_coarse": {"albedo": 0.3}}
+    bank = SolutionSeparationBank(estimators.make("mekf"), sensors=(), systematic={"sun_coarse": {"albedo": 0.4}})
+    with pytest.raises(ValueError, match=r"SolutionSeparationBank\.albedo_head"):
+        bank.reset(0.0, np.array([0, 0, 0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
+
+
+# ---------------------------------------------------------------------------------------------- the study's replays
+def _dispersed_nominal(seeds: int, duration_s: float, stream: str = "evaluation"):
+    """Nominal dispersed cells of ``duration_s`` (the study's evaluation seeds 0…, or the tuning set)."""
+    import dataclasses
+
+    from studies._common import build_cells
+    from studies.integrity import tuning_cells
+    from testbed.dispersions import dispersed
+
+    base = dispersed()
+    base = base.replace(time=dataclasses.replace(base.time, duration_s=duration_s, n_orbits=None))
+    if stream == "tuning":
+        return base, tuning_cells(base, seeds, duration_s / 5670.0)
+    return base, build_cells(["nominal"], seeds, duration_s / 5670.0, base=base)
+
+
+def test_shared_replay_gives_the_standalone_rows():
+    """One replay of a bank also gives the rows of the pipelines it serves (studies.integrity.SHARED): the L2
+    bank's all-in-view member is the `mekf` pipeline (same estimator, initial error and measurements), and the
+    companion MEKF that gives a covariance-PL pipeline its systematic part is the bank's all-in-view member; so
+    the shared rows equal the pipelines replayed alone, to rounding (1e-12 rad: the same arithmetic in another
+    order at most)."""
+    from fdir.integrity import systematic_of
+    from studies._common import simulate_cell
+    from studies.integrity import _replay, _replay_group, replay_groups
+
+    base, cells = _dispersed_nominal(1, 420.0)
+    tel = simulate_cell(cells[0])
+    budget, sys_ = IntegrityBudget(), systematic_of(base)
+    assert "albedo" in sys_["sun_coarse"]
+
+    def rng():
+        return np.random.default_rng([cells[0].seed, 0x5EED])
+
+    for host, guests in (("ss-mekf", ("mekf", "fg-l2")), ("ss-mekf-huber", ("mekf-huber",))):
+        shared = _replay_group(tel, host, guests, budget, sys_, rng())
+        for g in (host, *guests):
+            alone = _replay(tel, g, budget, sys_, rng())
+            np.testing.assert_allclose(shared[g]["q"], alone["q"], rtol=0, atol=1e-12, err_msg=g)
+            np.testing.assert_allclose(shared[g]["pl"], alone["pl"], rtol=1e-12, atol=1e-15, err_msg=g)
+            np.testing.assert_array_equal(shared[g]["alert"], alone["alert"], err_msg=g)
+    assert replay_groups(["mekf", "fg-gnc", "ss-mekf", "fg-l2"]) == [("ss-mekf", ("mekf", "fg-l2")),
+                                                                       ("fg-gnc", ())]
+    with pytest.raises(ValueError, match=r"_replay_group\.guests"):
+        _replay_group(tel, "ss-mekf", ("fg-gnc",), budget, sys_, rng())
+
+
+def test_inflation_from_statistics_is_the_smallest_that_meets_the_budget():
+    """On given fault-free statistics the chosen sⱼ leaves at most a share P_fa/n of epochs above the gate
+    (qⱼ/sⱼ² > g), and 1 % less inflation would not (the minimality of the rule); statistics already within
+    the budget get 1."""
+    from studies.integrity import inflation_from_statistics
+
+    rng = np.random.default_rng(3)
+    p_fa, n = 1e-3, 2
+    gate = stats.chi2.isf(p_fa / n, 3)
+    q = {"a": 9.0 * rng.chisquare(3, 20_000), "b": 0.5 * rng.chisquare(3, 20_000)}
+    s = inflation_from_statistics(q, p_fa)
+    assert s["b"] == 1.0
+    assert np.mean(q["a"] / s["a"] ** 2 > gate) <= p_fa / n
+    # 0.01 less (the rounding step) lets more epochs through: no smaller inflation on the grid would do
+    assert np.sum(q["a"] / (s["a"] - 0.01) ** 2 > gate) > np.sum(q["a"] / s["a"] ** 2 > gate)
+    assert s["a"] == pytest.approx(3.0, rel=0.15)  # q = 9 χ²₃ needs s ≈ 3
+    with pytest.raises(ValueError, match=r"inflation_from_statistics\.q"):
+        inflation_from_statistics({"a": np.array([np.nan])}, p_fa)
+
+
+def test_tuning_set_shares_no_run_with_the_evaluation():
+    """The inflation's tuning set is nominal runs of its own seeds with the dispersions drawn in the `tuning`
+    stream: no seed, scenario, epoch or albedo in common with the evaluation runs (DESIGN.md "Version 2")."""
+    from testbed.dispersions import quantity_rng
+
+    _, ev = _dispersed_nominal(8, 600.0)
+    _, tu = _dispersed_nominal(8, 600.0, "tuning")
+    for c in tu:  # the drawn albedo is the tuning stream's draw for that seed
+        assert dict(c.extra)["albedo"] == quantity_rng(c.seed, "tuning", "albedo").uniform(0.25, 0.40)
+    assert {c.seed for c in ev}.isdisjoint({c.seed for c in tu})
+    assert {c.scenario.content_hash() for c in ev}.isdisjoint({c.scenario.content_hash() for c in tu})
+    for key in ("albedo", "epoch_shift_days", "raan_deg", "mean_anomaly_deg"):
+        assert {dict(c.extra)[key] for c in ev}.isdisjoint({dict(c.extra)[key] for c in tu}), key
+
+
+def test_explode_guests_rows():
+    """A shared replay's row becomes one row per pipeline: the guests get the cell's and the run's columns and
+    their own scores only (no exclusion-output columns of the bank), the replay's time is split over the
+    pipelines it served, and a failed replay gives a failed row for each guest."""
+    import json
+
+    import pandas as pd
+
+    from studies.integrity import explode_guests
+
+    params = {"ss-mekf": {"guests": {"mekf": {}, "fg-l2": {}}}, "mekf": {"estimator": "mekf"}, "fg-l2": {}}
+    host = {"case": "nominal", "seed": 0, "pipeline": "ss-mekf", "cell_key": "k", "status": "ok", "cpu_s": 9.0,
+            "wall_s": 3.0, "disp_albedo": 0.3, "params": json.dumps(params["ss-mekf"]), "mi_count": 1,
+            "fde_mi_count": 5, "guest_rows": {"mekf": {"mi_count": 2}, "fg-l2": {"mi_count": 3}}}
+    failed = {**host, "seed": 1, "status": "error", "error": "boom", "guest_rows": float("nan")}
+    plain = {"case": "nominal", "seed": 0, "pipeline": "fg-gnc", "cell_key": "k", "status": "ok", "cpu_s": 2.0,
+             "wall_s": 1.0, "params": "{}", "mi_count": 0}
+    df = explode_guests(pd.DataFrame([host, failed, plain]), params)
+    assert "guest_rows" not in df.columns and len(df) == 7
+    ok = df[df["seed"] == 0].set_index("pipeline")
+    assert ok.loc["mekf", "mi_count"] == 2 and ok.loc["fg-l2", "mi_count"] == 3 and ok.loc["ss-mekf", "mi_count"] == 1
+    assert pd.isna(ok.loc["mekf", "fde_mi_count"]) and ok.loc["ss-mekf", "fde_mi_count"] == 5
+    assert ok.loc["mekf", "disp_albedo"] == 0.3 and ok.loc["mekf", "cpu_s"] == pytest.approx(3.0)
+    assert ok.loc["fg-gnc", "cpu_s"] == 2.0 and pd.isna(ok.loc["fg-gnc", "shared_replay"])
+    bad = df[df["seed"] == 1]
+    assert set(bad["pipeline"]) == {"ss-mekf", "mekf", "fg-l2"} and (bad["status"] == "error").all()
+
+
+def test_second_order_floor_of_the_systematic_part():
+    """With c = second_order_per_rad, each member's own systematic covariance gains the isotropic attitude variance
+    (c r²)² per parameter (r² = σ²|M_att|², the bound c·r² of the first-order model's residual in any direction),
+    and the cross terms do not (so the separation covariance only grows); c = 0 leaves σ² M Mᵀ."""
+    import estimators
+
+    c, sig = 2.0, 0.01
+    for cc in (0.0, c):
+        bank = SolutionSeparationBank(estimators.make("mekf"), sensors=("nadir",),
+                                      systematic={"mag": {"misalignment_rad": sig}}, second_order_per_rad=cc)
+        bank.reset(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-4)
+        M0 = np.arange(18, dtype=float).reshape(6, 3) / 10.0
+        Mj = M0[::-1].copy()
+        bank.M_ = [[M0], [Mj]]
+        S0, Sj, Sc = bank.systematic_covariances()
+        r2 = sig**2 * np.sum(M0[:3] ** 2)
+        floor = np.zeros((6, 6))
+        floor[:3, :3] = np.eye(3) * (cc * r2) ** 2
+        np.testing.assert_allclose(S0, sig**2 * M0 @ M0.T + floor, rtol=1e-12)
+        np.testing.assert_allclose(Sc[0], sig**2 * M0 @ Mj.T, rtol=1e-12)
+        rj = sig**2 * np.sum(Mj[:3] ** 2)
+        np.testing.assert_allclose(Sj[0][:3, :3] - sig**2 * (Mj @ Mj.T)[:3, :3], np.eye(3) * (cc * rj) ** 2,
+                                   rtol=1e-12, atol=1e-18)
