@@ -17,7 +17,10 @@ build_cells`) from the same seeded initial error, and bounds its attitude error 
   also scores the *exclusion* output (``fde_*`` columns): after an alert the bank publishes the sub-solution of
   the hypothesis with the largest normalised separation, bounded by its own covariance PL. The banks' sub-filter
   torque noise and separation inflation per hypothesis are :data:`SEPARATION_TUNED`, chosen on nominal runs of the
-  *tuning* stream (``--tune-separation``, :func:`tune_separation`).
+  *tuning* stream (``--tune-separation``, :func:`tune_separation`);
+* ``ss-fg-l2`` — the factor graph's marginal-based solution separation over its 20 s window
+  (:class:`fdir.window_separation.WindowSeparation`: one Gauss–Newton step per excluded sensor from the window's
+  linear system; PL_ss and the separation alert; no exclusion output).
 
 Every covariance carries the sensors' calibration uncertainty and the Earth's albedo on the coarse sun sensor
 (:func:`fdir.integrity.systematic_of`). One bank replay also gives the rows of the pipelines it serves
@@ -66,7 +69,7 @@ PIPELINES: dict[str, tuple[str, bool]] = {
     # the factor graph's window: marginal-based sub-solutions (fdir.window_separation), no exclusion output
     "ss-fg-l2": ("fg-l2", True),
 }
-DEFAULT_PIPELINES = ("mekf", "mekf-huber", "fg-l2", "fg-gnc", "ss-mekf", "ss-mekf-huber")
+DEFAULT_PIPELINES = ("mekf", "mekf-huber", "fg-l2", "fg-gnc", "ss-mekf", "ss-mekf-huber", "ss-fg-l2")
 #: nominal, single-sensor faults (a bias and a stuck magnetometer, a drifting and a spiking fine sun sensor) and
 #: the practical anomalies (studies._common.CASES)
 DEFAULT_CASES = ("nominal", "bias_mag", "stuck_mag", "drift_sun_fine", "spikes_sun_fine", "reflection",
@@ -576,7 +579,8 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipes: list[str], header
         parts.append("\n### Runs whose error exceeds AL after the onset, k/n\n\n"
                      + to_markdown(fraction(df, "reaches_al", cases, pipes)))
     parts.append(sc.paired_section(df, "pl_median_deg", cases, [("ss-mekf", "mekf"), ("fg-l2", "mekf"),
-                                                                ("mekf-huber", "mekf"), ("fg-gnc", "fg-l2")],
+                                                                ("mekf-huber", "mekf"), ("fg-gnc", "fg-l2"),
+                                                                ("ss-fg-l2", "ss-mekf")],
                                    "Paired verdicts, median protection level: A − B"))
     errors = df[df["status"] != "ok"]
     if not errors.empty:
