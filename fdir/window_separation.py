@@ -47,6 +47,7 @@ from fdir.integrity import (
     IntegrityBudget,
     SolutionSeparationBank,
     covariance_pl,
+    separation_covariance,
     separation_gate,
     separation_statistic,
     solution_separation_pl,
@@ -138,8 +139,7 @@ def window_sub_solutions(Lam: np.ndarray, eta: np.ndarray, parts: Sequence[tuple
         Pj = 0.5 * (Pj + Pj.T)
         delta.append(s[n - 6:, 0] - d0)
         P.append(Pj)
-        Dj = Pj[:3, :3] - P0[:3, :3]
-        D.append(0.5 * (Dj + Dj.T))
+        D.append(separation_covariance(P0, Pj))
         solved.append(None if G is None else s[n - 6:, 7:].copy())
     return WindowSubSolutions(d0, P0, delta, P, D, solved)
 
@@ -378,9 +378,10 @@ class WindowSeparation:
             self.M0_ = M0
             Ps, D = [], []
             for Pj, Dj, a in zip(sub.P, sub.D, sub.solved, strict=True):
-                Pj = Pj[:3, :3] + (P0 - sub.P0[:3, :3])
-                if a is not None:  # the separation's response to the calibration errors, a_c = ∂Δⱼ/∂c
-                    Pj = Pj - (P0 - sub.P0[:3, :3])
+                if a is None:  # no calibration response of the separation: Pⱼ carries P₀'s systematic part
+                    Pj = Pj[:3, :3] + (P0 - sub.P0[:3, :3])
+                else:  # the separation's response to the calibration errors, a_c = ∂Δⱼ/∂c
+                    Pj = Pj[:3, :3]
                     for c, (_, _, sig) in enumerate(self.companion_.sys_):
                         a_c = a[:3, 3 * c:3 * c + 3]
                         Dj = Dj + sig * sig * (a_c @ a_c.T)

@@ -236,6 +236,23 @@ def table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str],
     return out
 
 
+def rate_table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str], share: bool = False,
+               drop_empty: bool = True) -> pd.DataFrame:
+    """Case × pipeline ``k/n`` of a 0/1 (or boolean) per-run ``column`` over the finished runs where it is defined
+    (``"–"`` where none is); ``share`` appends ``(k/n)`` to two decimals; ``drop_empty`` drops the cases without
+    any judged run."""
+    import pandas as pd
+
+    ok = df[df["status"] == "ok"]
+    out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
+    for c in cases:
+        for p in pipelines:
+            x = (ok.loc[(ok["case"] == c) & (ok["pipeline"] == p), column].dropna().astype(float) if column in ok
+                 else pd.Series([], dtype=float))
+            out.loc[c, p] = "–" if x.empty else f"{int(x.sum())}/{len(x)}" + (f" ({x.mean():.2f})" if share else "")
+    return out.loc[[c for c in cases if (out.loc[c] != "–").any()]] if drop_empty else out
+
+
 def to_markdown(df: pd.DataFrame, index: bool = True) -> str:
     """A DataFrame as a GitHub Markdown table (no extra dependency)."""
     cols = ([df.index.name or ""] if index else []) + [str(c) for c in df.columns]

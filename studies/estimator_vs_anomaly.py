@@ -202,22 +202,6 @@ def add_recovery(df: pd.DataFrame, out: Path) -> pd.DataFrame:
     return df
 
 
-def rate_table(df: pd.DataFrame, column: str, cases: list[str], pipelines: list[str]) -> pd.DataFrame:
-    """Case × pipeline ``k/n (share)`` of a 0/1 column over the finished runs where it is defined (rows without
-    any judged run dropped)."""
-    import pandas as pd
-
-    ok = df[df["status"] == "ok"]
-    out = pd.DataFrame(index=cases, columns=pipelines, dtype=object)
-    if column not in ok:
-        return out.iloc[:0]
-    for c in cases:
-        for p in pipelines:
-            x = ok[(ok["case"] == c) & (ok["pipeline"] == p)][column].astype(float).dropna()
-            out.loc[c, p] = "–" if x.empty else f"{int(x.sum())}/{len(x)} ({x.mean():.2f})"
-    return out.loc[[c for c in cases if (out.loc[c] != "–").any()]]
-
-
 def rates_frame(df: pd.DataFrame) -> pd.DataFrame:
     """Per (case, pipeline): judged runs and the share of diverged and locked-out runs (``rates.csv``)."""
     import pandas as pd
@@ -247,7 +231,7 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipelines: list[str], he
                                       "3× the pipeline's median nominal RMS for 60 s (time to recover = inf; runs "
                                       f"observed less than {JUDGE_AFTER_S:g} s after the anomaly's end, or whose "
                                       "anomaly ended in the burn-in, are not judged)")):
-        rt = rate_table(df, col, cases, pipelines)
+        rt = sc.rate_table(df, col, cases, pipelines, share=True)
         if not rt.empty:
             parts.append(f"\n### {title}, k/n (share)\n\n" + to_markdown(rt))
     for a, b in pairs:

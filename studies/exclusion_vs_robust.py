@@ -174,18 +174,6 @@ def add_lockout(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def rate_table(df: pd.DataFrame, column: str, cases: list[str], pipes: list[str]) -> pd.DataFrame:
-    """Case × pipeline ``k/n``: runs with ``column`` true out of the runs where it is defined."""
-    ok = df[df["status"] == "ok"]
-    out = pd.DataFrame(index=cases, columns=pipes, dtype=object)
-    for c in cases:
-        for p in pipes:
-            v = ok.loc[(ok["case"] == c) & (ok["pipeline"] == p), column] if column in ok else pd.Series([])
-            v = v.dropna().astype(float)
-            out.loc[c, p] = "–" if v.empty else f"{int(v.sum())}/{len(v)}"
-    return out.loc[[c for c in cases if (out.loc[c] != "–").any()]]
-
-
 # ---------------------------------------------------------------------------------------------- text
 def chosen_table(tuning: pd.DataFrame, trial_of: dict[str, tu.Config]) -> pd.DataFrame:
     """Per family: the chosen member and values, its tuning score and the trials it was chosen from."""
@@ -223,11 +211,11 @@ def headline(df: pd.DataFrame, cases: list[str], pipes: list[str], header: str, 
     if "nominal" in cases and "false_alarms_per_h" in df:
         parts.append("\n### Detection: false alarms per hour on the fault-free (nominal) runs\n\n"
                      + to_markdown(sc.table(df, "false_alarms_per_h", ["nominal"], pipes, 1)))
-    lock = rate_table(df, "locked_out", cases, pipes)
+    lock = sc.rate_table(df, "locked_out", cases, pipes)
     if not lock.empty:
         parts.append("\n### Lock-out rate: runs whose RMS after the anomaly stays above 3× the family's median "
                      "nominal RMS, k/n\n\n" + to_markdown(lock))
-    div = rate_table(df.assign(diverged=df["diverged"].astype(float)) if "diverged" in df else df, "diverged",
+    div = sc.rate_table(df.assign(diverged=df["diverged"].astype(float)) if "diverged" in df else df, "diverged",
                      cases, pipes)
     if not div.empty:
         parts.append("\n### Divergence rate (`testbed.metrics.diverged`), k/n\n\n" + to_markdown(div))

@@ -532,20 +532,6 @@ def pooled(df: pd.DataFrame, count: str, n_col: str, cases: list[str], pipes: li
     return out
 
 
-def fraction(df: pd.DataFrame, col: str, cases: list[str], pipes: list[str]) -> pd.DataFrame:
-    """Case × pipeline ``k/n`` of a per-run boolean (NaN rows left out)."""
-    import pandas as pd
-
-    ok = df[df["status"] == "ok"]
-    out = pd.DataFrame(index=cases, columns=pipes, dtype=object)
-    for c in cases:
-        for p in pipes:
-            sel = ok[(ok["case"] == c) & (ok["pipeline"] == p)]
-            v = sel[col].dropna() if col in sel else []
-            out.loc[c, p] = f"{int(np.sum(v.astype(bool)))}/{len(v)}" if len(v) else "–"
-    return out
-
-
 MEDIAN_TABLES = [
     ("available_rate", "Availability (share of epochs with PL < AL), median [95 % CI] over runs", 3),
     ("pl_median_deg", "Protection level (deg), median over the run; median [95 % CI] over runs", 2),
@@ -575,9 +561,10 @@ def markdown_tables(df: pd.DataFrame, cases: list[str], pipes: list[str], header
             parts.append(f"\n### {title}\n\n" + to_markdown(table(df, col, cases, use, digits)))
     if "alert_before_al" in df.columns:
         parts.append("\n### Runs protected after a fault's onset (alert no later than the error first exceeds AL, "
-                     "or it never does), k/n\n\n" + to_markdown(fraction(df, "alert_before_al", cases, pipes)))
+                     "or it never does), k/n\n\n" + to_markdown(
+                         sc.rate_table(df, "alert_before_al", cases, pipes, drop_empty=False)))
         parts.append("\n### Runs whose error exceeds AL after the onset, k/n\n\n"
-                     + to_markdown(fraction(df, "reaches_al", cases, pipes)))
+                     + to_markdown(sc.rate_table(df, "reaches_al", cases, pipes, drop_empty=False)))
     parts.append(sc.paired_section(df, "pl_median_deg", cases, [("ss-mekf", "mekf"), ("fg-l2", "mekf"),
                                                                 ("mekf-huber", "mekf"), ("fg-gnc", "fg-l2"),
                                                                 ("ss-fg-l2", "ss-mekf")],
