@@ -68,6 +68,7 @@ _GATE3 = float(stats.chi2.ppf(0.999, 3))  # 16.27: attitude or rate disagreement
 _WEIGHTS, _NIS, _MOMENTUM, _COVARIANCE, _LOCKED = 1, 2, 4, 8, 16
 _DETECT = _WEIGHTS | _NIS | _MOMENTUM | _COVARIANCE
 _NAMES = ((_WEIGHTS, "weights"), (_NIS, "nis"), (_MOMENTUM, "momentum"), (_COVARIANCE, "covariance"))
+_DETECT_NAMES = tuple(tuple(nm for bit, nm in _NAMES if mask & bit) for mask in range(_DETECT + 1))
 _FULL = -1  # a ring buffer is full: grow it and call again (nothing was changed)
 # per direction sensor (DIRECTION_SENSORS order) of a step: not used / used with a robust weight / used, no weight
 _UNUSED, _WEIGHTED, _UNWEIGHTED = 0, 1, 2
@@ -75,9 +76,8 @@ _CAPACITY = 128  # initial ring-buffer rows (a 60 s window at 1 s steps holds 61
 
 
 @njit(cache=True)
-def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.ndarray, nb_d: np.ndarray,
-                 hb: np.ndarray, gates: np.ndarray, prm: np.ndarray, J: np.ndarray, JtJ: np.ndarray, t: float,
-                 code: np.ndarray, nis: np.ndarray, w: np.ndarray, omega: np.ndarray, h_w: np.ndarray,
+def monitor_step(fs: np.ndarray, ist: np.ndarray, fbuf: np.ndarray, ibuf: np.ndarray, gates: np.ndarray,
+                 prm: np.ndarray, t: float, code: int, vals: np.ndarray, omega: np.ndarray, h_w: np.ndarray,
                  P: np.ndarray) -> int:
     """The monitor's detections (a)–(d) at one step (module docstring): the ONE implementation, called per step
     by :meth:`Monitored.step` and over a block by :func:`monitor_block`.
@@ -88,20 +88,22 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
         Float state, updated: previous step time (s; NaN before the first step), lock-out time (s), and the
         summed NIS per direction sensor (DIRECTION_SENSORS order) over the NIS window.
     ist : ndarray (8,) of int64
-        Integer state, updated: NIS ring head, NIS ring count, momentum ring head, momentum ring count, summed
-        dof per direction sensor over the window.
-    nb_t (C,), nb_v (C, 4), nb_d (C, 4) of int64, hb (C, 3)
-        Ring buffers: NIS window (time, NIS, dof per sensor) and momentum window (time, |H|, σ_|H|).
+        Integer state, updated: NIS ring head and count, momentum ring head and count, summed dof per direction
+        sensor over the NIS window.
+    fbuf : ndarray (C, 8)
+        Ring rows: NIS window (column 0 time, 1–4 NIS per sensor) and momentum window (5 time, 6 ``|H|``,
+        7 its σ), each ring with its own head; ``ibuf`` (C, 4) of int64: the NIS ring's dof per sensor.
     gates : ndarray (2C + 1,)
         ``χ²`` quantile ``isf(nis_alpha, d)`` of each dof ``d`` (computed once).
-    prm : ndarray (7,)
-        ``weight_floor, lockout_s, nis_window_s, momentum_window_s, τ_ext (N·m), σ_min² (rad²), σ_max² (rad²)``.
-    J, JtJ : ndarray (3, 3)
-        Onboard inertia (kg·m²) and JᵀJ.
+    prm : ndarray (25,)
+        ``weight_floor, lockout_s, nis_window_s, momentum_window_s, τ_ext (N·m), σ_min² (rad²), σ_max² (rad²)``,
+        then the onboard inertia J (kg·m², row-major) and JᵀJ.
     t : float
         Step time (s).
-    code, nis, w : ndarray (4,)
-        Per direction sensor: ``_UNUSED`` / ``_WEIGHTED`` / ``_UNWEIGHTED``, its published NIS and weight.
+    code : int
+        Per direction sensor ``i``, bits ``2i, 2i + 1``: ``_UNUSED`` / ``_WEIGHTED`` / ``_UNWEIGHTED``.
+    vals : ndarray (8,)
+        Published NIS per sensor, then its robust weight (read where used / weighted).
     omega : ndarray (3,)
         Published body rate (rad/s); ``h_w`` (3,): measured wheel momentum in body (N·m·s).
     P : ndarray (6, 6)
@@ -111,9 +113,9 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
     -------
     int
         Detection bits (``_WEIGHTS | _NIS | _MOMENTUM | _COVARIANCE``, plus ``_LOCKED``), or ``_FULL`` (a ring
-        buffer has no free row: nothing changed, grow the buffers and call again).
+        has no free row: nothing changed, grow the buffers and call again).
     """
-    cap = nb_t.shape[0]
+    cap = fbuf.shape[0]
     if ist[1] >= cap or ist[3] >= cap:
         return _FULL
     tp = fs[0]
@@ -126,17 +128,17 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
     nis_now = np.zeros(4)
     dof_now = np.zeros(4, dtype=np.int64)
     for i in range(4):
-        c = code[i]
+        c = (code >> (2 * i)) & 3
         if c != _UNUSED:
             n_used += 1
-            v = nis[i]
+            v = vals[i]
             nis_now[i] = v
             if v > 0.0 or v == 0.0:  # 2 dof per direction sensor (a NaN NIS counts none)
                 dof_now[i] = 2
             if c == _UNWEIGHTED:
                 wmax = 2.0
-            elif w[i] > wmax:
-                wmax = w[i]
+            elif vals[4 + i] > wmax:
+                wmax = vals[4 + i]
     locked = n_used > 0 and wmax < prm[0]
     fs[1] = fs[1] + dt if locked else 0.0
     mask = _LOCKED if locked else 0
@@ -145,22 +147,22 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
     # (b) persistent NIS over the window, per sensor: every sensor seen in the window above its gate
     head, cnt = ist[0], ist[1]
     j = (head + cnt) % cap
-    nb_t[j] = t
+    fbuf[j, 0] = t
     for i in range(4):
-        nb_v[j, i] = nis_now[i]
-        nb_d[j, i] = dof_now[i]
+        fbuf[j, 1 + i] = nis_now[i]
+        ibuf[j, i] = dof_now[i]
         fs[2 + i] += nis_now[i]
         ist[4 + i] += dof_now[i]
     cnt += 1
     t_old = t - prm[2]
-    while cnt > 0 and nb_t[head] <= t_old:
+    while cnt > 0 and fbuf[head, 0] <= t_old:
         for i in range(4):
-            fs[2 + i] -= nb_v[head, i]
-            ist[4 + i] -= nb_d[head, i]
+            fs[2 + i] -= fbuf[head, 1 + i]
+            ist[4 + i] -= ibuf[head, i]
         head = (head + 1) % cap
         cnt -= 1
     ist[0], ist[1] = head, cnt
-    if cnt > 0 and nb_t[head] <= t_old + 1.5 * (1e-9 if 1e-9 > dt else dt):  # the window is full
+    if cnt > 0 and fbuf[head, 0] <= t_old + 1.5 * (1e-9 if 1e-9 > dt else dt):  # the window is full
         n_seen = 0
         above = True
         for i in range(4):
@@ -173,25 +175,25 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
             mask |= _NIS
     # (c) momentum balance |J ω̂ + h_w|; σ of |H| ≤ √(trace(J P_ωω Jᵀ)) (the largest eigenvalue is below the
     # trace: conservative)
-    h0 = J[0, 0] * omega[0] + J[0, 1] * omega[1] + J[0, 2] * omega[2] + h_w[0]
-    h1 = J[1, 0] * omega[0] + J[1, 1] * omega[1] + J[1, 2] * omega[2] + h_w[1]
-    h2 = J[2, 0] * omega[0] + J[2, 1] * omega[1] + J[2, 2] * omega[2] + h_w[2]
+    h0 = prm[7] * omega[0] + prm[8] * omega[1] + prm[9] * omega[2] + h_w[0]
+    h1 = prm[10] * omega[0] + prm[11] * omega[1] + prm[12] * omega[2] + h_w[1]
+    h2 = prm[13] * omega[0] + prm[14] * omega[1] + prm[15] * omega[2] + h_w[2]
     H = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
     tr = 0.0
     for a in range(3):
         for b in range(3):
-            tr += JtJ[a, b] * P[3 + a, 3 + b]  # trace(JᵀJ P_ωω)
+            tr += prm[16 + 3 * a + b] * P[3 + a, 3 + b]  # trace(JᵀJ P_ωω)
     sH = math.sqrt(0.0 if 0.0 > tr else tr)
     head, cnt = ist[2], ist[3]
     j = (head + cnt) % cap
-    hb[j, 0], hb[j, 1], hb[j, 2] = t, H, sH
+    fbuf[j, 5], fbuf[j, 6], fbuf[j, 7] = t, H, sH
     cnt += 1
     t_h = t - prm[3]
-    while cnt > 1 and hb[(head + 1) % cap, 0] <= t_h:
+    while cnt > 1 and fbuf[(head + 1) % cap, 5] <= t_h:
         head = (head + 1) % cap
         cnt -= 1
     ist[2], ist[3] = head, cnt
-    t0, H0, s0 = hb[head, 0], hb[head, 1], hb[head, 2]
+    t0, H0, s0 = fbuf[head, 5], fbuf[head, 6], fbuf[head, 7]
     if t - t0 >= prm[3] and abs(H - H0) > prm[4] * (t - t0) + 3.0 * math.hypot(sH, s0):
         mask |= _MOMENTUM
     # (d) covariance out of bounds (Python's max/min of the three: a NaN is kept only as the first)
@@ -209,14 +211,13 @@ def monitor_step(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nda
 
 
 @njit(cache=True)
-def monitor_block(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.ndarray, nb_d: np.ndarray,
-                  hb: np.ndarray, gates: np.ndarray, prm: np.ndarray, J: np.ndarray, JtJ: np.ndarray,
-                  t: np.ndarray, code: np.ndarray, nis: np.ndarray, w: np.ndarray, omega: np.ndarray,
+def monitor_block(fs: np.ndarray, ist: np.ndarray, fbuf: np.ndarray, ibuf: np.ndarray, gates: np.ndarray,
+                  prm: np.ndarray, t: np.ndarray, code: np.ndarray, vals: np.ndarray, omega: np.ndarray,
                   h_w: np.ndarray, P: np.ndarray, i0: int, t_reinit: float, holdoff_s: float
                   ) -> tuple[int, int, int]:
-    """:func:`monitor_step` over rows ``i0 …`` of a block (arguments as it, one row per step), up to the first
-    step at which the monitor acts (a detection with the hold-off elapsed: a snapshot decides on a
-    re-initialisation).
+    """:func:`monitor_step` over rows ``i0 …`` of a block (arguments as it, one row per step: ``t`` (m,),
+    ``code`` (m,), ``vals`` (m, 8), ``omega`` (m, 3), ``h_w`` (m, 3), ``P`` (m, 6, 6)), up to the first step at
+    which the monitor acts (a detection with the hold-off elapsed: a snapshot decides on a re-initialisation).
 
     Returns
     -------
@@ -226,8 +227,7 @@ def monitor_block(fs: np.ndarray, ist: np.ndarray, nb_t: np.ndarray, nb_v: np.nd
     """
     n_det = 0
     for i in range(i0, t.shape[0]):
-        m = monitor_step(fs, ist, nb_t, nb_v, nb_d, hb, gates, prm, J, JtJ, t[i], code[i], nis[i], w[i],
-                         omega[i], h_w[i], P[i])
+        m = monitor_step(fs, ist, fbuf, ibuf, gates, prm, t[i], code[i], vals[i], omega[i], h_w[i], P[i])
         if m == _FULL:
             return i, n_det, _FULL
         if m & _DETECT:
@@ -345,8 +345,9 @@ class Monitored(EstimatorBase):
         self.tau_ext_ = math.sqrt(3.0) * self.dipole_max_Am2 * self.field_max_T + self.disturbance_Nm
         self.sig_max_ = math.radians(self.sigma_max_deg)
         self.sig_min_ = math.radians(self.sigma_min_deg)
-        self.prm_ = np.array([self.weight_floor, self.lockout_s, self.nis_window_s, self.momentum_window_s,
-                              self.tau_ext_, self.sig_min_**2, self.sig_max_**2], dtype=float)
+        self.prm_ = np.concatenate([[self.weight_floor, self.lockout_s, self.nis_window_s, self.momentum_window_s,
+                                     self.tau_ext_, self.sig_min_**2, self.sig_max_**2], self.J_.ravel(),
+                                    self.JtJ_.ravel()]).astype(float)
 
     # ------------------------------------------------------------------------------------------ protocol
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
@@ -364,32 +365,26 @@ class Monitored(EstimatorBase):
         self._allocate(_CAPACITY)
         self._clear()
         self.fs_[0] = math.nan  # no previous step
-        # this step's per-sensor inputs of monitor_step (DIRECTION_SENSORS order), reused
-        self.code_ = np.zeros(4, dtype=np.int64)
-        self.nis_ = np.zeros(4)
-        self.w_ = np.zeros(4)
+        self.vals_ = np.zeros(8)  # this step's NIS and weights per sensor for monitor_step, reused
 
     def _allocate(self, cap: int) -> None:
         """Ring buffers of ``cap`` rows and the χ² gate of every dof they can sum (2 per sensor per row)."""
-        self.nb_t_ = np.zeros(cap)
-        self.nb_v_ = np.zeros((cap, 4))
-        self.nb_d_ = np.zeros((cap, 4), dtype=np.int64)
-        self.hb_ = np.zeros((cap, 3))
-        dof = np.arange(2 * cap + 1)
+        self.fbuf_ = np.zeros((cap, 8))
+        self.ibuf_ = np.zeros((cap, 4), dtype=np.int64)
         gates = np.full(2 * cap + 1, np.nan)
-        gates[1:] = stats.chi2.isf(self.nis_alpha, dof[1:])
+        gates[1:] = stats.chi2.isf(self.nis_alpha, np.arange(1, 2 * cap + 1))
         self.gates_ = gates
 
     def _grow(self) -> None:
-        """Double the ring buffers, keeping their rows in order (head at row 0)."""
-        cap = self.nb_t_.shape[0]
-        old = (self.nb_t_, self.nb_v_, self.nb_d_, self.hb_)
-        ist = self.ist_
+        """Double the ring buffers, keeping each ring's rows in order (its head at row 0)."""
+        cap = self.fbuf_.shape[0]
+        fbuf, ibuf, ist = self.fbuf_, self.ibuf_, self.ist_
         self._allocate(2 * cap)
-        for (src, dst), (head, cnt) in zip(((old[0], self.nb_t_), (old[1], self.nb_v_), (old[2], self.nb_d_),
-                                            (old[3], self.hb_)), ((ist[0], ist[1]),) * 3 + ((ist[2], ist[3]),),
-                                           strict=True):
-            dst[:cnt] = src[(head + np.arange(cnt)) % cap]
+        rows = (ist[0] + np.arange(ist[1])) % cap  # the NIS ring
+        self.fbuf_[:ist[1], :5] = fbuf[rows, :5]
+        self.ibuf_[:ist[1]] = ibuf[rows]
+        rows = (ist[2] + np.arange(ist[3])) % cap  # the momentum ring
+        self.fbuf_[:ist[3], 5:] = fbuf[rows, 5:]
         ist[0] = 0
         ist[2] = 0
 
@@ -414,12 +409,12 @@ class Monitored(EstimatorBase):
         t = float(self.fs_[0])
         return None if math.isnan(t) else t
 
-    def _detect(self, t: float, code: np.ndarray, nis: np.ndarray, w: np.ndarray, omega: np.ndarray,
-                h_w: np.ndarray, P: np.ndarray) -> int:
+    def _detect(self, t: float, code: int, vals: np.ndarray, omega: np.ndarray, h_w: np.ndarray,
+                P: np.ndarray) -> int:
         """:func:`monitor_step` on the monitor's state (growing the buffers when full)."""
         while True:
-            m = monitor_step(self.fs_, self.ist_, self.nb_t_, self.nb_v_, self.nb_d_, self.hb_, self.gates_,
-                             self.prm_, self.J_, self.JtJ_, t, code, nis, w, omega, h_w, P)
+            m = monitor_step(self.fs_, self.ist_, self.fbuf_, self.ibuf_, self.gates_, self.prm_, t, code, vals,
+                             omega, h_w, P)
             if m != _FULL:
                 return m
             self._grow()
@@ -444,24 +439,26 @@ class Monitored(EstimatorBase):
     def _observe(self, t: float, meas: Measurements, ctrl: Controls, e: Estimate) -> Estimate:
         """The monitor's part of :meth:`step` after the wrapped estimator returned ``e``."""
         self.snaps_.append([t, meas, None])  # solved only when a detection asks for a snapshot
-        code, nis4, w4 = self.code_, self.nis_, self.w_
+        vals = [0.0] * 8
+        code = 0
         nis, wts = e.nis, e.weights
         for i, nm in enumerate(DIRECTION_SENSORS):
             v = nis.get(nm)
             if v is None:
-                code[i] = _UNUSED
                 continue
-            nis4[i] = v
+            vals[i] = v
             wi = wts.get(nm)
             if wi is None:
-                code[i] = _UNWEIGHTED
+                code |= _UNWEIGHTED << (2 * i)
             else:
-                code[i] = _WEIGHTED
-                w4[i] = wi
-        mask = self._detect(t, code, nis4, w4, np.asarray(e.omega_bi_b, dtype=float),
-                            np.asarray(ctrl.wheel_h_b, dtype=float), np.asarray(e.P, dtype=float))
+                code |= _WEIGHTED << (2 * i)
+                vals[4 + i] = wi
+        v8 = self.vals_
+        v8[:] = vals
+        mask = self._detect(t, code, v8, np.asarray(e.omega_bi_b, dtype=float), np.asarray(ctrl.wheel_h_b, dtype=float),
+                            np.asarray(e.P, dtype=float))
         locked = bool(mask & _LOCKED)
-        detect = tuple(nm for bit, nm in _NAMES if mask & bit)
+        detect = _DETECT_NAMES[mask & _DETECT]
         if detect:
             self.n_detect_ += 1
             if t - self.t_reinit_ >= self.holdoff_s:
@@ -732,25 +729,22 @@ class _BlockMonitor:
         k_b = self.k0 + i0
         m = q.shape[0]
         t = self.t_s[k_b:k_b + m]
-        code = np.zeros((m, 4), dtype=np.int64)
-        nis4 = np.zeros((m, 4))
-        w4 = np.zeros((m, 4))
+        code = np.zeros(m, dtype=np.int64)
+        vals = np.zeros((m, 8))
         for i, nm in enumerate(DIRECTION_SENSORS):
             if nm in names:
                 r = names.index(nm)
-                u = used[:, r]
-                code[u, i] = _UNWEIGHTED if weights is None else _WEIGHTED
-                nis4[:, i] = nis[:, r]
+                code[used[:, r]] |= (_UNWEIGHTED if weights is None else _WEIGHTED) << (2 * i)
+                vals[:, i] = nis[:, r]
                 if weights is not None:
-                    w4[:, i] = weights[:, r]
+                    vals[:, 4 + i] = weights[:, r]
         h_w = self._wheel_h(k_b, m)
         omega = np.ascontiguousarray(omega, dtype=float)
         P = np.ascontiguousarray(P, dtype=float)
         r0 = 0
         while True:
-            i1, n_det, status = monitor_block(mon.fs_, mon.ist_, mon.nb_t_, mon.nb_v_, mon.nb_d_, mon.hb_,
-                                              mon.gates_, mon.prm_, mon.J_, mon.JtJ_, t, code, nis4, w4, omega,
-                                              h_w, P, r0, mon.t_reinit_, mon.holdoff_s)
+            i1, n_det, status = monitor_block(mon.fs_, mon.ist_, mon.fbuf_, mon.ibuf_, mon.gates_, mon.prm_, t,
+                                              code, vals, omega, h_w, P, r0, mon.t_reinit_, mon.holdoff_s)
             mon.n_detect_ += n_det
             r0 = i1
             if status == _FULL:

@@ -257,13 +257,13 @@ def test_nis_gates_and_ring_buffer_growth(short_tel, monkeypatch):
     mon.reset(0.0, short_tel["q_bo"][0], short_tel["omega_bi_b"][0], np.eye(6) * 1e-4)
     for d in (2, 4, 120, 256):
         assert mon.gates_[d] == float(stats.chi2.isf(mon.nis_alpha, d))
-    cap0 = mon.nb_t_.shape[0]
+    cap0 = mon.fbuf_.shape[0]
     long = {"nis_window_s": 2.0 * cap0, "momentum_window_s": 2.0 * cap0}
     init = _seeded(short_tel, 1)
     grown = _histories(short_tel, "mekf-huber", *init, **long)
     _assert_identical(*grown)
-    assert grown[0][0].nb_t_.shape[0] > cap0 and grown[0][0].ist_[1] > cap0
+    assert grown[0][0].fbuf_.shape[0] > cap0 and grown[0][0].ist_[1] > cap0
     monkeypatch.setattr(monitor_module, "_CAPACITY", 8 * cap0)
     big = _histories(short_tel, "mekf-huber", *init, **long)
-    assert big[0][0].nb_t_.shape[0] == 8 * cap0
+    assert big[0][0].fbuf_.shape[0] == 8 * cap0
     _assert_identical(grown[0], big[0])
