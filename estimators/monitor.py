@@ -38,6 +38,18 @@ sensor fault while the estimate is right, or an intermittent fault (spikes) in o
 Published each step in ``Estimate.extra["monitor"]``: ``detect`` (tuple of names), ``reinit`` (bool),
 ``locked_out`` (bool: all weights below the floor this step, measurements valid), ``n_detect`` and
 ``n_reinit`` (counts since ``reset``). A re-initialised step publishes the snapshot state.
+
+Implementation: detections (a)–(d) are one compiled function, :func:`monitor_step`, over the monitor's state
+in preallocated arrays (the NIS and momentum windows as ring buffers, doubled when a window outgrows them; the
+χ² gate of every dof computed once per buffer size). :meth:`Monitored.step` calls it once per step;
+:meth:`Monitored.replay_batch` (``estimators.run``'s fast path, when the wrapped estimator has a block path:
+the MEKF family) lets the wrapped estimator replay in compiled blocks and runs :func:`monitor_block` — the
+same function in a loop — over each block's published outputs, stopping at the first step where the monitor
+acts (a detection with the hold-off elapsed). There the snapshot decides as in ``step``: no re-initialisation,
+the block goes on; a re-initialisation cuts the block (that step recorded with the snapshot state, the wrapped
+estimator reset, the block replay resumed at the next step). Same history bit for bit as step by step
+(tests/test_estimators_monitor.py). The Wahba snapshots are solved only at such steps, each buffered snapshot
+at most once.
 """
 
 from __future__ import annotations
