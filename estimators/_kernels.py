@@ -569,12 +569,7 @@ def thesis_F(q, w, h, dipole_b, B_o, omega_o, J, Jinv):
     Dc = dAv_dq(q, c_o)
     XDc = _mm(X, Dc)
     F = np.zeros((7, 7))
-    wx, wy, wz = w_bo[0], w_bo[1], w_bo[2]
-    Om = np.zeros((4, 4))
-    Om[0, 1], Om[0, 2], Om[0, 3] = wz, -wy, wx
-    Om[1, 0], Om[1, 2], Om[1, 3] = -wz, wx, wy
-    Om[2, 0], Om[2, 1], Om[2, 3] = wy, -wx, wz
-    Om[3, 0], Om[3, 1], Om[3, 2] = -wx, -wy, -wz
+    Om = omega4(w_bo)
     for i in range(4):
         for j in range(4):
             F[i, j] = 0.5 * (Om[i, j] - XDc[i, j])
@@ -1322,3 +1317,270 @@ def backend(name: str) -> ModuleType:
     if name == "python":
         return pure_python()
     raise ValueError(f"backend: must be 'numba' or 'python', got {name!r}")
+
+
+# --------------------------------------------------------------------------------- the thesis EKF
+# (estimators.thesis_ekf: the model functions filterpy's ExtendedKalmanFilter is given, and the author's code)
+THESIS_PROP_RK4 = 0  # true RK4 of ω + the closed form of Eq 4.5 (propagate_state, KIN_END)
+THESIS_PROP_AUTHOR = 1  # the author's code (author_propagate)
+# thesis_model's packed configuration (kept in arrays: fewer arguments make the call from Python cheaper)
+THESIS_I_SUBSTEPS, THESIS_I_PROPAGATION, THESIS_I_PHI3, THESIS_I_MATCHED, THESIS_I_TRUE_RK4 = 0, 1, 2, 3, 4
+THESIS_P_TORQUE_PSD, THESIS_P_TACH_SIGMA, THESIS_P_H_MAX, THESIS_P_RATE_MAX, THESIS_P_NORM_VAR = 0, 1, 2, 3, 4
+
+
+@_jit
+def omega4(w):
+    """Ω(ω) (4, 4) of ``q̇ = ½ Ω(ω) q`` for scalar-last q (thesis Eq 4.5; ``Ω(ω) q = Ξ(q) ω``)."""
+    wx, wy, wz = w[0], w[1], w[2]
+    Om = np.zeros((4, 4))
+    Om[0, 1], Om[0, 2], Om[0, 3] = wz, -wy, wx
+    Om[1, 0], Om[1, 2], Om[1, 3] = -wz, wx, wy
+    Om[2, 0], Om[2, 1], Om[2, 3] = wy, -wx, wz
+    Om[3, 0], Om[3, 1], Om[3, 2] = -wx, -wy, -wz
+    return Om
+
+
+@_jit
+def joseph_covariance(P, K, H, R):
+    """``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` (n, n), symmetrised (thesis Eq 4.11, Joseph form)."""
+    n = P.shape[0]
+    m = H.shape[0]
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 1.0 if i == j else 0.0
+            for k in range(m):
+                t -= K[i, k] * H[k, j]
+            M[i, j] = t
+    KR = _mm(K, R)
+    Pn = _mmT(_mm(M, P), M)
+    KRK = _mmT(KR, K)
+    for i in range(n):
+        for j in range(n):
+            Pn[i, j] += KRK[i, j]
+    _symmetrize(Pn)
+    return Pn
+
+
+@_jit
+def thesis_map_in(q, P6, norm_var):
+    """The thesis EKF's ``[δq, δω]`` covariance (7, 7) of a ``[δθ, δω]`` one ``P6`` (6, 6):
+    ``T' P₆ T'ᵀ + norm_var q̂ q̂ᵀ`` (symmetrised), ``T' = blockdiag(½ Ξ(q̂), I₃)`` from ``δq = ½ Ξ(q̂) δθ``;
+    ``norm_var`` is the variance along ``q̂`` (the norm direction, which the renormalisation removes) that
+    keeps the 7×7 positive definite."""
+    X = xi(q)
+    Tp = np.zeros((7, 6))
+    for i in range(4):
+        for j in range(3):
+            Tp[i, j] = 0.5 * X[i, j]
+    for i in range(3):
+        Tp[4 + i, 3 + i] = 1.0
+    P7 = _mmT(_mm(Tp, P6), Tp)
+    for i in range(4):
+        for j in range(4):
+            P7[i, j] += norm_var * (q[i] * q[j])
+    _symmetrize(P7)
+    return P7
+
+
+@_jit
+def thesis_matched_q(q, w, F7, dt, Jinv, torque_psd, tach_sigma, norm_var):
+    """Discrete Q (7, 7) of the thesis EKF's ``matched`` tuning: the MEKF's noise model in this filter's state.
+
+    White torque noise of PSD ``torque_psd`` (N²·m²·s) on ω̇ (``Qc = J⁻¹ (torque_psd I) J⁻ᵀ``,
+    :func:`torque_qc`) discretised with this filter's own F (:func:`discrete_q`), plus the tachometer term
+    of :func:`add_tachometer_noise` (σ ``tach_sigma``, N·m·s) mapped to ``[δq, δω]`` with its ``norm_var``
+    along ``q̂`` by :func:`thesis_map_in`; symmetrised."""
+    Qc6 = torque_qc(Jinv, torque_psd, 0.0)
+    Qc = np.zeros((7, 7))
+    for i in range(3):
+        for j in range(3):
+            Qc[4 + i, 4 + j] = Qc6[3 + i, 3 + j]
+    Qd = discrete_q(F7, Qc, dt)
+    Qh6 = np.zeros((6, 6))
+    add_tachometer_noise(Qh6, Jinv, w, dt, tach_sigma)
+    Qh = thesis_map_in(q, Qh6, norm_var)
+    for i in range(7):
+        for j in range(7):
+            Qd[i, j] += Qh[i, j]
+    _symmetrize(Qd)
+    return Qd
+
+
+@_jit
+def author_propagate(q, w, h, dt, J, Jinv, N_w, N_m, omega_o, substeps, h_max, rate_max, true_rk4):
+    """The model update of the thesis author's code (SCENARIO.md, "The author's EKF as its code runs").
+
+    1. q by ``substeps`` RK4 steps of ``q̇ = ½ Ω(ω_bo) q`` (:func:`omega4`) holding ``ω_bo = ω − A(q)[0, −ω_o,
+       0]`` of the previous posterior, then normalised (no sign flip): ``q⁻``.
+    2. gravity gradient once from ``q⁻``, ``N_gg = 3ω_o² z × (J z)``, ``z = A(q⁻)[:, 2]`` (third column).
+    3. per substep ``hs``: ``F₀ = J⁻¹(N_m − N_w − ω × (Jω + h) + N_gg)`` evaluated once (:func:`_omega_dot3`),
+       ``k₁ = hs F₀``, ``k₂ = hs (F₀ + k₁/2)``, ``k₃ = hs (F₀ + k₂/2)``, ``k₄ = hs (F₀ + k₃)``,
+       ``ω += (k₁ + 2k₂ + 2k₃ + k₄)/6`` (Algorithm 4.2 as printed: each k is added to the fixed derivative, so
+       this is a first-order step with the weight 1 + 1/2·… of a Taylor series, not RK4); then
+       ``h += N_w hs`` clipped to ``±h_max``.
+    4. ω clipped to ``±rate_max``.
+
+    ``true_rk4``: step 3 by true RK4 instead (the derivative at each stage's ω and ``h(t) = h + N_w t``; the
+    ablation's switch, docs/results.md).
+
+    Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m); ``dt`` (s).
+    Returns ``(q⁻ (4,), ω⁻ (3,), h⁻ (3,))``.
+    """
+    hs = dt / substeps
+    c = orbit_rate_b(_dcm(q), omega_o)
+    w_bo = np.empty(3)
+    for j in range(3):
+        w_bo[j] = w[j] - c[j]
+    Om = omega4(w_bo)
+    qn = q.copy()
+    t = np.empty(4)
+    for _ in range(substeps):
+        a1 = _mv(Om, qn)
+        for j in range(4):
+            a1[j] *= 0.5
+            t[j] = qn[j] + 0.5 * hs * a1[j]
+        a2 = _mv(Om, t)
+        for j in range(4):
+            a2[j] *= 0.5
+            t[j] = qn[j] + 0.5 * hs * a2[j]
+        a3 = _mv(Om, t)
+        for j in range(4):
+            a3[j] *= 0.5
+            t[j] = qn[j] + hs * a3[j]
+        a4 = _mv(Om, t)
+        for j in range(4):
+            a4[j] *= 0.5
+            qn[j] = qn[j] + hs / 6.0 * (a1[j] + 2.0 * a2[j] + 2.0 * a3[j] + a4[j])
+    nq = math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
+    for j in range(4):
+        qn[j] = qn[j] / nq
+    A1 = _dcm(qn)
+    z = np.empty(3)
+    for j in range(3):
+        z[j] = A1[j, 2]
+    N_gg = gravity_gradient(z, J, omega_o)
+    tau = np.empty(3)
+    for i in range(3):
+        tau[i] = N_m[i] - N_w[i] + N_gg[i]
+    x0, x1, x2 = w[0], w[1], w[2]
+    h0, h1, h2 = h[0], h[1], h[2]
+    for _ in range(substeps):
+        if true_rk4:
+            hm0, hm1, hm2 = h0 + 0.5 * hs * N_w[0], h1 + 0.5 * hs * N_w[1], h2 + 0.5 * hs * N_w[2]
+            he0, he1, he2 = h0 + hs * N_w[0], h1 + hs * N_w[1], h2 + hs * N_w[2]
+            a0, a1_, a2_ = _omega_dot3(x0, x1, x2, h0, h1, h2, tau, J, Jinv)
+            b0, b1, b2 = _omega_dot3(x0 + 0.5 * hs * a0, x1 + 0.5 * hs * a1_, x2 + 0.5 * hs * a2_, hm0, hm1, hm2,
+                                     tau, J, Jinv)
+            c0, c1, c2 = _omega_dot3(x0 + 0.5 * hs * b0, x1 + 0.5 * hs * b1, x2 + 0.5 * hs * b2, hm0, hm1, hm2,
+                                     tau, J, Jinv)
+            d0, d1, d2 = _omega_dot3(x0 + hs * c0, x1 + hs * c1, x2 + hs * c2, he0, he1, he2, tau, J, Jinv)
+            x0 = x0 + hs / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 = x1 + hs / 6.0 * (a1_ + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 = x2 + hs / 6.0 * (a2_ + 2.0 * b2 + 2.0 * c2 + d2)
+        else:
+            f0, f1, f2 = _omega_dot3(x0, x1, x2, h0, h1, h2, tau, J, Jinv)
+            x0 = _author_stage(x0, f0, hs)
+            x1 = _author_stage(x1, f1, hs)
+            x2 = _author_stage(x2, f2, hs)
+        h0 = min(max(h0 + N_w[0] * hs, -h_max), h_max)
+        h1 = min(max(h1 + N_w[1] * hs, -h_max), h_max)
+        h2 = min(max(h2 + N_w[2] * hs, -h_max), h_max)
+    wn = np.empty(3)
+    hn = np.empty(3)
+    wn[0], wn[1], wn[2] = x0, x1, x2
+    hn[0], hn[1], hn[2] = h0, h1, h2
+    for j in range(3):
+        wn[j] = min(max(wn[j], -rate_max), rate_max)
+    return qn, wn, hn
+
+
+@_jit
+def _author_stage(x, f, hs):
+    """One substep of Algorithm 4.2 as printed for one ω component (see :func:`author_propagate`)."""
+    k1 = hs * f
+    k2 = hs * (f + 0.5 * k1)
+    k3 = hs * (f + 0.5 * k2)
+    k4 = hs * (f + k3)
+    return x + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+
+
+@_jit
+def thesis_model(x, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_m, tau_given, h_a, iprm, prm, Q):
+    """The thesis EKF's model update over ``dt`` (s): ``(x⁻ (7,), Φ (7, 7), Q_d (7, 7), h⁻ (3,))``.
+
+    ``x = [q, ω]`` (7,). ``iprm`` (int): ``[substeps, propagation, phi3, matched, true_rk4]``; ``prm`` (float):
+    ``[torque_psd, tach_sigma, h_max, rate_max, norm_var]`` (indices ``THESIS_I_*``, ``THESIS_P_*``).
+
+    * propagation :data:`THESIS_PROP_RK4`: ``F`` at the step start (:func:`thesis_F` with the wheel momentum
+      ``h0``), the mean by :func:`propagate_state` (:data:`KIN_END`; ``tau_m`` (3,) an extra held body torque,
+      zeros for none);
+    * :data:`THESIS_PROP_AUTHOR`: the mean by :func:`author_propagate` from the filter's own wheel momentum
+      ``h_a``, ``F`` at the predicted state and ``h⁻``; the magnetic torque held over the step is ``tau_m``
+      if ``tau_given``, else the dipole's ``m × (A(q̂) B_o)`` at the step start (as the truth holds it);
+    * ``Φ = I + F dt + F² dt²/2`` (:func:`taylor_phi`, Eq 4.12), plus ``F³ dt³/3`` if ``phi3`` (the author's);
+    * ``Q_d``: :func:`thesis_matched_q` (at the step-start state) if ``matched``, else ``Q`` as given.
+
+    ``dipole_b`` enters the model's ``F`` and the held torque ``m × (A B_o)``; the caller passes zeros when
+    the magnetic torque comes as ``tau_m`` instead (under RK4 ``tau_m`` is always added: zeros for none).
+    ``h⁻`` is ``h_a`` under RK4.
+    """
+    substeps = iprm[THESIS_I_SUBSTEPS]
+    q = x[:4].copy()
+    w = x[4:].copy()
+    if iprm[THESIS_I_PROPAGATION] == THESIS_PROP_RK4:
+        F7 = thesis_F(q, w, h0, dipole_b, B_o, omega_o, J, Jinv)
+        I3 = np.eye(3)
+        q1, w1 = propagate_state(q, w, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_m, substeps, KIN_END,
+                                 I3, I3)
+        h1 = h_a.copy()
+    else:
+        tau = tau_m if tau_given else _cross(dipole_b, _mv(_dcm(q), B_o))
+        q1, w1, h1 = author_propagate(q, w, h_a, dt, J, Jinv, N_w, tau, omega_o, substeps,
+                                      prm[THESIS_P_H_MAX], prm[THESIS_P_RATE_MAX], iprm[THESIS_I_TRUE_RK4] != 0)
+        F7 = thesis_F(q1, w1, h1, dipole_b, B_o, omega_o, J, Jinv)
+    Phi = taylor_phi(F7, dt)
+    if iprm[THESIS_I_PHI3] != 0:  # the author's code: + Ts³F³/3 (a third, not a sixth)
+        F3 = _mm(_mm(F7, F7), F7)
+        c3 = math.pow(dt, 3.0) / 3.0
+        for i in range(7):
+            for j in range(7):
+                Phi[i, j] += F3[i, j] * c3
+    if iprm[THESIS_I_MATCHED] != 0:
+        Qd = thesis_matched_q(q, w, F7, dt, Jinv, prm[THESIS_P_TORQUE_PSD], prm[THESIS_P_TACH_SIGMA],
+                              prm[THESIS_P_NORM_VAR])
+    else:
+        Qd = Q.copy()
+    x1 = np.empty(7)
+    for j in range(4):
+        x1[j] = q1[j]
+    for j in range(3):
+        x1[4 + j] = w1[j]
+    return x1, Phi, Qd, h1
+
+
+@_jit
+def thesis_update(x, P, v_b, v_o, r_var, author_h, unit_v):
+    """One direction update of the thesis EKF (Eq 4.8–4.11): ``(x⁺ (7,), P⁺ (7, 7), y (3,), S (3, 3), K (7, 3),
+    NIS)``.
+
+    ``h(x) = A(q) v_o``, ``H = [∂(A(q) v_o)/∂q, 0]`` (:func:`thesis_measurement`), ``R = r_var I₃``;
+    :func:`joseph_update` (``K = P Hᵀ S⁻¹`` by Cholesky), then ``q⁺`` renormalised (no sign flip). With
+    ``author_h`` the Joseph form uses ``H`` re-evaluated at the updated, not yet normalised ``q`` (the
+    author's code). NIS: :func:`direction_nis` of ``v_b`` (normalised first unless ``unit_v``) against
+    ``h(x)/|h(x)|`` (the update itself keeps the thesis's additive ``y = v_b − h(x)``).
+    """
+    hx, H = thesis_measurement(x, v_o)
+    R = np.zeros((3, 3))
+    for i in range(3):
+        R[i, i] = r_var
+    xn, Pn, y, S, K = joseph_update(x, P, v_b, H, hx, R)
+    if author_h:
+        _, H2 = thesis_measurement(xn, v_o)
+        Pn = joseph_covariance(P, K, H2, R)
+    nq = math.sqrt(xn[0] * xn[0] + xn[1] * xn[1] + xn[2] * xn[2] + xn[3] * xn[3])
+    for j in range(4):
+        xn[j] = xn[j] / nq
+    v = v_b.copy() if unit_v else _unit(v_b)
+    nis = direction_nis(v, S, _unit(hx))
+    return xn, Pn, y, S, K, nis

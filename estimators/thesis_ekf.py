@@ -70,7 +70,6 @@ AUTHOR_OPTIONS: dict[str, Any] = {"tuning": "thesis", "propagation": "author", "
                                   "updates": "last-valid", "output": "prior", "normalise_measurements": False}
 NORM_VAR = 1e-12  # variance along q̂ added in the matched tuning (the norm direction; see the module docstring)
 _ZERO3 = np.zeros(3)
-_EYE3 = np.eye(3)
 
 
 def covariance_map(q: np.ndarray) -> np.ndarray:
@@ -82,19 +81,20 @@ def covariance_map(q: np.ndarray) -> np.ndarray:
 class _JosephEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the model update of the thesis and a Joseph update that solves with S.
 
-    ``predict_x(u)`` propagates the mean with ``u = (kernels, J, Jinv, dt, dipole_b, B_o, N_w, h0, ω_o,
-    substeps)``; ``update`` matches filterpy's signature and attributes (``y``, ``S``, ``K``, ``x_post``,
-    ``P_post``) but computes ``K = P Hᵀ S⁻¹`` by a Cholesky solve (:func:`estimators._kernels.joseph_update`;
-    ``SI`` is not formed). ``kern`` selects the backend of that kernel.
+    ``predict(u)`` is filterpy's (``P⁻ = F P Fᵀ + Q``, ``x_prior``, ``P_prior``) with ``F`` = Φ and ``Q`` set by
+    the caller from :func:`estimators._kernels.thesis_model`, whose mean ``x⁻`` (7,) is ``u``: ``predict_x``
+    takes it as the new state (filterpy's hook for a model that computes the next state itself).
+    ``update`` matches filterpy's signature and attributes (``y``, ``S``, ``K``, ``x_post``, ``P_post``) but
+    computes ``K = P Hᵀ S⁻¹`` by a Cholesky solve (:func:`estimators._kernels.joseph_update`; ``SI`` is not
+    formed); :meth:`update_direction` is the same update of one direction sensor with ``h(x)``, ``H(x)``, the
+    renormalisation and the NIS in one kernel call (:func:`estimators._kernels.thesis_update`). ``kern``
+    selects the backend of the kernels.
     """
 
     kern: Any = _kernels
 
     def predict_x(self, u: Any = 0) -> None:
-        kern, J, Jinv, dt, dipole, B_o, N_w, h0, omega_o, substeps = u
-        q1, w1 = kern.propagate_state(self.x[:4].copy(), self.x[4:].copy(), dt, J, Jinv, dipole, B_o, N_w, h0,
-                                      omega_o, _ZERO3, substeps, _kernels.KIN_END, _EYE3, _EYE3)
-        self.x = np.concatenate([q1, w1])
+        self.x = u
 
     def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: Any = None, args: tuple = (),
                hx_args: tuple = (), residual: Any = np.subtract) -> None:
@@ -112,13 +112,18 @@ class _JosephEKF(ExtendedKalmanFilter):
         self.x_post = self.x.copy()
         self.P_post = self.P.copy()
 
-
-
-def _nis(kern: Any, v_b: np.ndarray, S: np.ndarray, hx: np.ndarray) -> float:
-    """The full-sphere NIS (:func:`estimators._kernels.direction_nis`) of a measured vector ``v_b`` (normalised
-    here: the author's path keeps raw vectors in its update) against the prediction ``hx``."""
-    v = np.asarray(v_b, dtype=float)
-    return float(kern.direction_nis(v / math.sqrt(float(v @ v)), S, hx / math.sqrt(float(hx @ hx))))
+    def update_direction(self, v_b: np.ndarray, v_o: np.ndarray, r_var: float) -> float:
+        """Update with one direction sensor (unit ``v_b`` measured in body, unit ``v_o`` reference in ORC,
+        ``R = r_var I₃``); q renormalised after it. Returns its NIS (the attributes as :meth:`update`)."""
+        self.x, self.P, self.y, self.S, self.K, nis = self.kern.thesis_update(self.x, self.P, v_b, v_o, r_var,
+                                                                              False, True)
+        self.z = v_b.copy()
+        self._log_likelihood = None
+        self._likelihood = None
+        self._mahalanobis = None
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()
+        return nis
 
 
 class ThesisEKF(EstimatorBase):
@@ -187,6 +192,23 @@ class ThesisEKF(EstimatorBase):
             if not (isinstance(v, int | float) and v > 0.0):
                 raise ValueError(f"{name}: must be a number > 0, got {v!r}")
         self.kern_ = _kernels.backend(self.backend)
+        iprm = np.zeros(5, dtype=np.int64)
+        iprm[_kernels.THESIS_I_SUBSTEPS] = self.substeps
+        iprm[_kernels.THESIS_I_PROPAGATION] = (_kernels.THESIS_PROP_AUTHOR if self.propagation == "author"
+                                               else _kernels.THESIS_PROP_RK4)
+        iprm[_kernels.THESIS_I_PHI3] = self.phi == "author3"
+        iprm[_kernels.THESIS_I_MATCHED] = self.tuning == "matched"
+        iprm[_kernels.THESIS_I_TRUE_RK4] = self.omega_integrator == "rk4"
+        prm = np.zeros(5)
+        prm[_kernels.THESIS_P_TORQUE_PSD] = self.torque_psd_Nm2s
+        prm[_kernels.THESIS_P_TACH_SIGMA] = self.tachometer_sigma_Nms
+        prm[_kernels.THESIS_P_H_MAX] = self.wheel_h_max_Nms
+        prm[_kernels.THESIS_P_RATE_MAX] = self.rate_max_rad_s
+        prm[_kernels.THESIS_P_NORM_VAR] = NORM_VAR
+        self.iprm_, self.prm_ = iprm, prm
+        self.r_matched_ = self.tuning == "matched" or self.r_from_sigma
+        self.default_ = (self.propagation, self.phi, self.updates, self.output, self.normalise_measurements) == \
+            ("rk4", "taylor2", "chained", "posterior", True)
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
         """Initialise at ``t_s`` with ``q_bo`` (4,), ``omega_bi_b`` (3,) and the common 6×6 ``P0`` (used by the
@@ -196,11 +218,11 @@ class ThesisEKF(EstimatorBase):
         kf = _JosephEKF(dim_x=7, dim_z=3)
         kf.kern = self.kern_
         kf.x = np.concatenate([q, w])
+        kf.Q = np.diag(THESIS_Q_DIAG)  # replaced at every step by the matched tuning's
         if self.tuning == "thesis":
             kf.P = np.eye(7)
-            kf.Q = np.diag(THESIS_Q_DIAG)
         else:
-            kf.P = self._map_in(q, P6)
+            kf.P = self.kern_.thesis_map_in(q, P6, NORM_VAR)
         kf.x_prior = kf.x.copy()
         kf.P_prior = kf.P.copy()
         kf.x_post = kf.x.copy()
@@ -212,35 +234,12 @@ class ThesisEKF(EstimatorBase):
         self.h_ = None  # the author propagation's own wheel momentum (set at the first step)
         self.first_ = True
 
-    def _map_in(self, q: np.ndarray, P6: np.ndarray) -> np.ndarray:
-        """``[δθ, δω]`` covariance (6, 6) → ``[δq, δω]`` (7, 7) with ``δq = ½ Ξ(q̂) δθ``, plus NORM_VAR q̂q̂ᵀ."""
-        Tp = np.zeros((7, 6))
-        Tp[:4, :3] = 0.5 * self.kern_.xi(q)
-        Tp[4:, 3:] = np.eye(3)
-        P7 = Tp @ P6 @ Tp.T
-        P7[:4, :4] += NORM_VAR * np.outer(q, q)
-        return 0.5 * (P7 + P7.T)
-
-    def _matched_q(self, q: np.ndarray, w: np.ndarray, F7: np.ndarray, dt: float) -> np.ndarray:
-        """Discrete Q (7, 7) of the ``matched`` tuning: white torque noise and tachometer noise (see MEKF)."""
-        Qc = np.zeros((7, 7))
-        Qc[4:, 4:] = self.torque_psd_Nm2s * (self.Jinv_ @ self.Jinv_.T)
-        Qd = self.kern_.discrete_q(F7, Qc, dt)
-        G = np.zeros((7, 3))
-        JW = self.Jinv_ @ self.kern_.skew(w)
-        G[:4, :] = 0.5 * self.kern_.xi(q) @ (-JW * 0.5 * dt * dt)
-        G[4:, :] = -JW * dt
-        Qd += self.tachometer_sigma_Nms**2 * (G @ G.T)
-        Qd[:4, :4] += NORM_VAR * np.outer(q, q)
-        return 0.5 * (Qd + Qd.T)
-
     def step(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         """Model update from the previous step to ``meas.t_s`` (controls held), then sequential updates."""
         if not hasattr(self, "kf_"):
             raise RuntimeError("ThesisEKF.step: call reset() first")
         check_controls(meas, ctrl)
-        if (self.propagation, self.phi, self.updates, self.output, self.normalise_measurements) != \
-                ("rk4", "taylor2", "chained", "posterior", True) or ctrl.magnetic_torque_b is not None:
+        if not self.default_ or ctrl.magnetic_torque_b is not None:
             return self._step_options(k, meas, ctrl)
         kern = self.kern_
         kf = self.kf_
@@ -251,93 +250,55 @@ class ThesisEKF(EstimatorBase):
         if self.B_o_ is None:  # first step after reset: hold this step's onboard field and orbit rate
             self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
             self.omega_o_ = float(meas.omega_o_rad_s)
-        if dt > 0.0:
-            q, w = kf.x[:4].copy(), kf.x[4:].copy()
-            dip = np.asarray(ctrl.dipole_b, dtype=float)
-            Nw = np.asarray(ctrl.wheel_torque_b, dtype=float)
-            h0 = np.asarray(ctrl.wheel_h_b, dtype=float)
-            F7 = kern.thesis_F(q, w, h0, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
-            kf.F = kern.taylor_phi(F7, dt)
-            if self.tuning == "matched":
-                kf.Q = self._matched_q(q, w, F7, dt)
-            kf.predict(u=(kern, self.J_, self.Jinv_, dt, dip, self.B_o_, Nw, h0, self.omega_o_, self.substeps))
+        if dt > 0.0:  # Φ, Q and the mean x⁻ in one kernel call; P⁻ = Φ P Φᵀ + Q by filterpy's predict
+            x1, kf.F, kf.Q, _ = kern.thesis_model(
+                kf.x, dt, self.J_, self.Jinv_, _vec3(ctrl.dipole_b), self.B_o_, _vec3(ctrl.wheel_torque_b),
+                _vec3(ctrl.wheel_h_b), self.omega_o_, _ZERO3, False, _ZERO3, self.iprm_, self.prm_, kf.Q)
+            kf.predict(u=x1)
         innovations, S, nis = {}, {}, {}
         for name, v_b, v_o, sigma in used:
-            R = self._r(sigma)
-            hx, H = kern.thesis_measurement(kf.x, v_o)
-            kf.update(v_b, _const(H), _const(hx), R=R)
+            nis[name] = kf.update_direction(v_b, v_o, self._r_var(sigma))
             innovations[name] = kf.y
             S[name] = kf.S
-            nis[name] = float(kern.direction_nis(v_b, kf.S, hx / math.sqrt(float(hx @ hx))))
-            kf.x[:4] = kf.x[:4] / math.sqrt(float(kf.x[:4] @ kf.x[:4]))  # renormalise after each update
-            kf.x_post = kf.x.copy()
-        if not math.isfinite(float(kf.x.sum()) + float(kf.P.trace())):
+        x, P = kf.x, kf.P
+        if not math.isfinite(float(x.sum()) + float(P.trace())):
             raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
         self.t_ = meas.t_s
         self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
         self.omega_o_ = float(meas.omega_o_rad_s)
-        q = kf.x[:4].copy()
-        return Estimate(q, kf.x[4:].copy(), kern.thesis_covariance_6(q, kf.P), innovations, S, nis, {},
-                        {"rejected": tuple(rejected), "P7": kf.P.copy()})
-
+        q = x[:4].copy()
+        return Estimate(q, x[4:].copy(), kern.thesis_covariance_6(q, P), innovations, S, nis, {},
+                        {"rejected": tuple(rejected), "P7": P.copy()})
 
     # ------------------------------------------------------------------------ the author-behaviour options
-    def _r(self, sigma: float) -> np.ndarray:
-        """R (3, 3) of a direction sensor: 0.5 I (thesis tuning) or σ² I (matched tuning or ``r_from_sigma``)."""
-        if self.tuning == "matched" or self.r_from_sigma:
-            return _EYE3 * (sigma * sigma)
-        return _EYE3 * THESIS_R_VAR
+    def _r_var(self, sigma: float) -> float:
+        """R/I₃ of a direction sensor: 0.5 (thesis tuning) or σ² (matched tuning or ``r_from_sigma``)."""
+        return sigma * sigma if self.r_matched_ else THESIS_R_VAR
 
     def _propagate(self, x: np.ndarray, P: np.ndarray, dt: float, ctrl: Controls) -> tuple[np.ndarray, np.ndarray]:
         """Model update of ``x = [q, ω]`` and ``P`` over ``dt`` under the ``propagation`` and ``phi`` options."""
-        kern = self.kern_
-        q, w = x[:4].copy(), x[4:].copy()
-        Nw = np.asarray(ctrl.wheel_torque_b, dtype=float)
-        tau_m = None if ctrl.magnetic_torque_b is None else np.asarray(ctrl.magnetic_torque_b, dtype=float)
-        dip = np.zeros(3) if tau_m is not None else np.asarray(ctrl.dipole_b, dtype=float)
-        if self.propagation == "rk4":
-            h0 = np.asarray(ctrl.wheel_h_b, dtype=float)
-            F7 = kern.thesis_F(q, w, h0, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
-            q1, w1 = kern.propagate_state(q, w, dt, self.J_, self.Jinv_, dip, self.B_o_, Nw, h0, self.omega_o_,
-                                          _ZERO3 if tau_m is None else tau_m, self.substeps, _kernels.KIN_END,
-                                          _EYE3, _EYE3)
-        else:
-            if tau_m is None:  # a dipole: its torque m × (A(q̂) B_o) at the step start, held (as the truth holds it)
-                tau_m = np.cross(dip, kern._dcm(np.ascontiguousarray(q)) @ self.B_o_)
-            if self.wheel_momentum == "measured":
-                self.h_ = np.asarray(ctrl.wheel_h_b, dtype=float)
-            q1, w1, self.h_ = author_propagate(q, w, self.h_, dt, self.J_, self.Jinv_, Nw, tau_m, self.omega_o_,
-                                               self.substeps, self.wheel_h_max_Nms, self.rate_max_rad_s,
-                                               self.omega_integrator == "rk4")
-            F7 = kern.thesis_F(q1, w1, self.h_, dip, self.B_o_, self.omega_o_, self.J_, self.Jinv_)
-        Phi = kern.taylor_phi(F7, dt)
-        if self.phi == "author3":  # the author's code: + Ts³F³/3 (a third, not a sixth)
-            Phi = Phi + (F7 @ F7 @ F7) * (dt**3 / 3.0)
-        Q = self._matched_q(q, w, F7, dt) if self.tuning == "matched" else self.kf_.Q
-        return np.concatenate([q1, w1]), Phi @ P @ Phi.T + Q
+        tau_given = ctrl.magnetic_torque_b is not None
+        tau_m = _vec3(ctrl.magnetic_torque_b) if tau_given else _ZERO3
+        dip = _ZERO3 if tau_given else _vec3(ctrl.dipole_b)
+        if self.propagation == "author" and self.wheel_momentum == "measured":
+            self.h_ = _vec3(ctrl.wheel_h_b)
+        x1, Phi, Q, h1 = self.kern_.thesis_model(
+            x, dt, self.J_, self.Jinv_, dip, self.B_o_, _vec3(ctrl.wheel_torque_b), _vec3(ctrl.wheel_h_b),
+            self.omega_o_, tau_m, tau_given, self.h_, self.iprm_, self.prm_, self.kf_.Q)
+        if self.propagation == "author":
+            self.h_ = h1
+        return x1, Phi @ P @ Phi.T + Q
 
-    def _update(self, x: np.ndarray, P: np.ndarray, v_b: np.ndarray, v_o: np.ndarray, R: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One direction update (Eq 4.9–4.11): ``(x⁺, P⁺, y, S, hx)``; q renormalised without a sign flip.
+    def _update(self, x: np.ndarray, P: np.ndarray, v_b: np.ndarray, v_o: np.ndarray, sigma: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """One direction update (Eq 4.9–4.11): ``(x⁺, P⁺, y, S, NIS)``; q renormalised without a sign flip.
 
         Under ``propagation="author"`` the Joseph form uses H re-evaluated at the updated, not yet normalised q
-        (the author's code); otherwise H of the prior (:func:`estimators._kernels.joseph_update`)."""
-        kern = self.kern_
-        hx, H = kern.thesis_measurement(x, v_o)
-        if self.propagation == "author":
-            S = H @ P @ H.T + R
-            K = np.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S and P symmetric)
-            y = v_b - hx
-            xn = x + K @ y
-            _, H2 = kern.thesis_measurement(xn, v_o)
-            M = np.eye(7) - K @ H2
-            Pn = M @ P @ M.T + K @ R @ K.T
-            Pn = 0.5 * (Pn + Pn.T)
-        else:
-            xn, Pn, y, S, _ = kern.joseph_update(x, P, v_b, H, hx, R)
-        xn = xn.copy()
-        xn[:4] = xn[:4] / math.sqrt(float(xn[:4] @ xn[:4]))
-        return xn, Pn, y, S, hx
+        (the author's code); otherwise H of the prior (:func:`estimators._kernels.thesis_update`). The NIS
+        normalises ``v_b`` (the author's path keeps raw vectors in its update)."""
+        xn, Pn, y, S, _, nis = self.kern_.thesis_update(x, P, v_b, v_o, self._r_var(sigma),
+                                                        self.propagation == "author", False)
+        return xn, Pn, y, S, nis
 
     def _step_options(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
         """The step under non-default options (see :data:`AUTHOR_OPTIONS` and docs/estimators.md)."""
@@ -355,7 +316,7 @@ class ThesisEKF(EstimatorBase):
             raise ValueError("ctrl.magnetic_torque_b: must be finite")
         used, rejected = usable_directions(meas)
         if not self.normalise_measurements:  # the author's code compares the raw (non-unit) noisy vector
-            used = [(n, np.asarray(meas.vectors_b[n], dtype=float), v_o, s) for n, _v, v_o, s in used]
+            used = [(n, _vec3(meas.vectors_b[n]), v_o, s) for n, _v, v_o, s in used]
         x, P = kf.x.copy(), kf.P.copy()
         first = self.first_
         self.first_ = False
@@ -364,10 +325,7 @@ class ThesisEKF(EstimatorBase):
             # the author's step 1: every valid sensor propagates dt from the current state, updates chain
             for name, v_b, v_o, sigma in used:
                 x_prior, P_prior = self._propagate(x, P, dt, ctrl)
-                R = self._r(sigma)
-                x, P, y, S_s, hx = self._update(x_prior, P_prior, v_b, v_o, R)
-                innovations[name], S[name] = y, S_s
-                nis[name] = _nis(kern, v_b, S_s, hx)
+                x, P, innovations[name], S[name], nis[name] = self._update(x_prior, P_prior, v_b, v_o, sigma)
         else:
             if dt > 0.0:
                 x_prior, P_prior = self._propagate(x, P, dt, ctrl)
@@ -375,11 +333,8 @@ class ThesisEKF(EstimatorBase):
                 x_prior, P_prior = x, P
             x, P = x_prior, P_prior
             for name, v_b, v_o, sigma in used:
-                R = self._r(sigma)
                 base_x, base_P = (x_prior, P_prior) if self.updates == "last-valid" else (x, P)
-                x, P, y, S_s, hx = self._update(base_x, base_P, v_b, v_o, R)
-                innovations[name], S[name] = y, S_s
-                nis[name] = _nis(kern, v_b, S_s, hx)
+                x, P, innovations[name], S[name], nis[name] = self._update(base_x, base_P, v_b, v_o, sigma)
         if not math.isfinite(float(x.sum()) + float(P.trace())):
             raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
         kf.x, kf.P = x, P
@@ -398,86 +353,32 @@ class ThesisEKF(EstimatorBase):
 def author_propagate(q: np.ndarray, w: np.ndarray, h: np.ndarray, dt: float, J: np.ndarray, Jinv: np.ndarray,
                      N_w: np.ndarray, N_m: np.ndarray, omega_o: float, substeps: int, h_max: float,
                      rate_max: float, true_rk4: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The model update of the thesis author's code (SCENARIO.md, "The author's EKF as its code runs").
+    """The model update of the thesis author's code: :func:`estimators._kernels.author_propagate` (its
+    docstring gives the steps; SCENARIO.md, "The author's EKF as its code runs").
 
-    1. q by ``substeps`` RK4 steps of ``q̇ = ½ Ω(ω_bo) q`` holding ``ω_bo = ω − A(q)[0, −ω_o, 0]`` of the
-       previous posterior, then normalised (no sign flip): ``q⁻``.
-    2. gravity gradient once from ``q⁻``, ``N_gg = 3ω_o² z × (J z)``, ``z = A(q⁻)[:, 2]`` (third column).
-    3. per substep ``hs``: ``F₀ = J⁻¹(N_m − N_w − ω × (Jω + h) + N_gg)`` evaluated once, ``k₁ = hs F₀``,
-       ``k₂ = hs (F₀ + k₁/2)``, ``k₃ = hs (F₀ + k₂/2)``, ``k₄ = hs (F₀ + k₃)``, ``ω += (k₁ + 2k₂ + 2k₃ + k₄)/6``
-       (Algorithm 4.2 as printed: each k is added to the fixed derivative, so this is a first-order step with
-       the weight 1 + 1/2·… of a Taylor series, not RK4); then ``h += N_w hs`` clipped to ``±h_max``.
-    4. ω clipped to ``±rate_max``.
-
-    ``true_rk4``: step 3 by true RK4 instead (the derivative at each stage's ω and ``h(t) = h + N_w t``; the
-    ablation's switch, docs/results.md).
-
-    Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m). Returns
-    ``(q⁻, ω⁻, h⁻)``.
+    Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m); ``J``, ``Jinv``
+    (3, 3) kg·m². Returns ``(q⁻, ω⁻, h⁻)``.
     """
-    hs = dt / substeps
-    w_bo = w - _kernels.orbit_rate_b(_kernels._dcm(np.ascontiguousarray(q)), omega_o)
-    Om = _omega4(w_bo)
-    qn = np.array(q, dtype=float)
-    for _ in range(substeps):
-        a1 = 0.5 * (Om @ qn)
-        a2 = 0.5 * (Om @ (qn + 0.5 * hs * a1))
-        a3 = 0.5 * (Om @ (qn + 0.5 * hs * a2))
-        a4 = 0.5 * (Om @ (qn + hs * a3))
-        qn = qn + hs / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-    qn = qn / math.sqrt(float(qn @ qn))
-    z = _kernels._dcm(qn)[:, 2].copy()
-    N_gg = _kernels.gravity_gradient(z, J, omega_o)
-    tau = [float(N_m[i] - N_w[i] + N_gg[i]) for i in range(3)]
-    Jl = J.tolist()
-    Jil = Jinv.tolist()
-    nw = [float(N_w[i]) for i in range(3)]
-
-    def wdot(x: list[float], hx: list[float]) -> list[float]:
-        # J⁻¹(τ − ω × (Jω + h)), plain floats (np.cross on 3-vectors costs ~25 µs, DESIGN.md)
-        H = [Jl[i][0] * x[0] + Jl[i][1] * x[1] + Jl[i][2] * x[2] + hx[i] for i in range(3)]
-        r = (tau[0] - (x[1] * H[2] - x[2] * H[1]), tau[1] - (x[2] * H[0] - x[0] * H[2]),
-             tau[2] - (x[0] * H[1] - x[1] * H[0]))
-        return [Jil[i][0] * r[0] + Jil[i][1] * r[1] + Jil[i][2] * r[2] for i in range(3)]
-
-    wl = [float(v) for v in w]
-    hl = [float(v) for v in h]
-    for _ in range(substeps):
-        if true_rk4:
-            hm = [hl[i] + 0.5 * hs * nw[i] for i in range(3)]
-            he = [hl[i] + hs * nw[i] for i in range(3)]
-            a1 = wdot(wl, hl)
-            a2 = wdot([wl[i] + 0.5 * hs * a1[i] for i in range(3)], hm)
-            a3 = wdot([wl[i] + 0.5 * hs * a2[i] for i in range(3)], hm)
-            a4 = wdot([wl[i] + hs * a3[i] for i in range(3)], he)
-            wl = [wl[i] + hs / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i]) for i in range(3)]
-        else:
-            F0 = wdot(wl, hl)
-            new = []
-            for i in range(3):
-                k1 = hs * F0[i]
-                k2 = hs * (F0[i] + 0.5 * k1)
-                k3 = hs * (F0[i] + 0.5 * k2)
-                k4 = hs * (F0[i] + k3)
-                new.append(wl[i] + (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0)
-            wl = new
-        hl = [min(max(hl[i] + nw[i] * hs, -h_max), h_max) for i in range(3)]
-    wn = np.array(wl)
-    hn = np.array(hl)
-    return qn, np.clip(wn, -rate_max, rate_max), hn
-
-
-def _omega4(w: np.ndarray) -> np.ndarray:
-    """Ω(ω) (4, 4) of ``q̇ = ½ Ω(ω) q`` for scalar-last q (thesis Eq 4.5)."""
-    wx, wy, wz = w
-    return np.array([[0.0, wz, -wy, wx], [-wz, 0.0, wx, wy], [wy, -wx, 0.0, wz], [-wx, -wy, -wz, 0.0]])
+    return _kernels.author_propagate(_vec(q, 4), _vec3(w), _vec3(h), float(dt), _mat3(J), _mat3(Jinv),
+                                     _vec3(N_w), _vec3(N_m), float(omega_o), int(substeps), float(h_max),
+                                     float(rate_max), bool(true_rk4))
 
 
 def _finite_vec(v: Any) -> bool:
     return bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
 
 
-def _const(value: np.ndarray) -> Any:
-    """A filterpy-style callback (``HJacobian`` / ``Hx``) returning a value computed beforehand."""
-    return lambda _x, *_a: value
+def _vec(v: Any, n: int) -> np.ndarray:
+    a = np.ascontiguousarray(v, dtype=float)
+    if a.shape != (n,):
+        raise ValueError(f"expected a vector of shape ({n},), got {a.shape}")
+    return a
 
+
+def _vec3(v: Any) -> np.ndarray:
+    """A (3,) float64 C-contiguous array (the kernels' layout: no other numba specialisation is compiled)."""
+    return np.ascontiguousarray(v, dtype=float)
+
+
+def _mat3(m: Any) -> np.ndarray:
+    return np.ascontiguousarray(m, dtype=float)
