@@ -1584,3 +1584,22 @@ def thesis_update(x, P, v_b, v_o, r_var, author_h, unit_v):
     v = v_b.copy() if unit_v else _unit(v_b)
     nis = direction_nis(v, S, _unit(hx))
     return xn, Pn, y, S, K, nis
+
+
+@_jit
+def thesis_finite(x, P):
+    """The thesis EKF's divergence check: every entry of ``x`` and the trace of ``P`` finite."""
+    s = 0.0
+    for j in range(x.shape[0]):
+        s += x[j]
+    for j in range(P.shape[0]):
+        s += P[j, j]
+    return math.isfinite(s)
+
+
+@_jit
+def thesis_publish(x, P7):
+    """What a step of the thesis EKF publishes: ``(q (4,), ω (3,), P₆ (6, 6), finite)`` with ``P₆`` from
+    :func:`thesis_covariance_6` and ``finite`` of :func:`thesis_finite`."""
+    q = x[:4].copy()
+    return q, x[4:].copy(), thesis_covariance_6(q, P7), thesis_finite(x, P7)

@@ -117,12 +117,13 @@ class _JosephEKF(ExtendedKalmanFilter):
         ``R = r_var I₃``); q renormalised after it. Returns its NIS (the attributes as :meth:`update`)."""
         self.x, self.P, self.y, self.S, self.K, nis = self.kern.thesis_update(self.x, self.P, v_b, v_o, r_var,
                                                                               False, True)
-        self.z = v_b.copy()
+        # x and P are new arrays at every update and predict (never written in place): no copies needed
+        self.z = v_b
         self._log_likelihood = None
         self._likelihood = None
         self._mahalanobis = None
-        self.x_post = self.x.copy()
-        self.P_post = self.P.copy()
+        self.x_post = self.x
+        self.P_post = self.P
         return nis
 
 
@@ -260,15 +261,13 @@ class ThesisEKF(EstimatorBase):
             nis[name] = kf.update_direction(v_b, v_o, self._r_var(sigma))
             innovations[name] = kf.y
             S[name] = kf.S
-        x, P = kf.x, kf.P
-        if not math.isfinite(float(x.sum()) + float(P.trace())):
+        q, w, P6, finite = kern.thesis_publish(kf.x, kf.P)
+        if not finite:
             raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
         self.t_ = meas.t_s
         self.B_o_ = np.array(meas.mag_ref_o_T, dtype=float)
         self.omega_o_ = float(meas.omega_o_rad_s)
-        q = x[:4].copy()
-        return Estimate(q, x[4:].copy(), kern.thesis_covariance_6(q, P), innovations, S, nis, {},
-                        {"rejected": tuple(rejected), "P7": P.copy()})
+        return Estimate(q, w, P6, innovations, S, nis, {}, {"rejected": tuple(rejected), "P7": kf.P})
 
     # ------------------------------------------------------------------------ the author-behaviour options
     def _r_var(self, sigma: float) -> float:
@@ -335,7 +334,7 @@ class ThesisEKF(EstimatorBase):
             for name, v_b, v_o, sigma in used:
                 base_x, base_P = (x_prior, P_prior) if self.updates == "last-valid" else (x, P)
                 x, P, innovations[name], S[name], nis[name] = self._update(base_x, base_P, v_b, v_o, sigma)
-        if not math.isfinite(float(x.sum()) + float(P.trace())):
+        if not kern.thesis_finite(x, P):
             raise FloatingPointError(f"ThesisEKF: non-finite state after step {k} (diverged or bad input)")
         kf.x, kf.P = x, P
         kf.x_prior, kf.P_prior = x_prior.copy(), P_prior.copy()
