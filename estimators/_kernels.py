@@ -1341,28 +1341,6 @@ def omega4(w):
 
 
 @_jit
-def joseph_covariance(P, K, H, R):
-    """``(I − KH) P (I − KH)ᵀ + K R Kᵀ`` (n, n), symmetrised (thesis Eq 4.11, Joseph form)."""
-    n = P.shape[0]
-    m = H.shape[0]
-    M = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            t = 1.0 if i == j else 0.0
-            for k in range(m):
-                t -= K[i, k] * H[k, j]
-            M[i, j] = t
-    KR = _mm(K, R)
-    Pn = _mmT(_mm(M, P), M)
-    KRK = _mmT(KR, K)
-    for i in range(n):
-        for j in range(n):
-            Pn[i, j] += KRK[i, j]
-    _symmetrize(Pn)
-    return Pn
-
-
-@_jit
 def thesis_map_in(q, P6, norm_var):
     """The thesis EKF's ``[δq, δω]`` covariance (7, 7) of a ``[δθ, δω]`` one ``P6`` (6, 6):
     ``T' P₆ T'ᵀ + norm_var q̂ q̂ᵀ`` (symmetrised), ``T' = blockdiag(½ Ξ(q̂), I₃)`` from ``δq = ½ Ξ(q̂) δθ``;
@@ -1425,36 +1403,20 @@ def author_propagate(q, w, h, dt, J, Jinv, N_w, N_m, omega_o, substeps, h_max, r
     ablation's switch, docs/results.md).
 
     Shapes: ``q`` (4,) scalar last, ``w``, ``h``, ``N_w``, ``N_m`` (3,) body (rad/s, N·m·s, N·m); ``dt`` (s).
-    Returns ``(q⁻ (4,), ω⁻ (3,), h⁻ (3,))``.
+    Returns ``(q⁻ (4,), ω⁻ (3,), h⁻ (3,))``. The products are numpy's (BLAS, in numba too) in the order of the
+    author's code as first transcribed here, so that the outputs are those of that transcription bit for bit:
+    the author's covariance recursion amplifies round-off by ~1e4 while P is large (the first ~100 s).
     """
     hs = dt / substeps
-    c = orbit_rate_b(_dcm(q), omega_o)
-    w_bo = np.empty(3)
-    for j in range(3):
-        w_bo[j] = w[j] - c[j]
-    Om = omega4(w_bo)
+    Om = omega4(w - orbit_rate_b(_dcm(q), omega_o))
     qn = q.copy()
-    t = np.empty(4)
     for _ in range(substeps):
-        a1 = _mv(Om, qn)
-        for j in range(4):
-            a1[j] *= 0.5
-            t[j] = qn[j] + 0.5 * hs * a1[j]
-        a2 = _mv(Om, t)
-        for j in range(4):
-            a2[j] *= 0.5
-            t[j] = qn[j] + 0.5 * hs * a2[j]
-        a3 = _mv(Om, t)
-        for j in range(4):
-            a3[j] *= 0.5
-            t[j] = qn[j] + hs * a3[j]
-        a4 = _mv(Om, t)
-        for j in range(4):
-            a4[j] *= 0.5
-            qn[j] = qn[j] + hs / 6.0 * (a1[j] + 2.0 * a2[j] + 2.0 * a3[j] + a4[j])
-    nq = math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
-    for j in range(4):
-        qn[j] = qn[j] / nq
+        a1 = 0.5 * (Om @ qn)
+        a2 = 0.5 * (Om @ (qn + 0.5 * hs * a1))
+        a3 = 0.5 * (Om @ (qn + 0.5 * hs * a2))
+        a4 = 0.5 * (Om @ (qn + hs * a3))
+        qn = qn + hs / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    qn = _unit_blas(qn)
     A1 = _dcm(qn)
     z = np.empty(3)
     for j in range(3):
@@ -1535,17 +1497,13 @@ def thesis_model(x, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_m, tau_giv
                                  I3, I3)
         h1 = h_a.copy()
     else:
-        tau = tau_m if tau_given else _cross(dipole_b, _mv(_dcm(q), B_o))
+        tau = tau_m if tau_given else _cross(dipole_b, _dcm(q) @ B_o)
         q1, w1, h1 = author_propagate(q, w, h_a, dt, J, Jinv, N_w, tau, omega_o, substeps,
                                       prm[THESIS_P_H_MAX], prm[THESIS_P_RATE_MAX], iprm[THESIS_I_TRUE_RK4] != 0)
         F7 = thesis_F(q1, w1, h1, dipole_b, B_o, omega_o, J, Jinv)
     Phi = taylor_phi(F7, dt)
     if iprm[THESIS_I_PHI3] != 0:  # the author's code: + Ts³F³/3 (a third, not a sixth)
-        F3 = _mm(_mm(F7, F7), F7)
-        c3 = math.pow(dt, 3.0) / 3.0
-        for i in range(7):
-            for j in range(7):
-                Phi[i, j] += F3[i, j] * c3
+        Phi = Phi + (F7 @ F7 @ F7) * (math.pow(dt, 3.0) / 3.0)
     if iprm[THESIS_I_MATCHED] != 0:
         Qd = thesis_matched_q(q, w, F7, dt, Jinv, prm[THESIS_P_TORQUE_PSD], prm[THESIS_P_TACH_SIGMA],
                               prm[THESIS_P_NORM_VAR])
@@ -1560,30 +1518,55 @@ def thesis_model(x, dt, J, Jinv, dipole_b, B_o, N_w, h0, omega_o, tau_m, tau_giv
 
 
 @_jit
-def thesis_update(x, P, v_b, v_o, r_var, author_h, unit_v):
+def _unit_blas(v):
+    """``v / sqrt(v·v)`` with the dot product of BLAS (numpy's ``v @ v``; numba calls the same BLAS routine)."""
+    return v / math.sqrt(np.dot(v, v))
+
+
+@_jit
+def thesis_update(x, P, v_b, v_o, r_var, unit_v):
     """One direction update of the thesis EKF (Eq 4.8–4.11): ``(x⁺ (7,), P⁺ (7, 7), y (3,), S (3, 3), K (7, 3),
     NIS)``.
 
     ``h(x) = A(q) v_o``, ``H = [∂(A(q) v_o)/∂q, 0]`` (:func:`thesis_measurement`), ``R = r_var I₃``;
-    :func:`joseph_update` (``K = P Hᵀ S⁻¹`` by Cholesky), then ``q⁺`` renormalised (no sign flip). With
-    ``author_h`` the Joseph form uses ``H`` re-evaluated at the updated, not yet normalised ``q`` (the
-    author's code). NIS: :func:`direction_nis` of ``v_b`` (normalised first unless ``unit_v``) against
-    ``h(x)/|h(x)|`` (the update itself keeps the thesis's additive ``y = v_b − h(x)``).
+    :func:`joseph_update` (``K = P Hᵀ S⁻¹`` by Cholesky), then ``q⁺`` renormalised (no sign flip). NIS:
+    :func:`direction_nis` of ``v_b`` (normalised first unless ``unit_v``) against ``h(x)/|h(x)|`` (the update
+    itself keeps the thesis's additive ``y = v_b − h(x)``).
     """
     hx, H = thesis_measurement(x, v_o)
     R = np.zeros((3, 3))
     for i in range(3):
         R[i, i] = r_var
     xn, Pn, y, S, K = joseph_update(x, P, v_b, H, hx, R)
-    if author_h:
-        _, H2 = thesis_measurement(xn, v_o)
-        Pn = joseph_covariance(P, K, H2, R)
-    nq = math.sqrt(xn[0] * xn[0] + xn[1] * xn[1] + xn[2] * xn[2] + xn[3] * xn[3])
-    for j in range(4):
-        xn[j] = xn[j] / nq
-    v = v_b.copy() if unit_v else _unit(v_b)
-    nis = direction_nis(v, S, _unit(hx))
-    return xn, Pn, y, S, K, nis
+    xn[:4] = _unit_blas(xn[:4].copy())
+    v = v_b.copy() if unit_v else _unit_blas(v_b)
+    return xn, Pn, y, S, K, direction_nis(v, S, _unit_blas(hx))
+
+
+@_jit
+def author_update(x, P, v_b, v_o, r_var):
+    """One direction update as the thesis author's code makes it: ``(x⁺ (7,), P⁺ (7, 7), y (3,), S (3, 3), NIS)``.
+
+    ``S = H P Hᵀ + R``, ``K = P Hᵀ S⁻¹`` (LU solve), ``x⁺ = x + K y``; the Joseph form
+    ``(I − K H₂) P (I − K H₂)ᵀ + K R Kᵀ`` (symmetrised) with ``H₂`` re-evaluated at the updated, not yet
+    normalised ``x⁺``; then ``q⁺`` renormalised (no sign flip). ``R = r_var I₃``; ``v_b`` may be a raw
+    (non-unit) vector, normalised for the NIS only (:func:`direction_nis`). numpy's products and solve (BLAS and
+    LAPACK, in numba too) in the order of the first transcription, as :func:`author_propagate`.
+    """
+    hx, H = thesis_measurement(x, v_o)
+    R = np.zeros((3, 3))
+    for i in range(3):
+        R[i, i] = r_var
+    S = H @ P @ H.T + R
+    K = np.ascontiguousarray(np.linalg.solve(S, H @ P)).T  # P Hᵀ S⁻¹ (S and P symmetric)
+    y = v_b - hx
+    xn = x + K @ y
+    _, H2 = thesis_measurement(xn, v_o)
+    M = np.eye(7) - K @ H2
+    Pn = M @ P @ M.T + K @ R @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    xn[:4] = _unit_blas(xn[:4].copy())
+    return xn, Pn, y, S, direction_nis(_unit_blas(v_b), S, _unit_blas(hx))
 
 
 @_jit

@@ -116,7 +116,7 @@ class _JosephEKF(ExtendedKalmanFilter):
         """Update with one direction sensor (unit ``v_b`` measured in body, unit ``v_o`` reference in ORC,
         ``R = r_var I₃``); q renormalised after it. Returns its NIS (the attributes as :meth:`update`)."""
         self.x, self.P, self.y, self.S, self.K, nis = self.kern.thesis_update(self.x, self.P, v_b, v_o, r_var,
-                                                                              False, True)
+                                                                              True)
         # x and P are new arrays at every update and predict (never written in place): no copies needed
         self.z = v_b
         self._log_likelihood = None
@@ -292,11 +292,13 @@ class ThesisEKF(EstimatorBase):
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         """One direction update (Eq 4.9–4.11): ``(x⁺, P⁺, y, S, NIS)``; q renormalised without a sign flip.
 
-        Under ``propagation="author"`` the Joseph form uses H re-evaluated at the updated, not yet normalised q
-        (the author's code); otherwise H of the prior (:func:`estimators._kernels.thesis_update`). The NIS
-        normalises ``v_b`` (the author's path keeps raw vectors in its update)."""
-        xn, Pn, y, S, _, nis = self.kern_.thesis_update(x, P, v_b, v_o, self._r_var(sigma),
-                                                        self.propagation == "author", False)
+        Under ``propagation="author"`` the author's update (:func:`estimators._kernels.author_update`: the Joseph
+        form with H re-evaluated at the updated, not yet normalised q); otherwise the Joseph form with H of the
+        prior (:func:`estimators._kernels.thesis_update`). The NIS normalises ``v_b`` (the author's path keeps
+        raw vectors in its update)."""
+        if self.propagation == "author":
+            return self.kern_.author_update(x, P, v_b, v_o, self._r_var(sigma))
+        xn, Pn, y, S, _, nis = self.kern_.thesis_update(x, P, v_b, v_o, self._r_var(sigma), False)
         return xn, Pn, y, S, nis
 
     def _step_options(self, k: int, meas: Measurements, ctrl: Controls) -> Estimate:
