@@ -246,7 +246,7 @@ def test_robust_mekf_nominal_behaviour(thesis_runs):
 
 
 @pytest.mark.parametrize("name, overrides", [
-    ("mekf", {}), ("mekf-huber", {}), ("mekf-gm", {}), ("ekf-thesis", {}), ("ekf-matched", {}),
+    ("mekf", {}), ("mekf-huber", {}), ("mekf-gm", {}), ("ekf-thesis", {}), ("ekf-matched", {}), ("ekf-author", {}),
     ("mekf", {"model": "gyro"}), ("mekf-cauchy", {"model": "gyro"})])
 def test_pure_python_backend_gives_identical_results(name, overrides, gyro_star_telemetry):
     tel = gyro_star_telemetry

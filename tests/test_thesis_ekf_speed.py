@@ -204,4 +204,4 @@ def test_fused_direction_update_equals_filterpys_update_path():
     np.testing.assert_allclose(a.x, np.concatenate([b.x[:4] / np.linalg.norm(b.x[:4]), b.x[4:]]), rtol=0,
                                atol=4e-16)
     assert nis == pytest.approx(K.direction_nis(v_b, b.S, hx / np.linalg.norm(hx)), rel=1e-12)
-    assert nis > 1.0  # a 1° error against σ = 0.01: the NIS is large, not a trivial zero
+    assert nis > 0.1  # a ~2° error against the prior's ~1.8° σ: a NIS of order 1, not a trivial zero
