@@ -34,6 +34,13 @@ Tunings (``tuning``):
 Published covariance: the common 6×6 of ``[δθ, δω]`` (body-frame small angle, ``q_true = δq(δθ) ⊗ q̂``)
 ``P₆ = T P₇ Tᵀ``, ``T = blockdiag(2 Ξ(q̂)ᵀ, I₃)``, from ``δθ ≈ 2 Ξ(q̂)ᵀ δq`` (the vector part of
 ``δq ⊗ q̂⁻¹``; :func:`covariance_map`).
+
+Where the arithmetic runs: filterpy's ``predict`` forms ``P⁻ = Φ P Φᵀ + Q``; the model functions it is given
+are numba kernels of :mod:`estimators._kernels`, one call each per step — :func:`~estimators._kernels.thesis_model`
+(the mean, Φ and Q; under ``propagation="author"`` with :func:`~estimators._kernels.author_propagate`),
+:func:`~estimators._kernels.thesis_update` / :func:`~estimators._kernels.author_update` (one direction update with
+h, H, the renormalisation and the NIS) and :func:`~estimators._kernels.thesis_publish` (q, ω, P₆, the divergence
+check). The outputs are bit for bit those of the former numpy implementation (tests/test_thesis_ekf_speed.py).
 """
 
 from __future__ import annotations
