@@ -1021,3 +1021,101 @@ def backend(name: str) -> ModuleType:
     if _PURE_MODULE is None:
         _PURE_MODULE = _ek.exec_without_numba(__name__, __file__)
     return _PURE_MODULE
+
+
+# --------------------------------------------------------------------------------- GNC: one call per pass
+@_jit
+def gnc_step_weights(Pinv, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2, surrogate, mu_step, max_iter,
+                     w_tol):
+    """GNC weights of one step's measurements on the newest state (:func:`gnc_solve` on the problem assembled
+    here, one compiled call for ``FactorGraphEstimator._gnc_step``).
+
+    Parameters
+    ----------
+    Pinv : ndarray (3, 3)
+        Inverse of the predicted attitude covariance ``P⁻_θθ`` (rad⁻²); symmetrised here, ``½(P⁻¹ + P⁻ᵀ)``.
+    Y_dir, H_dir : ndarray (≥ 2n,), (≥ 2n, 3)
+        Tangent-plane innovations and their Jacobians of the ``n`` direction rows, two rows per sensor
+        (:func:`predicted_innovations`).
+    sig : ndarray (≥ n,)
+        σ of each direction sensor (rad).
+    n : int
+        Number of direction sensors.
+    star : bool
+        Whether the star tracker's row group (3 rows, ``y = y_star``, ``H = I``) follows.
+    y_star : ndarray (3,)
+        Star-tracker innovation (rad; not read without ``star``).
+    star_sig2 : float
+        σ² of the star tracker (rad²).
+    gamma2 : float
+        Squared per-dof threshold γ²; a group of ``m`` dof has ``c̄² = γ² m``.
+    surrogate, mu_step, max_iter, w_tol
+        As :func:`gnc_solve`.
+
+    Returns
+    -------
+    ndarray (n + star,)
+        The weights, direction sensors first.
+    """
+    n_grp = n + (1 if star else 0)
+    rows = 2 * n + (3 if star else 0)
+    Y = np.empty(rows)
+    H = np.zeros((rows, 3))
+    grp = np.empty(rows, dtype=np.int64)
+    sig2 = np.empty(n_grp)
+    cbar2 = np.empty(n_grp)
+    for i in range(2 * n):
+        Y[i] = Y_dir[i]
+        H[i, 0] = H_dir[i, 0]
+        H[i, 1] = H_dir[i, 1]
+        H[i, 2] = H_dir[i, 2]
+        grp[i] = i // 2
+    for g in range(n):
+        sig2[g] = sig[g] * sig[g]
+        cbar2[g] = gamma2 * 2.0
+    if star:
+        for j in range(3):
+            Y[2 * n + j] = y_star[j]
+            H[2 * n + j, j] = 1.0
+            grp[2 * n + j] = n
+        sig2[n] = star_sig2
+        cbar2[n] = gamma2 * 3.0
+    w, _, _ = gnc_solve(0.5 * (Pinv + Pinv.T), Y, H, grp, sig2, cbar2, rows, n_grp, surrogate, mu_step, max_iter,
+                        w_tol)
+    return w
+
+
+@_jit
+def gnc_window_weights(R_lin, k_win, n_win, delta, row_k, dof, vb, vo, Rm, sig, w, head, tail, gamma2, surrogate,
+                       tol, R_win, r, w_new):
+    """The GNC window pass in one call: the smoothed attitude of every window state from iSAM2's linearisation
+    point and delta, ``R = R_lin Exp(δ)`` (GTSAM's ``Rot3`` retraction, what ``calculateEstimate`` returns, with
+    :func:`so3_exp`), then :func:`residual_norms` and :func:`gnc_reweight` of rows ``head … tail−1``.
+
+    Parameters
+    ----------
+    R_lin : ndarray (≥ n_win, 3, 3)
+        Linearisation point ``R_ob`` of each window state, oldest first.
+    k_win : ndarray (≥ n_win,) of int
+        Step index of each window state (increasing).
+    delta : ndarray (3 n_win,)
+        iSAM2's attitude delta of each window state (rad, right perturbation), in the same order.
+    row_k, dof, vb, vo, Rm, sig, w
+        The rows (as :func:`residual_norms` and :func:`gnc_reweight`).
+    gamma2, surrogate, tol
+        As :func:`gnc_reweight`.
+    R_win : ndarray (≥ n_win, 3, 3)
+        Written: the smoothed ``R_ob`` of each state.
+    r, w_new : ndarray (m,)
+        Written in rows ``head … tail−1``: residual norms and final-cost weights.
+
+    Returns
+    -------
+    int
+        Number of rows whose weight moved by more than ``tol``.
+    """
+    for i in range(n_win):
+        E = so3_exp(delta[3 * i:3 * i + 3].copy())
+        R_win[i] = _mm(R_lin[i], E)
+    residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, r)
+    return gnc_reweight(r, dof, w, head, tail, gamma2, surrogate, tol, w_new)

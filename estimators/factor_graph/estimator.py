@@ -1044,30 +1044,15 @@ class FactorGraphEstimator(EstimatorBase):
     # ------------------------------------------------------------------------------------------ GNC
     def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
                   star_innov: np.ndarray | None) -> np.ndarray:
-        """GNC weights of the step's measurements on the newest state (see the module docstring)."""
-        n_grp = n + (1 if star else 0)
-        if n_grp == 0:
+        """GNC weights of the step's measurements on the newest state (see the module docstring): the problem
+        assembled and solved in one compiled call (:func:`~estimators.factor_graph._kernels.gnc_step_weights`),
+        ``P⁻_θθ`` inverted by NumPy as before (LAPACK's round-off, so the weights do not move by a bit)."""
+        if n + (1 if star else 0) == 0:
             return np.ones(0)
-        rows = 2 * n + (3 if star else 0)
-        Y = np.empty(rows)
-        H = np.zeros((rows, 3))
-        Y[:2 * n] = self.Y_[:2 * n]
-        H[:2 * n] = self.H_[:2 * n]
-        grp = np.repeat(np.arange(n, dtype=np.int64), 2)
-        sig2 = np.empty(n_grp)
-        sig2[:n] = self.sig_[:n] ** 2
-        dof = np.full(n_grp, 2.0)
-        if star:
-            Y[2 * n:] = star_innov
-            H[2 * n:] = np.eye(3)
-            grp = np.concatenate([grp, np.full(3, n, dtype=np.int64)])
-            sig2[n] = star_sigma**2
-            dof[n] = 3.0
-        cbar2 = self.gamma_**2 * dof
-        Pinv = np.linalg.inv(P_pred[:3, :3])
-        w, _, _ = _fk.gnc_solve(0.5 * (Pinv + Pinv.T), Y, H, grp, sig2, cbar2, rows, n_grp, self.surrogate_,
-                                float(self.gnc_mu_step), self.gnc_max_iter, float(self.gnc_weight_tol))
-        return w
+        return _fk.gnc_step_weights(np.linalg.inv(P_pred[:3, :3]), self.Y_, self.H_, self.sig_, n, star,
+                                    star_innov if star else _ZERO3, star_sigma**2 if star else 0.0,
+                                    self.gamma_**2, self.surrogate_, float(self.gnc_mu_step), self.gnc_max_iter,
+                                    float(self.gnc_weight_tol))
 
     def _gnc_window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int], list[int]]:
         """Re-weight every measurement factor of the window at the smoothed estimate with the final GNC cost
