@@ -102,6 +102,8 @@ _NO_MARGINALISATION_S = 1e12
 _ZERO3 = np.zeros(3)  # MagFactor1's bias: none
 # Tests set this to compare every cached first linearisation of a process factor with a fresh evaluation.
 _CHECK_CACHED_LINEARISATION = False
+# Tests set this to compare the GNC window pass's carried linearisation point and smoothed attitudes with iSAM2's.
+_CHECK_GNC_WINDOW = False
 
 
 def _check_cached(evaluate: Any, v: gtsam.Values, e: np.ndarray, H: np.ndarray) -> None:
@@ -565,8 +567,12 @@ class FactorGraphEstimator(EstimatorBase):
             sm.marginalizeLeaves(keys)
             rows.drop_before(self.window_[0].k)
         if self.gnc_:
+            if self.exact_next_:  # the update may have relinearised: the carried linearisation point is stale
+                self.gnc_stale_ = True
             regraph, remove, changed = self._gnc_window()
             if remove or changed:
+                if sm.getDelta().norm() >= float(self.relinearize_threshold):  # this update may relinearise
+                    self.gnc_stale_ = True
                 result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
                 for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
                     rows.slot[i] = slot
@@ -1057,23 +1063,24 @@ class FactorGraphEstimator(EstimatorBase):
     def _gnc_window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int], list[int]]:
         """Re-weight every measurement factor of the window at the smoothed estimate with the final GNC cost
         (μ = 1): returns the factors whose weight moved by more than ``gnc_weight_tol`` re-made with the new
-        weight, the slots of the factors they replace, and their rows (all go into the next iSAM2 update)."""
+        weight, the slots of the factors they replace, and their rows (all go into the next iSAM2 update).
+
+        The smoothed attitudes are iSAM2's linearisation point (kept here, :meth:`_gnc_theta`) retracted by its
+        delta (one ``getDelta`` read), with the residual norms and the weights in the same compiled call
+        (:func:`~estimators.factor_graph._kernels.gnc_window_weights`) instead of one ``calculateEstimateRot3``
+        per state."""
         rows = self.rows_
         graph = gtsam.NonlinearFactorGraph()
         if rows.tail == rows.head:
             return graph, [], []
-        nw = len(self.window_)
-        if self.Rwin_.shape[0] < nw:
-            self.Rwin_ = np.zeros((2 * nw, 3, 3))
-            self.kwin_ = np.zeros(2 * nw, dtype=np.int64)
-        sm = self.smoother_
-        for i, st in enumerate(self.window_):
-            self.Rwin_[i] = sm.calculateEstimateRot3(st.kx).matrix()
-            self.kwin_[i] = st.k
-        _fk.residual_norms(self.Rwin_, self.kwin_, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig,
-                           rows.head, rows.tail, rows.r)
-        n_changed = _fk.gnc_reweight(rows.r, rows.dof, rows.w, rows.head, rows.tail, self.gamma_**2,
-                                     self.surrogate_, float(self.gnc_weight_tol), rows.w_new)
+        nw = self._gnc_theta()
+        delta = self.smoother_.getDelta().vector(self.gnc_keys_)
+        n_changed = _fk.gnc_window_weights(self.gnc_R_, self.gnc_k_, nw, delta, rows.k, rows.dof, rows.vb, rows.vo,
+                                           rows.Rm, rows.sig, rows.w, rows.head, rows.tail, self.gamma_**2,
+                                           self.surrogate_, float(self.gnc_weight_tol), self.Rwin_, rows.r,
+                                           rows.w_new)
+        if _CHECK_GNC_WINDOW:
+            self._gnc_check_window(nw)
         if n_changed == 0:
             return graph, [], []
         remove: list[int] = []
@@ -1091,6 +1098,66 @@ class FactorGraphEstimator(EstimatorBase):
                 graph.add(self._row_factor(i, _symbol("x", int(rows.k[i]))))
                 changed.append(i)
         return graph, remove, changed
+
+    def _gnc_theta(self) -> int:
+        """iSAM2's linearisation point ``R_ob`` of every window state in ``gnc_R_`` (oldest first, step indices in
+        ``gnc_k_``, attitude keys in ``gnc_keys_``), carried from step to step: a state enters with the value it
+        was inserted with (``lin_R_``; iSAM2 does not relinearise a variable in the update that adds it) and
+        leaves with the window; after an update that may have relinearised (``gnc_stale_``: the delta had
+        reached ``relinearize_threshold``, see :meth:`_update_isam2`) every state is read back from
+        ``getLinearizationPoint``. Returns the number of window states."""
+        win = self.window_
+        nw = len(win)
+        if getattr(self, "gnc_sm_", None) is not self.smoother_ or self.gnc_R_.shape[0] < nw:
+            cap = max(64, 2 * nw)
+            self.gnc_sm_ = self.smoother_  # a reset() makes a new smoother: start again
+            self.gnc_R_ = np.zeros((cap, 3, 3))
+            self.gnc_k_ = np.zeros(cap, dtype=np.int64)
+            self.gnc_keys_: list[int] = []
+            self.gnc_stale_ = True
+            if self.Rwin_.shape[0] < cap:
+                self.Rwin_ = np.zeros((cap, 3, 3))
+        keys = self.gnc_keys_
+        if not self.gnc_stale_:
+            m = len(keys)
+            j = 0
+            k0 = win[0].k
+            while j < m and self.gnc_k_[j] < k0:
+                j += 1
+            if j:  # states that left the window
+                m -= j
+                self.gnc_R_[:m] = self.gnc_R_[j:j + m]
+                self.gnc_k_[:m] = self.gnc_k_[j:j + m]
+                del keys[:j]
+            newest = win[-1]
+            if m == nw - 1 and (m == 0 or self.gnc_k_[m - 1] < newest.k):
+                self.gnc_R_[m] = self.lin_R_
+                self.gnc_k_[m] = newest.k
+                keys.append(newest.kx)
+                m += 1
+            self.gnc_stale_ = m != nw or self.gnc_k_[0] != k0 or self.gnc_k_[m - 1] != newest.k
+        if self.gnc_stale_:
+            theta = self.smoother_.getLinearizationPoint()
+            keys.clear()
+            for i, st in enumerate(win):
+                self.gnc_R_[i] = theta.atRot3(st.kx).matrix()
+                self.gnc_k_[i] = st.k
+                keys.append(st.kx)
+            self.gnc_stale_ = False
+        return nw
+
+    def _gnc_check_window(self, nw: int) -> None:
+        """``AssertionError`` unless the carried linearisation point equals iSAM2's bit for bit and the smoothed
+        attitudes of :meth:`_gnc_window` equal ``calculateEstimateRot3`` to round-off (1e-14: two evaluations of
+        ``R_lin Exp(δ)`` with |δ| ≪ 1; the residual norms then agree to ~1e-14 σ⁻¹·σ)."""
+        sm = self.smoother_
+        theta = sm.getLinearizationPoint()
+        for i, st in enumerate(self.window_):
+            assert self.gnc_k_[i] == st.k and self.gnc_keys_[i] == st.kx, (i, st.k)
+            assert np.array_equal(self.gnc_R_[i], theta.atRot3(st.kx).matrix()), ("theta", st.k)
+            err = np.abs(self.Rwin_[i] - sm.calculateEstimateRot3(st.kx).matrix()).max()
+            assert err < 1e-14, ("estimate", st.k, err)
+        assert nw == len(self.window_)
 
     def _smoothed(self, old: _State) -> tuple[int, np.ndarray, np.ndarray, np.ndarray | None]:
         """``(k, q_bo, ω_bi_b, P or None)`` of a state about to be marginalised (its last estimate)."""
