@@ -1025,15 +1025,16 @@ def backend(name: str) -> ModuleType:
 
 # --------------------------------------------------------------------------------- GNC: one call per pass
 @_jit
-def gnc_step_weights(Pinv, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2, surrogate, mu_step, max_iter,
+def gnc_step_weights(P, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2, surrogate, mu_step, max_iter,
                      w_tol):
     """GNC weights of one step's measurements on the newest state (:func:`gnc_solve` on the problem assembled
     here, one compiled call for ``FactorGraphEstimator._gnc_step``).
 
     Parameters
     ----------
-    Pinv : ndarray (3, 3)
-        Inverse of the predicted attitude covariance ``P⁻_θθ`` (rad⁻²); symmetrised here, ``½(P⁻¹ + P⁻ᵀ)``.
+    P : ndarray (≥ 3, ≥ 3)
+        Predicted covariance; its attitude block ``P⁻_θθ`` (rad²) is inverted here by :func:`chol_solve` and
+        symmetrised, ``½(P⁻¹ + P⁻ᵀ)``.
     Y_dir, H_dir : ndarray (≥ 2n,), (≥ 2n, 3)
         Tangent-plane innovations and their Jacobians of the ``n`` direction rows, two rows per sensor
         (:func:`predicted_innovations`).
@@ -1054,9 +1055,20 @@ def gnc_step_weights(Pinv, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2
 
     Returns
     -------
-    ndarray (n + star,)
+    w : ndarray (n + star,)
         The weights, direction sensors first.
+    ok : bool
+        False if ``P⁻_θθ`` is not positive definite (then ``w`` is not computed).
     """
+    Ptt = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Ptt[i, j] = P[i, j]
+    Pinv = chol_solve(Ptt, np.eye(3))
+    for i in range(3):
+        for j in range(3):
+            if not math.isfinite(Pinv[i, j]):
+                return np.ones(0), False
     n_grp = n + (1 if star else 0)
     rows = 2 * n + (3 if star else 0)
     Y = np.empty(rows)
@@ -1082,7 +1094,7 @@ def gnc_step_weights(Pinv, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2
         cbar2[n] = gamma2 * 3.0
     w, _, _ = gnc_solve(0.5 * (Pinv + Pinv.T), Y, H, grp, sig2, cbar2, rows, n_grp, surrogate, mu_step, max_iter,
                         w_tol)
-    return w
+    return w, True
 
 
 @_jit

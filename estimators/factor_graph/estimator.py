@@ -1051,14 +1051,17 @@ class FactorGraphEstimator(EstimatorBase):
     def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
                   star_innov: np.ndarray | None) -> np.ndarray:
         """GNC weights of the step's measurements on the newest state (see the module docstring): the problem
-        assembled and solved in one compiled call (:func:`~estimators.factor_graph._kernels.gnc_step_weights`),
-        ``P⁻_θθ`` inverted by NumPy as before (LAPACK's round-off, so the weights do not move by a bit)."""
+        assembled and solved in one compiled call (:func:`~estimators.factor_graph._kernels.gnc_step_weights`)."""
         if n + (1 if star else 0) == 0:
             return np.ones(0)
-        return _fk.gnc_step_weights(np.linalg.inv(P_pred[:3, :3]), self.Y_, self.H_, self.sig_, n, star,
-                                    star_innov if star else _ZERO3, star_sigma**2 if star else 0.0,
-                                    self.gamma_**2, self.surrogate_, float(self.gnc_mu_step), self.gnc_max_iter,
-                                    float(self.gnc_weight_tol))
+        w, ok = _fk.gnc_step_weights(P_pred, self.Y_, self.H_, self.sig_, n, star,
+                                     star_innov if star else _ZERO3, star_sigma**2 if star else 0.0,
+                                     self.gamma_**2, self.surrogate_, float(self.gnc_mu_step), self.gnc_max_iter,
+                                     float(self.gnc_weight_tol))
+        if not ok:
+            raise ValueError("P (predicted attitude covariance): not positive definite, the GNC step cannot "
+                             "weigh the measurements")
+        return w
 
     def _gnc_window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int], list[int]]:
         """Re-weight every measurement factor of the window at the smoothed estimate with the final GNC cost
