@@ -1098,7 +1098,7 @@ def gnc_step_weights(P, Y_dir, H_dir, sig, n, star, y_star, star_sig2, gamma2, s
 
 
 @_jit
-def gnc_window_weights(R_lin, k_win, n_win, delta, row_k, dof, vb, vo, Rm, sig, w, head, tail, gamma2, surrogate,
+def gnc_window_weights(R_lin, k_lin, off, n_win, delta, row_k, dof, vb, vo, Rm, sig, w, head, tail, gamma2, surrogate,
                        tol, R_win, r, w_new):
     """The GNC window pass in one call: the smoothed attitude of every window state from iSAM2's linearisation
     point and delta, ``R = R_lin Exp(δ)`` (GTSAM's ``Rot3`` retraction, what ``calculateEstimate`` returns, with
@@ -1106,10 +1106,10 @@ def gnc_window_weights(R_lin, k_win, n_win, delta, row_k, dof, vb, vo, Rm, sig, 
 
     Parameters
     ----------
-    R_lin : ndarray (≥ n_win, 3, 3)
-        Linearisation point ``R_ob`` of each window state, oldest first.
-    k_win : ndarray (≥ n_win,) of int
-        Step index of each window state (increasing).
+    R_lin : ndarray (≥ off + n_win, 3, 3)
+        Linearisation point ``R_ob`` of each window state, oldest first, from index ``off``.
+    k_lin : ndarray (≥ off + n_win,) of int
+        Step index of each window state (increasing), from index ``off``.
     delta : ndarray (3 n_win,)
         iSAM2's attitude delta of each window state (rad, right perturbation), in the same order.
     row_k, dof, vb, vo, Rm, sig, w
@@ -1117,7 +1117,7 @@ def gnc_window_weights(R_lin, k_win, n_win, delta, row_k, dof, vb, vo, Rm, sig, 
     gamma2, surrogate, tol
         As :func:`gnc_reweight`.
     R_win : ndarray (≥ n_win, 3, 3)
-        Written: the smoothed ``R_ob`` of each state.
+        Written: the smoothed ``R_ob`` of each state (from index 0).
     r, w_new : ndarray (m,)
         Written in rows ``head … tail−1``: residual norms and final-cost weights.
 
@@ -1128,6 +1128,6 @@ def gnc_window_weights(R_lin, k_win, n_win, delta, row_k, dof, vb, vo, Rm, sig, 
     """
     for i in range(n_win):
         E = so3_exp(delta[3 * i:3 * i + 3].copy())
-        R_win[i] = _mm(R_lin[i], E)
-    residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, r)
+        R_win[i] = _mm(R_lin[off + i], E)
+    residual_norms(R_win, k_lin[off:off + n_win], row_k, dof, vb, vo, Rm, sig, head, tail, r)
     return gnc_reweight(r, dof, w, head, tail, gamma2, surrogate, tol, w_new)

@@ -1013,7 +1013,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dof == 2:
             return self._direction_factor(kx, rows.vb[i], rows.vo[i], s, float(rows.w[i]), cache)
         if self.gnc_:
-            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i]))
+            nm = self._gnc_noise(dof, s, float(rows.w[i]))
         else:
             nm = self._noise(s, dof) if cache else noise_model(s, dof, self.mest_[dof])
         return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
@@ -1025,7 +1025,7 @@ class FactorGraphEstimator(EstimatorBase):
         "Direction factor"), σ/√w with GNC weight ``w``; ``cache`` False: a new noise model (see
         :meth:`_row_factor`)."""
         if self.gnc_:
-            nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(w))
+            nm = self._gnc_noise(3, s, w)
         elif not cache:
             nm = direction_noise_model(s, self.mest_[2])
         else:
@@ -1048,6 +1048,19 @@ class FactorGraphEstimator(EstimatorBase):
                 for i in range(first_row, rows.tail)}
 
     # ------------------------------------------------------------------------------------------ GNC
+    def _gnc_noise(self, dof: int, s: float, w: float) -> Any:
+        """Isotropic noise model ``σ/√w`` (``dof`` rows) of a GNC measurement factor; the one of weight 1 (most
+        factors) is made once per ``(dof, σ)`` and shared (a model is immutable), fractional weights each get
+        their own."""
+        if w != 1.0:
+            return gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(w))
+        key = ("gnc", dof, s)
+        nm = self.noise_.get(key)
+        if nm is None:
+            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s)
+            self.noise_[key] = nm
+        return nm
+
     def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
                   star_innov: np.ndarray | None) -> np.ndarray:
         """GNC weights of the step's measurements on the newest state (see the module docstring): the problem
@@ -1078,7 +1091,8 @@ class FactorGraphEstimator(EstimatorBase):
             return graph, [], []
         nw = self._gnc_theta()
         delta = self.smoother_.getDelta().vector(self.gnc_keys_)
-        n_changed = _fk.gnc_window_weights(self.gnc_R_, self.gnc_k_, nw, delta, rows.k, rows.dof, rows.vb, rows.vo,
+        n_changed = _fk.gnc_window_weights(self.gnc_R_, self.gnc_k_, self.gnc_h_, nw, delta, rows.k, rows.dof,
+                                           rows.vb, rows.vo,
                                            rows.Rm, rows.sig, rows.w, rows.head, rows.tail, self.gamma_**2,
                                            self.surrogate_, float(self.gnc_weight_tol), self.Rwin_, rows.r,
                                            rows.w_new)
@@ -1103,49 +1117,60 @@ class FactorGraphEstimator(EstimatorBase):
         return graph, remove, changed
 
     def _gnc_theta(self) -> int:
-        """iSAM2's linearisation point ``R_ob`` of every window state in ``gnc_R_`` (oldest first, step indices in
-        ``gnc_k_``, attitude keys in ``gnc_keys_``), carried from step to step: a state enters with the value it
-        was inserted with (``lin_R_``; iSAM2 does not relinearise a variable in the update that adds it) and
-        leaves with the window; after an update that may have relinearised (``gnc_stale_``: the delta had
-        reached ``relinearize_threshold``, see :meth:`_update_isam2`) every state is read back from
-        ``getLinearizationPoint``. Returns the number of window states."""
+        """iSAM2's linearisation point ``R_ob`` of every window state, carried from step to step in
+        ``gnc_R_[gnc_h_:]`` (oldest first; step indices in ``gnc_k_`` and ``gnc_kl_``, attitude keys in
+        ``gnc_keys_``): a state enters with the value it was inserted with (``lin_R_``; iSAM2 does not relinearise a
+        variable in the update that adds it) and leaves with the window; after an update that may have
+        relinearised (``gnc_stale_``: the delta had reached ``relinearize_threshold``, see :meth:`_update_isam2`)
+        every state is read back from ``getLinearizationPoint``. Returns the number of window states."""
         win = self.window_
         nw = len(win)
-        if getattr(self, "gnc_sm_", None) is not self.smoother_ or self.gnc_R_.shape[0] < nw:
-            cap = max(64, 2 * nw)
+        if getattr(self, "gnc_sm_", None) is not self.smoother_ or self.gnc_R_.shape[0] < 2 * nw:
+            cap = max(64, 4 * nw)
             self.gnc_sm_ = self.smoother_  # a reset() makes a new smoother: start again
             self.gnc_R_ = np.zeros((cap, 3, 3))
             self.gnc_k_ = np.zeros(cap, dtype=np.int64)
+            self.gnc_h_ = 0
+            self.gnc_kl_: list[int] = []
             self.gnc_keys_: list[int] = []
             self.gnc_stale_ = True
             if self.Rwin_.shape[0] < cap:
                 self.Rwin_ = np.zeros((cap, 3, 3))
-        keys = self.gnc_keys_
+        kl = self.gnc_kl_
         if not self.gnc_stale_:
-            m = len(keys)
+            m = len(kl)
             j = 0
             k0 = win[0].k
-            while j < m and self.gnc_k_[j] < k0:
+            while j < m and kl[j] < k0:  # states that left the window
                 j += 1
-            if j:  # states that left the window
+            if j:
+                del kl[:j]
+                del self.gnc_keys_[:j]
+                self.gnc_h_ += j
                 m -= j
-                self.gnc_R_[:m] = self.gnc_R_[j:j + m]
-                self.gnc_k_[:m] = self.gnc_k_[j:j + m]
-                del keys[:j]
             newest = win[-1]
-            if m == nw - 1 and (m == 0 or self.gnc_k_[m - 1] < newest.k):
-                self.gnc_R_[m] = self.lin_R_
-                self.gnc_k_[m] = newest.k
-                keys.append(newest.kx)
+            if m == nw - 1 and (m == 0 or kl[-1] < newest.k):
+                h = self.gnc_h_
+                if h + m >= self.gnc_R_.shape[0]:  # back to the start of the buffer
+                    self.gnc_R_[:m] = self.gnc_R_[h:h + m]
+                    self.gnc_k_[:m] = self.gnc_k_[h:h + m]
+                    h = self.gnc_h_ = 0
+                self.gnc_R_[h + m] = self.lin_R_
+                self.gnc_k_[h + m] = newest.k
+                kl.append(newest.k)
+                self.gnc_keys_.append(newest.kx)
                 m += 1
-            self.gnc_stale_ = m != nw or self.gnc_k_[0] != k0 or self.gnc_k_[m - 1] != newest.k
+            self.gnc_stale_ = m != nw or kl[0] != k0 or kl[-1] != newest.k
         if self.gnc_stale_:
             theta = self.smoother_.getLinearizationPoint()
-            keys.clear()
+            kl.clear()
+            self.gnc_keys_.clear()
+            self.gnc_h_ = 0
             for i, st in enumerate(win):
                 self.gnc_R_[i] = theta.atRot3(st.kx).matrix()
                 self.gnc_k_[i] = st.k
-                keys.append(st.kx)
+                kl.append(st.k)
+                self.gnc_keys_.append(st.kx)
             self.gnc_stale_ = False
         return nw
 
@@ -1155,9 +1180,10 @@ class FactorGraphEstimator(EstimatorBase):
         ``R_lin Exp(δ)`` with |δ| ≪ 1; the residual norms then agree to ~1e-14 σ⁻¹·σ)."""
         sm = self.smoother_
         theta = sm.getLinearizationPoint()
+        h = self.gnc_h_
         for i, st in enumerate(self.window_):
-            assert self.gnc_k_[i] == st.k and self.gnc_keys_[i] == st.kx, (i, st.k)
-            assert np.array_equal(self.gnc_R_[i], theta.atRot3(st.kx).matrix()), ("theta", st.k)
+            assert self.gnc_k_[h + i] == st.k == self.gnc_kl_[i] and self.gnc_keys_[i] == st.kx, (i, st.k)
+            assert np.array_equal(self.gnc_R_[h + i], theta.atRot3(st.kx).matrix()), ("theta", st.k)
             err = np.abs(self.Rwin_[i] - sm.calculateEstimateRot3(st.kx).matrix()).max()
             assert err < 1e-14, ("estimate", st.k, err)
         assert nw == len(self.window_)
