@@ -116,12 +116,20 @@ def test_outputs_match_the_stored_reference(faulted):
 def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):
     """At every step of the faulted runs the linearisation point carried by the window pass equals iSAM2's
     (``getLinearizationPoint``) bit for bit and its smoothed attitudes equal ``calculateEstimateRot3`` to
-    RETRACT_TOL (``_CHECK_GNC_WINDOW``); the runs exercise the re-read after a possible relinearisation and the
-    second (re-weighting) update."""
+    RETRACT_TOL (``_CHECK_GNC_WINDOW``), and every process factor's first linearisation taken from the
+    prediction equals a fresh evaluation at iSAM2's point bit for bit (``_CHECK_CACHED_LINEARISATION``: GNC uses it
+    unless the previous step's re-weighting update could relinearise); the runs exercise the re-read after a
+    possible relinearisation, the second (re-weighting) update and the cached linearisation."""
     monkeypatch.setattr(fge, "_CHECK_GNC_WINDOW", True)
-    counts = {"stale": 0, "reweighted": 0, "checked": 0}
+    monkeypatch.setattr(fge, "_CHECK_CACHED_LINEARISATION", True)
+    counts = {"stale": 0, "reweighted": 0, "checked": 0, "cached": 0}
     theta, window, check = (FactorGraphEstimator._gnc_theta, FactorGraphEstimator._gnc_window,
                             FactorGraphEstimator._gnc_check_window)
+    predict = FactorGraphEstimator._predict
+
+    def counted_predict(self, dt, ctrl, A_oi, g_now, n, lin):
+        counts["cached"] += bool(lin)
+        return predict(self, dt, ctrl, A_oi, g_now, n, lin)
 
     def counted_theta(self):
         counts["stale"] += bool(getattr(self, "gnc_stale_", True))
@@ -139,12 +147,14 @@ def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):
     monkeypatch.setattr(FactorGraphEstimator, "_gnc_theta", counted_theta)
     monkeypatch.setattr(FactorGraphEstimator, "_gnc_window", counted_window)
     monkeypatch.setattr(FactorGraphEstimator, "_gnc_check_window", counted_check)
+    monkeypatch.setattr(FactorGraphEstimator, "_predict", counted_predict)
     steps = 0
     for tel, changes in faulted.values():
         outputs(tel, changes)
         steps += tel.n_steps
     assert counts["checked"] >= steps - 3 * 5  # every step but those without a row
     assert counts["stale"] >= 10 and counts["reweighted"] >= 10, counts
+    assert counts["cached"] >= steps // 2, counts
 
 
 def test_window_kernel_retraction_matches_gtsam():

@@ -569,10 +569,11 @@ class FactorGraphEstimator(EstimatorBase):
         if self.gnc_:
             if self.exact_next_:  # the update may have relinearised: the carried linearisation point is stale
                 self.gnc_stale_ = True
+            self.gnc_relin_ = False  # whether the re-weighting update may relinearise (read by the next step)
             regraph, remove, changed = self._gnc_window()
             if remove or changed:
                 if sm.getDelta().norm() >= float(self.relinearize_threshold):  # this update may relinearise
-                    self.gnc_stale_ = True
+                    self.gnc_stale_ = self.gnc_relin_ = True
                 result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
                 for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
                     rows.slot[i] = slot
@@ -862,8 +863,8 @@ class FactorGraphEstimator(EstimatorBase):
         if new_state:
             if dt > 0.0:
                 # the process factor's first linearisation with the prediction, when iSAM2 cannot relinearise
-                # anything in this step's update (every step a state; GNC's second update may relinearise)
-                cache = not first and isam and not self.gnc_ and not self.exact_next_ and \
+                # anything in this step's update (every step a state; GNC: nor in the previous step's second one)
+                cache = not first and isam and not (self.gnc_ and self.gnc_relin_) and not self.exact_next_ and \
                     self.keyframe_s <= dt + 1e-9
                 q_pred, x_pred, P_pred, Qd, c, W, ok, lin = self._predict(dt, ctrl, A_oi, g_now, n, cache)
                 R_new = self.step_out_[_fk.STEP_R:_fk.STEP_R + 9].reshape((3, 3)).copy()
