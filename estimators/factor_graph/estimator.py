@@ -1040,7 +1040,7 @@ class FactorGraphEstimator(EstimatorBase):
         """Robust weight of each measurement factor of the newest state (rows ``first_row …``) at ``R``."""
         rows = self.rows_
         if self.gnc_:
-            return dict(zip(rows.names[first_row:rows.tail], rows.w[first_row:rows.tail].tolist(), strict=True))
+            return {rows.name(i): float(rows.w[i]) for i in range(first_row, rows.tail)}
         Rw = R.reshape((1, 3, 3))
         kw = rows.k[first_row:first_row + 1].copy()
         _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
