@@ -116,10 +116,12 @@ def test_outputs_match_the_stored_reference(faulted):
 def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):
     """At every step of the faulted runs the linearisation point carried by the window pass equals iSAM2's
     (``getLinearizationPoint``) bit for bit and its smoothed attitudes equal ``calculateEstimateRot3`` to
-    RETRACT_TOL (``_CHECK_GNC_WINDOW``), and every process factor's first linearisation taken from the
+    RETRACT_TOL (``_CHECK_GNC_WINDOW``: so the states re-read after an update that could relinearise are all those
+    it relinearised), and every process factor's first linearisation taken from the
     prediction equals a fresh evaluation at iSAM2's point bit for bit (``_CHECK_CACHED_LINEARISATION``: GNC uses it
     unless the previous step's re-weighting update could relinearise); the runs exercise the re-read after a
-    possible relinearisation, the second (re-weighting) update and the cached linearisation."""
+    possible relinearisation (every state, or those whose delta reached half the threshold), the second
+    (re-weighting) update and the cached linearisation."""
     monkeypatch.setattr(fge, "_CHECK_GNC_WINDOW", True)
     monkeypatch.setattr(fge, "_CHECK_CACHED_LINEARISATION", True)
     counts = {"stale": 0, "reweighted": 0, "checked": 0, "cached": 0}
@@ -132,7 +134,7 @@ def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):
         return predict(self, dt, ctrl, A_oi, g_now, n, lin)
 
     def counted_theta(self):
-        counts["stale"] += bool(getattr(self, "gnc_stale_", True))
+        counts["stale"] += bool(getattr(self, "gnc_stale_", True) or getattr(self, "gnc_refresh_", None))
         return theta(self)
 
     def counted_window(self):

@@ -567,14 +567,17 @@ class FactorGraphEstimator(EstimatorBase):
             sm.marginalizeLeaves(keys)
             rows.drop_before(self.window_[0].k)
         if self.gnc_:
-            if self.exact_next_:  # the update may have relinearised: the carried linearisation point is stale
-                self.gnc_stale_ = True
+            if self.exact_next_:  # the update may have relinearised: re-read the linearisation point where it can
+                self._gnc_relinearisable()
+            self.gnc_delta_ok_ = False  # the window pass's delta read (below) is the current delta
             self.gnc_relin_ = False  # whether the re-weighting update may relinearise (read by the next step)
             regraph, remove, changed = self._gnc_window()
             if remove or changed:
                 if sm.getDelta().norm() >= float(self.relinearize_threshold):  # this update may relinearise
-                    self.gnc_stale_ = self.gnc_relin_ = True
+                    self._gnc_relinearisable()
+                    self.gnc_relin_ = True
                 result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
+                self.gnc_delta_ok_ = False
                 for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
                     rows.slot[i] = slot
                 R_k, x_k = self._estimate_of(st)
@@ -1092,6 +1095,9 @@ class FactorGraphEstimator(EstimatorBase):
             return graph, [], []
         nw = self._gnc_theta()
         delta = self.smoother_.getDelta().vector(self.gnc_keys_)
+        self.gnc_delta_ = delta  # kept for _gnc_relinearisable, with the states it belongs to
+        self.gnc_delta_k_ = self.gnc_kl_[:]
+        self.gnc_delta_ok_ = True
         n_changed = _fk.gnc_window_weights(self.gnc_R_, self.gnc_k_, self.gnc_h_, nw, delta, rows.k, rows.dof,
                                            rows.vb, rows.vo,
                                            rows.Rm, rows.sig, rows.w, rows.head, rows.tail, self.gamma_**2,
@@ -1134,6 +1140,7 @@ class FactorGraphEstimator(EstimatorBase):
             self.gnc_h_ = 0
             self.gnc_kl_: list[int] = []
             self.gnc_keys_: list[int] = []
+            self.gnc_refresh_: set[int] = set()
             self.gnc_stale_ = True
             if self.Rwin_.shape[0] < cap:
                 self.Rwin_ = np.zeros((cap, 3, 3))
@@ -1173,7 +1180,27 @@ class FactorGraphEstimator(EstimatorBase):
                 kl.append(st.k)
                 self.gnc_keys_.append(st.kx)
             self.gnc_stale_ = False
+        elif self.gnc_refresh_:
+            theta = self.smoother_.getLinearizationPoint()
+            h = self.gnc_h_
+            for i, k in enumerate(kl):
+                if k in self.gnc_refresh_:
+                    self.gnc_R_[h + i] = theta.atRot3(self.gnc_keys_[i]).matrix()
+        self.gnc_refresh_.clear()
         return nw
+
+    def _gnc_relinearisable(self) -> None:
+        """Mark what an iSAM2 update about to run (or just run) may relinearise, for :meth:`_gnc_theta`. iSAM2
+        relinearises a variable only where its delta's ∞-norm reaches ``relinearize_threshold`` (at the delta of
+        the update's start): while the delta the window pass read last is still iSAM2's (no update since), the
+        states whose attitude delta reached half the threshold are re-read (a margin, not needed by the rule);
+        otherwise every state."""
+        if not self.gnc_delta_ok_:
+            self.gnc_stale_ = True
+            return
+        big = np.flatnonzero(np.abs(self.gnc_delta_).reshape((-1, 3)).max(axis=1)
+                             >= 0.5 * float(self.relinearize_threshold))
+        self.gnc_refresh_.update(self.gnc_delta_k_[i] for i in big)
 
     def _gnc_check_window(self, nw: int) -> None:
         """``AssertionError`` unless the carried linearisation point equals iSAM2's bit for bit and the smoothed
