@@ -159,6 +159,21 @@ def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):
     assert counts["cached"] >= steps // 2, counts
 
 
+def test_recursive_marginal_equals_isam2s_with_gnc(faulted):
+    """fg-gnc's published covariance — the 6×6 recursion on the steps without a re-weighting update or a possible
+    relinearisation, iSAM2's ``jointMarginalCovariance`` on the others — equals iSAM2's joint marginal at every
+    step (``covariance="isam2"``) to REF_REL of sqrt(P_ii P_jj) (round-off of two eliminations of the same linear
+    system; measured 2e-13), and the estimates that depend on it (through the next prediction and GNC solve)
+    agree to REF_ATT_RAD (measured 1.5e-15 rad)."""
+    cls, kw = FACTOR_GRAPH_CONFIGS["fg-gnc"]
+    for case, (tel, changes) in faulted.items():
+        a = run(tel, cls(**{**kw, **changes}), np.random.default_rng(1))
+        b = run(tel, cls(**{**kw, **changes, "covariance": "isam2"}), np.random.default_rng(1))
+        scale = np.sqrt(np.einsum("nii,njj->nij", b.P, b.P))
+        assert (np.abs(a.P - b.P) / scale).max() < REF_REL, case
+        assert np.deg2rad(attitude_error_deg(a.q_bo, b.q_bo)).max() < REF_ATT_RAD, case
+
+
 def test_window_kernel_retraction_matches_gtsam():
     """``gnc_window_weights``'s ``R_lin Exp(δ)`` equals GTSAM's ``Rot3.retract`` (what ``calculateEstimate``
     returns) to RETRACT_TOL for random points and deltas up to 0.1 rad, and its residual norms and weights equal
