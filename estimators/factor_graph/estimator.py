@@ -1128,8 +1128,10 @@ class FactorGraphEstimator(EstimatorBase):
         ``gnc_R_[gnc_h_:]`` (oldest first; step indices in ``gnc_k_`` and ``gnc_kl_``, attitude keys in
         ``gnc_keys_``): a state enters with the value it was inserted with (``lin_R_``; iSAM2 does not relinearise a
         variable in the update that adds it) and leaves with the window; after an update that may have
-        relinearised (``gnc_stale_``: the delta had reached ``relinearize_threshold``, see :meth:`_update_isam2`)
-        every state is read back from ``getLinearizationPoint``. Returns the number of window states."""
+        relinearised (the delta had reached ``relinearize_threshold``, see :meth:`_update_isam2`) the states it
+        may have relinearised (``gnc_refresh_``, :meth:`_gnc_relinearisable`), or all of them when that is not
+        known (``gnc_stale_``), are read back from ``getLinearizationPoint``. Returns the number of window
+        states."""
         win = self.window_
         nw = len(win)
         if getattr(self, "gnc_sm_", None) is not self.smoother_ or self.gnc_R_.shape[0] < 2 * nw:
