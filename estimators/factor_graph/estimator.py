@@ -102,6 +102,8 @@ _NO_MARGINALISATION_S = 1e12
 _ZERO3 = np.zeros(3)  # MagFactor1's bias: none
 # Tests set this to compare every cached first linearisation of a process factor with a fresh evaluation.
 _CHECK_CACHED_LINEARISATION = False
+# Tests set this to compare the GNC window pass's carried linearisation point and smoothed attitudes with iSAM2's.
+_CHECK_GNC_WINDOW = False
 
 
 def _check_cached(evaluate: Any, v: gtsam.Values, e: np.ndarray, H: np.ndarray) -> None:
@@ -565,9 +567,17 @@ class FactorGraphEstimator(EstimatorBase):
             sm.marginalizeLeaves(keys)
             rows.drop_before(self.window_[0].k)
         if self.gnc_:
+            if self.exact_next_:  # the update may have relinearised: re-read the linearisation point where it can
+                self._gnc_relinearisable()
+            self.gnc_delta_ok_ = False  # the window pass's delta read (below) is the current delta
+            self.gnc_relin_ = False  # whether the re-weighting update may relinearise (read by the next step)
             regraph, remove, changed = self._gnc_window()
             if remove or changed:
+                if sm.getDelta().norm() >= float(self.relinearize_threshold):  # this update may relinearise
+                    self._gnc_relinearisable()
+                    self.gnc_relin_ = True
                 result = sm.update(regraph, gtsam.Values(), remove, self._chronological_groups([self.window_[0]]))
+                self.gnc_delta_ok_ = False
                 for i, slot in zip(changed, result.getNewFactorsIndices(), strict=True):
                     rows.slot[i] = slot
                 R_k, x_k = self._estimate_of(st)
@@ -856,8 +866,8 @@ class FactorGraphEstimator(EstimatorBase):
         if new_state:
             if dt > 0.0:
                 # the process factor's first linearisation with the prediction, when iSAM2 cannot relinearise
-                # anything in this step's update (every step a state; GNC's second update may relinearise)
-                cache = not first and isam and not self.gnc_ and not self.exact_next_ and \
+                # anything in this step's update (every step a state; GNC: nor in the previous step's second one)
+                cache = not first and isam and not (self.gnc_ and self.gnc_relin_) and not self.exact_next_ and \
                     self.keyframe_s <= dt + 1e-9
                 q_pred, x_pred, P_pred, Qd, c, W, ok, lin = self._predict(dt, ctrl, A_oi, g_now, n, cache)
                 R_new = self.step_out_[_fk.STEP_R:_fk.STEP_R + 9].reshape((3, 3)).copy()
@@ -1007,7 +1017,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dof == 2:
             return self._direction_factor(kx, rows.vb[i], rows.vo[i], s, float(rows.w[i]), cache)
         if self.gnc_:
-            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(rows.w[i]))
+            nm = self._gnc_noise(dof, s, float(rows.w[i]))
         else:
             nm = self._noise(s, dof) if cache else noise_model(s, dof, self.mest_[dof])
         return gtsam.PriorFactorRot3(kx, gtsam.Rot3(rows.Rm[i]), nm)
@@ -1019,7 +1029,7 @@ class FactorGraphEstimator(EstimatorBase):
         "Direction factor"), σ/√w with GNC weight ``w``; ``cache`` False: a new noise model (see
         :meth:`_row_factor`)."""
         if self.gnc_:
-            nm = gtsam.noiseModel.Isotropic.Sigma(3, s / math.sqrt(w))
+            nm = self._gnc_noise(3, s, w)
         elif not cache:
             nm = direction_noise_model(s, self.mest_[2])
         else:
@@ -1042,53 +1052,59 @@ class FactorGraphEstimator(EstimatorBase):
                 for i in range(first_row, rows.tail)}
 
     # ------------------------------------------------------------------------------------------ GNC
+    def _gnc_noise(self, dof: int, s: float, w: float) -> Any:
+        """Isotropic noise model ``σ/√w`` (``dof`` rows) of a GNC measurement factor; the one of weight 1 (most
+        factors) is made once per ``(dof, σ)`` and shared (a model is immutable), fractional weights each get
+        their own."""
+        if w != 1.0:
+            return gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(w))
+        key = ("gnc", dof, s)
+        nm = self.noise_.get(key)
+        if nm is None:
+            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s)
+            self.noise_[key] = nm
+        return nm
+
     def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
                   star_innov: np.ndarray | None) -> np.ndarray:
-        """GNC weights of the step's measurements on the newest state (see the module docstring)."""
-        n_grp = n + (1 if star else 0)
-        if n_grp == 0:
+        """GNC weights of the step's measurements on the newest state (see the module docstring): the problem
+        assembled and solved in one compiled call (:func:`~estimators.factor_graph._kernels.gnc_step_weights`)."""
+        if n + (1 if star else 0) == 0:
             return np.ones(0)
-        rows = 2 * n + (3 if star else 0)
-        Y = np.empty(rows)
-        H = np.zeros((rows, 3))
-        Y[:2 * n] = self.Y_[:2 * n]
-        H[:2 * n] = self.H_[:2 * n]
-        grp = np.repeat(np.arange(n, dtype=np.int64), 2)
-        sig2 = np.empty(n_grp)
-        sig2[:n] = self.sig_[:n] ** 2
-        dof = np.full(n_grp, 2.0)
-        if star:
-            Y[2 * n:] = star_innov
-            H[2 * n:] = np.eye(3)
-            grp = np.concatenate([grp, np.full(3, n, dtype=np.int64)])
-            sig2[n] = star_sigma**2
-            dof[n] = 3.0
-        cbar2 = self.gamma_**2 * dof
-        Pinv = np.linalg.inv(P_pred[:3, :3])
-        w, _, _ = _fk.gnc_solve(0.5 * (Pinv + Pinv.T), Y, H, grp, sig2, cbar2, rows, n_grp, self.surrogate_,
-                                float(self.gnc_mu_step), self.gnc_max_iter, float(self.gnc_weight_tol))
+        w, ok = _fk.gnc_step_weights(P_pred, self.Y_, self.H_, self.sig_, n, star,
+                                     star_innov if star else _ZERO3, star_sigma**2 if star else 0.0,
+                                     self.gamma_**2, self.surrogate_, float(self.gnc_mu_step), self.gnc_max_iter,
+                                     float(self.gnc_weight_tol))
+        if not ok:
+            raise ValueError("P (predicted attitude covariance): not positive definite, the GNC step cannot "
+                             "weigh the measurements")
         return w
 
     def _gnc_window(self) -> tuple[gtsam.NonlinearFactorGraph, list[int], list[int]]:
         """Re-weight every measurement factor of the window at the smoothed estimate with the final GNC cost
         (μ = 1): returns the factors whose weight moved by more than ``gnc_weight_tol`` re-made with the new
-        weight, the slots of the factors they replace, and their rows (all go into the next iSAM2 update)."""
+        weight, the slots of the factors they replace, and their rows (all go into the next iSAM2 update).
+
+        The smoothed attitudes are iSAM2's linearisation point (kept here, :meth:`_gnc_theta`) retracted by its
+        delta (one ``getDelta`` read), with the residual norms and the weights in the same compiled call
+        (:func:`~estimators.factor_graph._kernels.gnc_window_weights`) instead of one ``calculateEstimateRot3``
+        per state."""
         rows = self.rows_
         graph = gtsam.NonlinearFactorGraph()
         if rows.tail == rows.head:
             return graph, [], []
-        nw = len(self.window_)
-        if self.Rwin_.shape[0] < nw:
-            self.Rwin_ = np.zeros((2 * nw, 3, 3))
-            self.kwin_ = np.zeros(2 * nw, dtype=np.int64)
-        sm = self.smoother_
-        for i, st in enumerate(self.window_):
-            self.Rwin_[i] = sm.calculateEstimateRot3(st.kx).matrix()
-            self.kwin_[i] = st.k
-        _fk.residual_norms(self.Rwin_, self.kwin_, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig,
-                           rows.head, rows.tail, rows.r)
-        n_changed = _fk.gnc_reweight(rows.r, rows.dof, rows.w, rows.head, rows.tail, self.gamma_**2,
-                                     self.surrogate_, float(self.gnc_weight_tol), rows.w_new)
+        nw = self._gnc_theta()
+        delta = self.smoother_.getDelta().vector(self.gnc_keys_)
+        self.gnc_delta_ = delta  # kept for _gnc_relinearisable, with the states it belongs to
+        self.gnc_delta_k_ = self.gnc_kl_[:]
+        self.gnc_delta_ok_ = True
+        n_changed = _fk.gnc_window_weights(self.gnc_R_, self.gnc_k_, self.gnc_h_, nw, delta, rows.k, rows.dof,
+                                           rows.vb, rows.vo,
+                                           rows.Rm, rows.sig, rows.w, rows.head, rows.tail, self.gamma_**2,
+                                           self.surrogate_, float(self.gnc_weight_tol), self.Rwin_, rows.r,
+                                           rows.w_new)
+        if _CHECK_GNC_WINDOW:
+            self._gnc_check_window(nw)
         if n_changed == 0:
             return graph, [], []
         remove: list[int] = []
@@ -1106,6 +1122,101 @@ class FactorGraphEstimator(EstimatorBase):
                 graph.add(self._row_factor(i, _symbol("x", int(rows.k[i]))))
                 changed.append(i)
         return graph, remove, changed
+
+    def _gnc_theta(self) -> int:
+        """iSAM2's linearisation point ``R_ob`` of every window state, carried from step to step in
+        ``gnc_R_[gnc_h_:]`` (oldest first; step indices in ``gnc_k_`` and ``gnc_kl_``, attitude keys in
+        ``gnc_keys_``): a state enters with the value it was inserted with (``lin_R_``; iSAM2 does not relinearise a
+        variable in the update that adds it) and leaves with the window; after an update that may have
+        relinearised (the delta had reached ``relinearize_threshold``, see :meth:`_update_isam2`) the states it
+        may have relinearised (``gnc_refresh_``, :meth:`_gnc_relinearisable`), or all of them when that is not
+        known (``gnc_stale_``), are read back from ``getLinearizationPoint``. Returns the number of window
+        states."""
+        win = self.window_
+        nw = len(win)
+        if getattr(self, "gnc_sm_", None) is not self.smoother_ or self.gnc_R_.shape[0] < 2 * nw:
+            cap = max(64, 4 * nw)
+            self.gnc_sm_ = self.smoother_  # a reset() makes a new smoother: start again
+            self.gnc_R_ = np.zeros((cap, 3, 3))
+            self.gnc_k_ = np.zeros(cap, dtype=np.int64)
+            self.gnc_h_ = 0
+            self.gnc_kl_: list[int] = []
+            self.gnc_keys_: list[int] = []
+            self.gnc_refresh_: set[int] = set()
+            self.gnc_stale_ = True
+            if self.Rwin_.shape[0] < cap:
+                self.Rwin_ = np.zeros((cap, 3, 3))
+        kl = self.gnc_kl_
+        if not self.gnc_stale_:
+            m = len(kl)
+            j = 0
+            k0 = win[0].k
+            while j < m and kl[j] < k0:  # states that left the window
+                j += 1
+            if j:
+                del kl[:j]
+                del self.gnc_keys_[:j]
+                self.gnc_h_ += j
+                m -= j
+            newest = win[-1]
+            if m == nw - 1 and (m == 0 or kl[-1] < newest.k):
+                h = self.gnc_h_
+                if h + m >= self.gnc_R_.shape[0]:  # back to the start of the buffer
+                    self.gnc_R_[:m] = self.gnc_R_[h:h + m]
+                    self.gnc_k_[:m] = self.gnc_k_[h:h + m]
+                    h = self.gnc_h_ = 0
+                self.gnc_R_[h + m] = self.lin_R_
+                self.gnc_k_[h + m] = newest.k
+                kl.append(newest.k)
+                self.gnc_keys_.append(newest.kx)
+                m += 1
+            self.gnc_stale_ = m != nw or kl[0] != k0 or kl[-1] != newest.k
+        if self.gnc_stale_:
+            theta = self.smoother_.getLinearizationPoint()
+            kl.clear()
+            self.gnc_keys_.clear()
+            self.gnc_h_ = 0
+            for i, st in enumerate(win):
+                self.gnc_R_[i] = theta.atRot3(st.kx).matrix()
+                self.gnc_k_[i] = st.k
+                kl.append(st.k)
+                self.gnc_keys_.append(st.kx)
+            self.gnc_stale_ = False
+        elif self.gnc_refresh_:
+            theta = self.smoother_.getLinearizationPoint()
+            h = self.gnc_h_
+            for i, k in enumerate(kl):
+                if k in self.gnc_refresh_:
+                    self.gnc_R_[h + i] = theta.atRot3(self.gnc_keys_[i]).matrix()
+        self.gnc_refresh_.clear()
+        return nw
+
+    def _gnc_relinearisable(self) -> None:
+        """Mark what an iSAM2 update about to run (or just run) may relinearise, for :meth:`_gnc_theta`. iSAM2
+        relinearises a variable only where its delta's ∞-norm reaches ``relinearize_threshold`` (at the delta of
+        the update's start): while the delta the window pass read last is still iSAM2's (no update since), the
+        states whose attitude delta reached half the threshold are re-read (a margin, not needed by the rule);
+        otherwise every state."""
+        if not self.gnc_delta_ok_:
+            self.gnc_stale_ = True
+            return
+        big = np.flatnonzero(np.abs(self.gnc_delta_).reshape((-1, 3)).max(axis=1)
+                             >= 0.5 * float(self.relinearize_threshold))
+        self.gnc_refresh_.update(self.gnc_delta_k_[i] for i in big)
+
+    def _gnc_check_window(self, nw: int) -> None:
+        """``AssertionError`` unless the carried linearisation point equals iSAM2's bit for bit and the smoothed
+        attitudes of :meth:`_gnc_window` equal ``calculateEstimateRot3`` to round-off (1e-14: two evaluations of
+        ``R_lin Exp(δ)`` with |δ| ≪ 1; the residual norms then agree to ~1e-14 σ⁻¹·σ)."""
+        sm = self.smoother_
+        theta = sm.getLinearizationPoint()
+        h = self.gnc_h_
+        for i, st in enumerate(self.window_):
+            assert self.gnc_k_[h + i] == st.k == self.gnc_kl_[i] and self.gnc_keys_[i] == st.kx, (i, st.k)
+            assert np.array_equal(self.gnc_R_[h + i], theta.atRot3(st.kx).matrix()), ("theta", st.k)
+            err = np.abs(self.Rwin_[i] - sm.calculateEstimateRot3(st.kx).matrix()).max()
+            assert err < 1e-14, ("estimate", st.k, err)
+        assert nw == len(self.window_)
 
     def _smoothed(self, old: _State) -> tuple[int, np.ndarray, np.ndarray, np.ndarray | None]:
         """``(k, q_bo, ω_bi_b, P or None)`` of a state about to be marginalised (its last estimate)."""
