@@ -76,6 +76,8 @@ mekf_propagate_gyro = _K.mekf_propagate_gyro
 torque_jacobians = _K.torque_jacobians
 _dcm = _K._dcm
 _q_from_dcm = _K._q_from_dcm
+robust_weight = _K.robust_weight
+LOSS_NONE = _K.LOSS_NONE
 
 # Below this rotation angle (rad) the SO(3) Jacobians use their Taylor series (the closed forms lose
 # ~ε/θ² relative accuracy; at 1e-4 rad the series' first neglected term is ~1e-17).
@@ -882,6 +884,51 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
         else:
             e = so3_log(_mm(Rm[i].T.copy(), R))
             out[i] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / sig[i]
+
+
+@_jit
+def measurement_information(R, dof, vb, vo, Rm, sig, w, head, tail, w_min, loss, k2, k3, Lam):
+    """Information ``Λ`` (3, 3) on ``δθ`` of the measurement factors in rows ``head … tail−1`` (those with a
+    weight ``w ≥ w_min``, the rows in the graph) of one state, linearised at its attitude ``R`` (``R_ob``) as
+    GTSAM linearises them: ``Λ = Σ ρ_w AᵀA/σ²`` with GTSAM's whitening.
+
+    Direction row (``gtsam.MagFactor1``, scale 1, bias 0): error ``e = Rᵀ v_o − v_b``, Jacobian ``[(Rᵀ v_o)×]``
+    (``Rot3.unrotate``); star row (``PriorFactorRot3`` of ``R_m``): ``e = Log(R_mᵀ R)``, Jacobian
+    ``J_r⁻¹(e)``. Noise ``σ/√w`` (``w`` = 1 unless GNC); robust loss ``loss`` (:data:`estimators._kernels.LOSS_*`)
+    with GTSAM's threshold ``k2`` (2-dof rows) or ``k3`` (3 rows) on the whitened norm ``‖e‖/σ``: the weight
+    ``ρ_w`` = :func:`estimators._kernels.robust_weight` at that norm (``noiseModel.Robust``'s block
+    reweighting of the whitened system, ``√ρ_w`` on rows and right-hand side).
+
+    ``Lam`` (6, 6) is overwritten: ``Λ`` in its attitude block, zeros elsewhere (the information on
+    ``[δθ, δx]`` that :func:`newest_marginal` takes).
+    """
+    for i in range(6):
+        for j in range(6):
+            Lam[i, j] = 0.0
+    for i in range(head, tail):
+        if w[i] < w_min:
+            continue
+        inv = 1.0 / (sig[i] / math.sqrt(w[i]))
+        if dof[i] == 2:
+            a = np.empty(3)
+            for r in range(3):
+                a[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
+            x = (a[0] - vb[i, 0]) * inv
+            y = (a[1] - vb[i, 1]) * inv
+            z = (a[2] - vb[i, 2]) * inv
+            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k2)
+            H = skew(a)
+        else:
+            e = so3_log(_mm(Rm[i].T.copy(), R))
+            x = e[0] * inv
+            y = e[1] * inv
+            z = e[2] * inv
+            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k3)
+            H = right_jacobian_inv(e)
+        c = rw * inv * inv
+        for p in range(3):
+            for q in range(3):
+                Lam[p, q] += c * (H[0, p] * H[0, q] + H[1, p] * H[1, q] + H[2, p] * H[2, q])
 
 
 # --------------------------------------------------------------------------------- GNC

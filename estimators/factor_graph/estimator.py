@@ -91,6 +91,9 @@ GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 # A GNC weight below this leaves the factor out of the graph (σ/√w would overflow the whitening).
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
+# losses whose measurement information the marginal recursion computes in _kernels.measurement_information
+_INFO_LOSSES = {"none": _mk.LOSS_NONE, "gnc": _mk.LOSS_NONE, "huber": _mk.LOSS_HUBER, "cauchy": _mk.LOSS_CAUCHY,
+                "tukey": _mk.LOSS_TUKEY}
 _EYE6 = np.eye(6)
 _UNIT6 = gtsam.noiseModel.Unit.Create(6)
 _ZERO6 = np.zeros((6, 6))
@@ -185,6 +188,15 @@ class _Rows:
             dst[:n] = src[self.head:self.tail]
         self.names = self.names[self.head:self.tail]
         self.head, self.tail = 0, n
+
+    def reserve(self, m: int) -> int:
+        """Make room for ``m`` more rows now (before a step takes row indices, which a later move of the live
+        rows to the front would invalidate); returns how far the live rows moved (0: not at all)."""
+        if self.tail + m <= self.k.shape[0]:
+            return 0
+        shift = self.head
+        self._make_room()
+        return shift
 
     def append(self, k: int, name: str, dof: int, sig: float, w: float, vb: np.ndarray | None = None,
                vo: np.ndarray | None = None, Rm: np.ndarray | None = None) -> int:
@@ -363,6 +375,10 @@ class FactorGraphEstimator(EstimatorBase):
         self.robust_ = self.loss not in ("none",)
         self.gnc_ = self.loss == "gnc"
         self.mest_ = {m: m_estimator(self.loss, self.gamma_, m) for m in (2, 3)}
+        # the measurement information of the marginal recursion in a kernel for the losses whose weight
+        # estimators._kernels.robust_weight computes (GTSAM's threshold k = γ√m); GTSAM's linearisation otherwise
+        self.info_loss_ = _INFO_LOSSES.get(self.loss)
+        self.info_k_ = (self.gamma_ * math.sqrt(2.0), self.gamma_ * math.sqrt(3.0))
         self.surrogate_ = GNC_SURROGATES[self.gnc_surrogate]
 
     def _make_smoother(self) -> Any:
@@ -412,6 +428,7 @@ class FactorGraphEstimator(EstimatorBase):
         self.Rwin_ = np.zeros((64, 3, 3))
         self.kwin_ = np.zeros(64, dtype=np.int64)
         self.step_out_ = np.zeros(_fk.STEP_OUT)
+        self.Lam_ = np.zeros((6, 6))  # the marginal recursion's measurement information (newest state)
         o = self.step_out_
         self.step_views_ = (o[_fk.STEP_Q:_fk.STEP_Q + 4], o[_fk.STEP_X:_fk.STEP_X + 3],
                             o[_fk.STEP_P:_fk.STEP_P + 36].reshape((6, 6)),
@@ -509,7 +526,7 @@ class FactorGraphEstimator(EstimatorBase):
                                   self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
 
     def _update_isam2(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                      meas_graph: gtsam.NonlinearFactorGraph, st: _State, new_state: bool, first_row: int,
+                      meas_graph: gtsam.NonlinearFactorGraph | None, st: _State, new_state: bool, first_row: int,
                       cutoff: float, smoothed: list) -> tuple[gtsam.Rot3, np.ndarray, np.ndarray]:
         """One iSAM2 update with the step's factors, the estimate of the newest state, its marginal, and the
         marginalisation of the states older than ``cutoff`` (see the module docstring): returns
@@ -542,9 +559,15 @@ class FactorGraphEstimator(EstimatorBase):
         if exact or (new_state and (self.lin_ is lin_before or self.Qd_ is None)):
             P_k = self._marginal(st)
         else:
-            Lam = np.zeros((6, 6))
-            if meas_graph.size() > 0:
-                Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
+            Lam = self.Lam_
+            if meas_graph is None:  # the step's rows at the new state's linearisation point (= theta_)
+                _fk.measurement_information(self.lin_R_, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, rows.w,
+                                            first_row, rows.tail, W_MIN, self.info_loss_, self.info_k_[0],
+                                            self.info_k_[1], Lam)
+            else:
+                Lam[:] = 0.0
+                if meas_graph.size() > 0:
+                    Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
             if new_state:
                 H1, H2, H3, H4 = self.lin_
                 Qd = self.Qd_
@@ -918,10 +941,15 @@ class FactorGraphEstimator(EstimatorBase):
         w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
             else None
         rows = self.rows_
+        # room for the step's rows first: first_row (and a keyframe's pending first row) stay valid
+        shift = rows.reserve(_MAX_ROWS)
+        if shift and self.pending_first_row_ >= 0:
+            self.pending_first_row_ -= shift
         first_row = rows.tail
         if between:
             self._between_rows(st, used, n, star_q, star_sigma, q_pred, A_oi, t)
-        meas_graph = gtsam.NonlinearFactorGraph() if isam and not between else None  # the step's own factors
+        # the step's own factors, for the marginal recursion's information when no kernel computes it
+        meas_graph = gtsam.NonlinearFactorGraph() if isam and not between and self.info_loss_ is None else None
         for i in range(0 if between else n):
             nm, v_b, v_o, s = used[i]
             w = 1.0 if w_new is None else float(w_new[i])
@@ -929,7 +957,7 @@ class FactorGraphEstimator(EstimatorBase):
             if w >= W_MIN:
                 f = self._direction_factor(st.kx, v_b, v_o, s, w)
                 graph.add(f)
-                if isam:
+                if meas_graph is not None:
                     meas_graph.add(f)
         if star_q is not None and not between:
             w = 1.0 if w_new is None else float(w_new[n])
@@ -937,7 +965,7 @@ class FactorGraphEstimator(EstimatorBase):
             if w >= W_MIN:
                 f = self._row_factor(j, st.kx)
                 graph.add(f)
-                if isam:
+                if meas_graph is not None:
                     meas_graph.add(f)
         if between:  # no update: publish the prediction (the measurements enter at the next keyframe)
             return self._publish_between(st, meas, n_gg, A_oi, g_now, q_pred, x_pred, P_pred, first_row,
