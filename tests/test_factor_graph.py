@@ -247,6 +247,89 @@ def test_robust_weights_are_normalised_and_per_dof():
         m_estimator("gm", 2.0, 2).weight(3.0))
 
 
+@pytest.mark.parametrize("loss", ["none", "huber", "cauchy", "tukey", "gnc"])
+def test_measurement_information_kernel_is_gtsams_hessian(loss):
+    """:func:`_kernels.measurement_information` (the marginal recursion's Λ) equals GTSAM's own Hessian of the
+    same factors — ``MagFactor1`` direction rows and a ``PriorFactorRot3`` star row, with the estimator's
+    noise models (robust, or σ/√w for GNC) — linearised at the same attitude, to 1e-12 relative: both compute
+    ``Σ ρ_w AᵀA/σ²`` from the same residuals, so only round-off (~1e-16 per term) separates them. Residuals
+    from inliers to 40° outliers put every robust weight branch in play (1, < 1, and Tukey's 0); a row of
+    weight below W_MIN and rows outside ``head … tail−1`` must be left out."""
+    rng = np.random.default_rng(21)
+    est = FactorGraphEstimator(loss=loss)
+    est._validate()
+    est.noise_ = {}  # the noise-model cache reset() makes
+    R = gtsam.Rot3.Expmap(rng.standard_normal(3)).matrix()
+    m = 8
+    dof = np.full(m, 2)
+    dof[5] = 3
+    vo = rng.standard_normal((m, 3))
+    vo /= np.linalg.norm(vo, axis=1)[:, None]
+    ang = np.array([1e-4, 2e-3, 0.02, 0.7, 1e-3, 4e-3, 0.01, 0.05])  # rad off the model
+    axes = rng.standard_normal((m, 3))
+    axes /= np.linalg.norm(axes, axis=1)[:, None]
+    vb = np.array([gtsam.Rot3.Expmap(a * axes[i]).matrix() @ R.T @ vo[i] for i, a in enumerate(ang)])
+    Rm = np.zeros((m, 3, 3))
+    Rm[5] = R @ gtsam.Rot3.Expmap(np.array([3e-3, -2e-3, 1e-3])).matrix().T
+    sig = np.array([1e-3, 2e-3, 5e-3, 1e-2, 1e-3, 1e-3, 3e-3, 1e-3])
+    w = np.ones(m) if loss != "gnc" else np.array([1.0, 0.4, 0.9, 1e-3, 1.0, 0.7, 1e-9, 1.0])
+    head, tail = 1, 7  # rows 0 and 7 belong to other states
+    rows = est.rows_ = fge._Rows()
+    for i in range(m):
+        rows.append(0, f"s{i}", int(dof[i]), float(sig[i]), float(w[i]), vb=vb[i], vo=vo[i], Rm=Rm[i])
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(head, tail):
+        if w[i] >= fge.W_MIN:
+            graph.add(est._row_factor(i, 1))
+    values = gtsam.Values()
+    values.insert(1, gtsam.Rot3(R))
+    ref = graph.linearize(values).hessian()[0]
+    Lam = np.full((6, 6), np.nan)
+    fk.measurement_information(R, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, rows.w, head, tail, fge.W_MIN,
+                               est.info_loss_, est.info_k_[0], est.info_k_[1], Lam)
+    assert np.abs(Lam[:3, :3] - ref).max() <= 1e-12 * np.abs(ref).max(), loss
+    assert not Lam[3:].any() and not Lam[:, 3:].any()
+    if loss != "none":  # the residuals reach the robust part of the loss (else the check would be L2's)
+        me = m_estimator("huber" if loss == "gnc" else loss, est.gamma_, 2)
+        assert me is None or min(me.weight(np.linalg.norm(R.T @ vo[i] - vb[i]) / sig[i])
+                                 for i in range(head, tail) if dof[i] == 2) < 0.5
+
+
+def test_symbol_keys_are_gtsams():
+    """The integer keys built without GTSAM's call are ``gtsam.symbol``'s (character in the top 8 bits)."""
+    for c in "xwb":
+        for k in (0, 1, 999, 123456789, 2**40 + 7):
+            assert fge._symbol(c, k) == gtsam.symbol(c, k)
+            assert gtsam.Symbol(fge._symbol(c, k)).index() == k
+
+
+def test_every_step_publishes_its_weights_when_the_row_buffer_moves(spikes_tel):
+    """The measurement rows live in a FIFO buffer that moves its live rows to the front when full (every ~20
+    steps at lag 20 s): every step with a sensor used (finite NIS) publishes that sensor's robust weight, also
+    the step whose rows triggered the move (that step once lost its weights and factor slots), and every live
+    row in the graph holds its factor slot."""
+    h = run(spikes_tel, FactorGraphEstimator(loss="huber"), np.random.default_rng(3), stop=200)
+    for nm, v in h.nis.items():
+        assert np.array_equal(np.isfinite(h.weights[nm]), np.isfinite(v)), nm
+    est = FactorGraphEstimator(loss="huber")
+    sl = {}
+
+    def spy(self, graph, values, meas_graph, st, new_state, first_row, cutoff, smoothed):
+        out = orig(self, graph, values, meas_graph, st, new_state, first_row, cutoff, smoothed)
+        r = self.rows_
+        sl["bad"] = sl.get("bad", 0) + int(np.sum(r.slot[r.head:r.tail][r.w[r.head:r.tail] >= fge.W_MIN] < 0))
+        sl["moved"] = sl.get("moved", 0) + int(r.head == 0 and r.tail > 0)
+        return out
+
+    orig = FactorGraphEstimator._update_isam2
+    FactorGraphEstimator._update_isam2 = spy
+    try:
+        run(spikes_tel, est, np.random.default_rng(3), stop=200)
+    finally:
+        FactorGraphEstimator._update_isam2 = orig
+    assert sl["bad"] == 0 and sl["moved"] > 0
+
+
 @pytest.mark.parametrize("surrogate", ["gm", "tls"])
 def test_gnc_solve_matches_gtsam_gnc(surrogate):
     """Our GNC on one state (prior as a known inlier + direction measurements, 3 gross outliers) finds the same

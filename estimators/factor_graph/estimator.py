@@ -118,7 +118,9 @@ def _check_cached(evaluate: Any, v: gtsam.Values, e: np.ndarray, H: np.ndarray) 
 
 
 def _symbol(c: str, k: int) -> int:
-    return gtsam.symbol(c, k)
+    """``gtsam.symbol(c, k)`` without the call: GTSAM's ``Symbol`` key is the character in the top 8 bits and
+    the index in the low 56 (tested equal)."""
+    return (ord(c) << 56) | int(k)
 
 
 def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
@@ -841,7 +843,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dt < 0.0:
             raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
         A_oi = np.ascontiguousarray(meas.A_oi, dtype=float)
-        if not math.isfinite(float(A_oi.sum())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
+        if not math.isfinite(sum(A_oi.ravel().tolist())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
             raise ValueError("meas.A_oi: must be finite")
         used, rejected = usable_directions(meas)
         g_now = self.g_prev_
@@ -918,16 +920,16 @@ class FactorGraphEstimator(EstimatorBase):
             self.newest_ = st
         else:
             st = self.newest_
-        names = []
         innovations: dict[str, np.ndarray] = {}
         S: dict[str, np.ndarray] = {}
         nis: dict[str, float] = {}
-        for i in range(n):
-            nm = used[i][0]
-            names.append(nm)
-            innovations[nm] = self.innov_[i].copy()
-            S[nm] = self.S3_[i].copy()
-            nis[nm] = float(self.nis_[i])
+        if n:  # one copy of each buffer (rows of it per sensor) and the NIS as Python floats
+            inn, S3, nis_n = self.innov_[:n].copy(), self.S3_[:n].copy(), self.nis_[:n].tolist()
+            for i in range(n):
+                nm = used[i][0]
+                innovations[nm] = inn[i]
+                S[nm] = S3[i]
+                nis[nm] = nis_n[i]
         star_sigma = float(meas.star_sigma)
         if star_q is not None:
             q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
@@ -936,7 +938,6 @@ class FactorGraphEstimator(EstimatorBase):
             innovations["star"] = y
             S["star"] = S_st
             nis["star"] = float(y @ np.linalg.solve(S_st, y))
-            names.append("star")
         # ---------------------------------------------------------------- measurement factors
         w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
             else None
