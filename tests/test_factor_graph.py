@@ -304,8 +304,8 @@ def test_symbol_keys_are_gtsams():
 
 
 def test_every_step_publishes_its_weights_when_the_row_buffer_moves(spikes_tel):
-    """The measurement rows live in a FIFO buffer that moves its live rows to the front when full (every ~20
-    steps at lag 20 s): every step with a sensor used (finite NIS) publishes that sensor's robust weight, also
+    """The measurement rows live in a FIFO buffer that moves its live rows to the front when full (steps 42, 106
+    and 170 here): every step with a sensor used (finite NIS) publishes that sensor's robust weight, also
     the step whose rows triggered the move (that step once lost its weights and factor slots), and every live
     row in the graph holds its factor slot."""
     h = run(spikes_tel, FactorGraphEstimator(loss="huber"), np.random.default_rng(3), stop=200)
@@ -598,6 +598,15 @@ def test_outputs_match_the_stored_reference():
         assert (np.abs(P1 - P0) / scale).max() < REF_REL, name
         for key in (k for k in ref.files if k.startswith(f"{name}_nis_") or k.startswith(f"{name}_weight_")):
             a, b = ref[key], out[key]
+            if "_weight_" in key and not np.isnan(a).all():
+                # the stored run lost the weights of the steps whose rows moved the row buffer (a stale row
+                # index; tests/test_factor_graph.py::test_every_step_publishes_its_weights_when_the_row_buffer
+                # _moves): there the sensor was used (finite NIS) and a weight in [0, 1] must be published now
+                lost = np.isnan(a) & ~np.isnan(ref[key.replace("_weight_", "_nis_")])
+                # a move leaves ≥ 32 free rows (of ≥ 64) and a step adds ≤ 5: at most one move per 6 steps
+                assert lost.sum() <= a.shape[0] // 6, key
+                assert np.all((b[lost] >= 0.0) & (b[lost] <= 1.0)), key
+                a = np.where(lost, b, a)
             assert np.array_equal(np.isnan(a), np.isnan(b)), key
             used = ~np.isnan(a)  # (L2 has no weights: all NaN, checked above)
             assert np.all(np.abs(b[used] - a[used]) < REF_REL * np.maximum(1.0, np.abs(a[used]))), key
