@@ -887,6 +887,16 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
 
 
 @_jit
+def residual_weights(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, loss, k2, k3, r, w_out):
+    """:func:`residual_norms` into ``r`` and the robust weight of each row at it into ``w_out`` (rows
+    ``head … tail−1``): :func:`estimators._kernels.robust_weight` of ``loss`` with GTSAM's threshold ``k2``
+    (direction rows) or ``k3`` (star rows), the weight ``ρ'(‖ζ‖)/‖ζ‖`` of GTSAM's M-estimator."""
+    residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, r)
+    for i in range(head, tail):
+        w_out[i] = robust_weight(r[i], loss, k2 if dof[i] == 2 else k3)
+
+
+@_jit
 def measurement_information(R, dof, vb, vo, Rm, sig, w, head, tail, w_min, loss, k2, k3, Lam):
     """Information ``Λ`` (3, 3) on ``δθ`` of the measurement factors in rows ``head … tail−1`` (those with a
     weight ``w ≥ w_min``, the rows in the graph) of one state, linearised at its attitude ``R`` (``R_ob``) as

@@ -1065,6 +1065,10 @@ class FactorGraphEstimator(EstimatorBase):
             return {rows.name(i): float(rows.w[i]) for i in range(first_row, rows.tail)}
         Rw = R.reshape((1, 3, 3))
         kw = rows.k[first_row:first_row + 1].copy()
+        if self.info_loss_ is not None:  # the weight in the kernel (estimators._kernels.robust_weight)
+            _fk.residual_weights(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row,
+                                 rows.tail, self.info_loss_, self.info_k_[0], self.info_k_[1], rows.r, rows.w_new)
+            return dict(zip(rows.names[first_row:rows.tail], rows.w_new[first_row:rows.tail].tolist()))
         _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
                            rows.r)
         return {rows.name(i): float(self.mest_[int(rows.dof[i])].weight(float(rows.r[i])))
