@@ -431,6 +431,8 @@ class FactorGraphEstimator(EstimatorBase):
         self.kwin_ = np.zeros(64, dtype=np.int64)
         self.step_out_ = np.zeros(_fk.STEP_OUT)
         self.Lam_ = np.zeros((6, 6))  # the marginal recursion's measurement information (newest state)
+        self.Rw1_ = np.zeros((1, 3, 3))  # the published weights' attitude and step index (one state)
+        self.kw1_ = np.zeros(1, dtype=np.int64)
         o = self.step_out_
         self.step_views_ = (o[_fk.STEP_Q:_fk.STEP_Q + 4], o[_fk.STEP_X:_fk.STEP_X + 3],
                             o[_fk.STEP_P:_fk.STEP_P + 36].reshape((6, 6)),
@@ -1063,12 +1065,15 @@ class FactorGraphEstimator(EstimatorBase):
         rows = self.rows_
         if self.gnc_:
             return {rows.name(i): float(rows.w[i]) for i in range(first_row, rows.tail)}
-        Rw = R.reshape((1, 3, 3))
-        kw = rows.k[first_row:first_row + 1].copy()
         if self.info_loss_ is not None:  # the weight in the kernel (estimators._kernels.robust_weight)
+            Rw, kw = self.Rw1_, self.kw1_
+            Rw[0] = R
+            kw[0] = rows.k[first_row]
             _fk.residual_weights(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row,
                                  rows.tail, self.info_loss_, self.info_k_[0], self.info_k_[1], rows.r, rows.w_new)
             return dict(zip(rows.names[first_row:rows.tail], rows.w_new[first_row:rows.tail].tolist()))
+        Rw = R.reshape((1, 3, 3))
+        kw = rows.k[first_row:first_row + 1].copy()
         _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
                            rows.r)
         return {rows.name(i): float(self.mest_[int(rows.dof[i])].weight(float(rows.r[i])))
