@@ -60,6 +60,7 @@ quat_to_rotvec = _K.quat_to_rotvec
 held_torque = _K.held_torque
 gravity_gradient = _K.gravity_gradient
 omega_dot = _K.omega_dot
+_omega_dot3 = _K._omega_dot3
 rk4_omega = _K.rk4_omega
 tangent_basis = _K.tangent_basis
 direction_nis = _K.direction_nis
@@ -189,8 +190,8 @@ def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
 
     Returns ``(ω, D_ω, D_τ)``: the rate after ``dt`` (3,), ``∂ω/∂ω₀`` (3, 3) and ``∂ω/∂τ`` (3, 3) for the
     held torque ``τ``; stage by stage, ``∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` and ``∂ω̇/∂τ = J⁻¹``. The
-    rate stages are :func:`estimators._kernels.omega_dot`'s (the same values as ``rk4_omega``); the
-    derivatives are written into preallocated 3×3 buffers (a handful of allocations per call instead of
+    rate stages are :func:`estimators._kernels.omega_dot`'s scalar form (the same values as ``rk4_omega``); the
+    derivatives are written into one preallocated buffer of 3×3 blocks (six allocations per call instead of
     ~70: this runs twice per prediction and per linearisation).
     """
     hs = dt / substeps
@@ -199,43 +200,49 @@ def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
     Dt = np.zeros((3, 3))
     h = np.empty(3)
     wt = np.empty(3)
-    M = np.empty((3, 3))
-    dk = np.zeros((8, 3, 3))  # dk1w, dk1t, …, dk4w, dk4t
-    Z = np.zeros((3, 3))
+    buf = np.zeros((10, 3, 3))  # M, Z (zero), dk1w, dk1t, …, dk4w, dk4t
+    M = buf[0]
+    Z = buf[1]
     for s in range(substeps):
         t0 = s * hs
         # stage 1
         for j in range(3):
             h[j] = h0[j] + N_w[j] * t0
-        k1 = omega_dot(w, h, tau, J, Jinv)
+        a0, a1, a2 = _omega_dot3(w[0], w[1], w[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(w, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, Z, Z, 0.0, Jinv, dk[0], dk[1])
+        _tlm_stage(M, Dw, Dt, Z, Z, 0.0, Jinv, buf[2], buf[3])
         # stage 2
+        wt[0] = w[0] + 0.5 * hs * a0
+        wt[1] = w[1] + 0.5 * hs * a1
+        wt[2] = w[2] + 0.5 * hs * a2
         for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k1[j]
             h[j] = h0[j] + N_w[j] * (t0 + 0.5 * hs)
-        k2 = omega_dot(wt, h, tau, J, Jinv)
+        b0, b1, b2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[0], dk[1], 0.5 * hs, Jinv, dk[2], dk[3])
+        _tlm_stage(M, Dw, Dt, buf[2], buf[3], 0.5 * hs, Jinv, buf[4], buf[5])
         # stage 3
-        for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k2[j]
-        k3 = omega_dot(wt, h, tau, J, Jinv)
+        wt[0] = w[0] + 0.5 * hs * b0
+        wt[1] = w[1] + 0.5 * hs * b1
+        wt[2] = w[2] + 0.5 * hs * b2
+        c0, c1, c2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[2], dk[3], 0.5 * hs, Jinv, dk[4], dk[5])
+        _tlm_stage(M, Dw, Dt, buf[4], buf[5], 0.5 * hs, Jinv, buf[6], buf[7])
         # stage 4
+        wt[0] = w[0] + hs * c0
+        wt[1] = w[1] + hs * c1
+        wt[2] = w[2] + hs * c2
         for j in range(3):
-            wt[j] = w[j] + hs * k3[j]
             h[j] = h0[j] + N_w[j] * (t0 + hs)
-        k4 = omega_dot(wt, h, tau, J, Jinv)
+        d0, d1, d2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[4], dk[5], hs, Jinv, dk[6], dk[7])
-        for j in range(3):
-            w[j] += hs / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        _tlm_stage(M, Dw, Dt, buf[6], buf[7], hs, Jinv, buf[8], buf[9])
+        w[0] += hs / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+        w[1] += hs / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        w[2] += hs / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
         for i in range(3):
             for j in range(3):
-                Dw[i, j] += hs / 6.0 * (dk[0, i, j] + 2.0 * dk[2, i, j] + 2.0 * dk[4, i, j] + dk[6, i, j])
-                Dt[i, j] += hs / 6.0 * (dk[1, i, j] + 2.0 * dk[3, i, j] + 2.0 * dk[5, i, j] + dk[7, i, j])
+                Dw[i, j] += hs / 6.0 * (buf[2, i, j] + 2.0 * buf[4, i, j] + 2.0 * buf[6, i, j] + buf[8, i, j])
+                Dt[i, j] += hs / 6.0 * (buf[3, i, j] + 2.0 * buf[5, i, j] + 2.0 * buf[7, i, j] + buf[9, i, j])
     return w, Dw, Dt
 
 
@@ -818,26 +825,35 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
     innov, S3, nis, Y, H : ndarray (m, 3), (m, 3, 3), (m,), (2m,), (2m, 3)
         Outputs, written in place.
     """
+    T = np.empty((3, 3))  # [b×] P_θθ (the products below in _mm's order: the same floating-point operations)
     for i in range(n):
         b = _mv(A, Vo[i])
-        y = np.empty(3)
         for j in range(3):
-            y[j] = Vb[i, j] - b[j]
-            innov[i, j] = y[j]
+            innov[i, j] = Vb[i, j] - b[j]
         Bx = skew(b)
-        S = _mm(_mm(Bx, Ptt), Bx.T.copy())
+        for r in range(3):
+            for q in range(3):
+                t = 0.0
+                for k in range(3):
+                    t += Bx[r, k] * Ptt[k, q]
+                T[r, q] = t
         s2 = sig[i] * sig[i]
         for r in range(3):
             for q in range(3):
-                S3[i, r, q] = S[r, q] + (s2 if r == q else 0.0)
-        v = Vb[i].copy()
-        nis[i] = direction_nis(v, S3[i].copy(), b)
+                t = 0.0
+                for k in range(3):
+                    t += T[r, k] * Bx[q, k]
+                S3[i, r, q] = t + (s2 if r == q else 0.0)
+        v = Vb[i]
+        nis[i] = direction_nis(v, S3[i], b)
         U = tangent_basis(b)
-        G = _mm(U.T.copy(), Bx)
         r2 = direction_residual(v, b, U)
         for r in range(2):
             for j in range(3):
-                H[2 * i + r, j] = G[r, j]
+                t = 0.0
+                for k in range(3):
+                    t += U[k, r] * Bx[k, j]
+                H[2 * i + r, j] = t
             Y[2 * i + r] = r2[r]
 
 

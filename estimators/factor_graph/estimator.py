@@ -1071,7 +1071,7 @@ class FactorGraphEstimator(EstimatorBase):
             kw[0] = rows.k[first_row]
             _fk.residual_weights(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row,
                                  rows.tail, self.info_loss_, self.info_k_[0], self.info_k_[1], rows.r, rows.w_new)
-            return dict(zip(rows.names[first_row:rows.tail], rows.w_new[first_row:rows.tail].tolist()))
+            return dict(zip(rows.names[first_row:rows.tail], rows.w_new[first_row:rows.tail].tolist(), strict=True))
         Rw = R.reshape((1, 3, 3))
         kw = rows.k[first_row:first_row + 1].copy()
         _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
