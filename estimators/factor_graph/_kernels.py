@@ -823,7 +823,7 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
     sig : ndarray (m,)
         Noise σ per row.
     innov, S3, nis, Y, H : ndarray (m, 3), (m, 3, 3), (m,), (2m,), (2m, 3)
-        Outputs, written in place.
+        Outputs, written in place; ``Y`` of length 0 (``H`` (0, 3)): no GNC model (only the GNC solve uses it).
     """
     T = np.empty((3, 3))  # [b×] P_θθ (the products below in _mm's order: the same floating-point operations)
     for i in range(n):
@@ -846,6 +846,8 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
                 S3[i, r, q] = t + (s2 if r == q else 0.0)
         v = Vb[i]
         nis[i] = direction_nis(v, S3[i], b)
+        if Y.shape[0] == 0:  # no GNC model wanted
+            continue
         U = tangent_basis(b)
         r2 = direction_residual(v, b, U)
         for r in range(2):
