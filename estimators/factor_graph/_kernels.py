@@ -60,6 +60,7 @@ quat_to_rotvec = _K.quat_to_rotvec
 held_torque = _K.held_torque
 gravity_gradient = _K.gravity_gradient
 omega_dot = _K.omega_dot
+_omega_dot3 = _K._omega_dot3
 rk4_omega = _K.rk4_omega
 tangent_basis = _K.tangent_basis
 direction_nis = _K.direction_nis
@@ -76,6 +77,8 @@ mekf_propagate_gyro = _K.mekf_propagate_gyro
 torque_jacobians = _K.torque_jacobians
 _dcm = _K._dcm
 _q_from_dcm = _K._q_from_dcm
+robust_weight = _K.robust_weight
+LOSS_NONE = _K.LOSS_NONE
 
 # Below this rotation angle (rad) the SO(3) Jacobians use their Taylor series (the closed forms lose
 # ~ε/θ² relative accuracy; at 1e-4 rad the series' first neglected term is ~1e-17).
@@ -187,8 +190,8 @@ def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
 
     Returns ``(ω, D_ω, D_τ)``: the rate after ``dt`` (3,), ``∂ω/∂ω₀`` (3, 3) and ``∂ω/∂τ`` (3, 3) for the
     held torque ``τ``; stage by stage, ``∂ω̇/∂ω = J⁻¹([(Jω + h)×] − [ω×] J)`` and ``∂ω̇/∂τ = J⁻¹``. The
-    rate stages are :func:`estimators._kernels.omega_dot`'s (the same values as ``rk4_omega``); the
-    derivatives are written into preallocated 3×3 buffers (a handful of allocations per call instead of
+    rate stages are :func:`estimators._kernels.omega_dot`'s scalar form (the same values as ``rk4_omega``); the
+    derivatives are written into one preallocated buffer of 3×3 blocks (six allocations per call instead of
     ~70: this runs twice per prediction and per linearisation).
     """
     hs = dt / substeps
@@ -197,43 +200,49 @@ def rk4_omega_tlm(w0, h0, N_w, tau, J, Jinv, dt, substeps):
     Dt = np.zeros((3, 3))
     h = np.empty(3)
     wt = np.empty(3)
-    M = np.empty((3, 3))
-    dk = np.zeros((8, 3, 3))  # dk1w, dk1t, …, dk4w, dk4t
-    Z = np.zeros((3, 3))
+    buf = np.zeros((10, 3, 3))  # M, Z (zero), dk1w, dk1t, …, dk4w, dk4t
+    M = buf[0]
+    Z = buf[1]
     for s in range(substeps):
         t0 = s * hs
         # stage 1
         for j in range(3):
             h[j] = h0[j] + N_w[j] * t0
-        k1 = omega_dot(w, h, tau, J, Jinv)
+        a0, a1, a2 = _omega_dot3(w[0], w[1], w[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(w, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, Z, Z, 0.0, Jinv, dk[0], dk[1])
+        _tlm_stage(M, Dw, Dt, Z, Z, 0.0, Jinv, buf[2], buf[3])
         # stage 2
+        wt[0] = w[0] + 0.5 * hs * a0
+        wt[1] = w[1] + 0.5 * hs * a1
+        wt[2] = w[2] + 0.5 * hs * a2
         for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k1[j]
             h[j] = h0[j] + N_w[j] * (t0 + 0.5 * hs)
-        k2 = omega_dot(wt, h, tau, J, Jinv)
+        b0, b1, b2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[0], dk[1], 0.5 * hs, Jinv, dk[2], dk[3])
+        _tlm_stage(M, Dw, Dt, buf[2], buf[3], 0.5 * hs, Jinv, buf[4], buf[5])
         # stage 3
-        for j in range(3):
-            wt[j] = w[j] + 0.5 * hs * k2[j]
-        k3 = omega_dot(wt, h, tau, J, Jinv)
+        wt[0] = w[0] + 0.5 * hs * b0
+        wt[1] = w[1] + 0.5 * hs * b1
+        wt[2] = w[2] + 0.5 * hs * b2
+        c0, c1, c2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[2], dk[3], 0.5 * hs, Jinv, dk[4], dk[5])
+        _tlm_stage(M, Dw, Dt, buf[4], buf[5], 0.5 * hs, Jinv, buf[6], buf[7])
         # stage 4
+        wt[0] = w[0] + hs * c0
+        wt[1] = w[1] + hs * c1
+        wt[2] = w[2] + hs * c2
         for j in range(3):
-            wt[j] = w[j] + hs * k3[j]
             h[j] = h0[j] + N_w[j] * (t0 + hs)
-        k4 = omega_dot(wt, h, tau, J, Jinv)
+        d0, d1, d2 = _omega_dot3(wt[0], wt[1], wt[2], h[0], h[1], h[2], tau, J, Jinv)
         _rate_jacobian_into(wt, h, J, Jinv, M)
-        _tlm_stage(M, Dw, Dt, dk[4], dk[5], hs, Jinv, dk[6], dk[7])
-        for j in range(3):
-            w[j] += hs / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        _tlm_stage(M, Dw, Dt, buf[6], buf[7], hs, Jinv, buf[8], buf[9])
+        w[0] += hs / 6.0 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+        w[1] += hs / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        w[2] += hs / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
         for i in range(3):
             for j in range(3):
-                Dw[i, j] += hs / 6.0 * (dk[0, i, j] + 2.0 * dk[2, i, j] + 2.0 * dk[4, i, j] + dk[6, i, j])
-                Dt[i, j] += hs / 6.0 * (dk[1, i, j] + 2.0 * dk[3, i, j] + 2.0 * dk[5, i, j] + dk[7, i, j])
+                Dw[i, j] += hs / 6.0 * (buf[2, i, j] + 2.0 * buf[4, i, j] + 2.0 * buf[6, i, j] + buf[8, i, j])
+                Dt[i, j] += hs / 6.0 * (buf[3, i, j] + 2.0 * buf[5, i, j] + 2.0 * buf[7, i, j] + buf[9, i, j])
     return w, Dw, Dt
 
 
@@ -814,28 +823,39 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
     sig : ndarray (m,)
         Noise σ per row.
     innov, S3, nis, Y, H : ndarray (m, 3), (m, 3, 3), (m,), (2m,), (2m, 3)
-        Outputs, written in place.
+        Outputs, written in place; ``Y`` of length 0 (``H`` (0, 3)): no GNC model (only the GNC solve uses it).
     """
+    T = np.empty((3, 3))  # [b×] P_θθ (the products below in _mm's order: the same floating-point operations)
     for i in range(n):
         b = _mv(A, Vo[i])
-        y = np.empty(3)
         for j in range(3):
-            y[j] = Vb[i, j] - b[j]
-            innov[i, j] = y[j]
+            innov[i, j] = Vb[i, j] - b[j]
         Bx = skew(b)
-        S = _mm(_mm(Bx, Ptt), Bx.T.copy())
+        for r in range(3):
+            for q in range(3):
+                t = 0.0
+                for k in range(3):
+                    t += Bx[r, k] * Ptt[k, q]
+                T[r, q] = t
         s2 = sig[i] * sig[i]
         for r in range(3):
             for q in range(3):
-                S3[i, r, q] = S[r, q] + (s2 if r == q else 0.0)
-        v = Vb[i].copy()
-        nis[i] = direction_nis(v, S3[i].copy(), b)
+                t = 0.0
+                for k in range(3):
+                    t += T[r, k] * Bx[q, k]
+                S3[i, r, q] = t + (s2 if r == q else 0.0)
+        v = Vb[i]
+        nis[i] = direction_nis(v, S3[i], b)
+        if Y.shape[0] == 0:  # no GNC model wanted
+            continue
         U = tangent_basis(b)
-        G = _mm(U.T.copy(), Bx)
         r2 = direction_residual(v, b, U)
         for r in range(2):
             for j in range(3):
-                H[2 * i + r, j] = G[r, j]
+                t = 0.0
+                for k in range(3):
+                    t += U[k, r] * Bx[k, j]
+                H[2 * i + r, j] = t
             Y[2 * i + r] = r2[r]
 
 
@@ -882,6 +902,61 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
         else:
             e = so3_log(_mm(Rm[i].T.copy(), R))
             out[i] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / sig[i]
+
+
+@_jit
+def residual_weights(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, loss, k2, k3, r, w_out):
+    """:func:`residual_norms` into ``r`` and the robust weight of each row at it into ``w_out`` (rows
+    ``head … tail−1``): :func:`estimators._kernels.robust_weight` of ``loss`` with GTSAM's threshold ``k2``
+    (direction rows) or ``k3`` (star rows), the weight ``ρ'(‖ζ‖)/‖ζ‖`` of GTSAM's M-estimator."""
+    residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, r)
+    for i in range(head, tail):
+        w_out[i] = robust_weight(r[i], loss, k2 if dof[i] == 2 else k3)
+
+
+@_jit
+def measurement_information(R, dof, vb, vo, Rm, sig, w, head, tail, w_min, loss, k2, k3, Lam):
+    """Information ``Λ`` (3, 3) on ``δθ`` of the measurement factors in rows ``head … tail−1`` (those with a
+    weight ``w ≥ w_min``, the rows in the graph) of one state, linearised at its attitude ``R`` (``R_ob``) as
+    GTSAM linearises them: ``Λ = Σ ρ_w AᵀA/σ²`` with GTSAM's whitening.
+
+    Direction row (``gtsam.MagFactor1``, scale 1, bias 0): error ``e = Rᵀ v_o − v_b``, Jacobian ``[(Rᵀ v_o)×]``
+    (``Rot3.unrotate``); star row (``PriorFactorRot3`` of ``R_m``): ``e = Log(R_mᵀ R)``, Jacobian
+    ``J_r⁻¹(e)``. Noise ``σ/√w`` (``w`` = 1 unless GNC); robust loss ``loss`` (:data:`estimators._kernels.LOSS_*`)
+    with GTSAM's threshold ``k2`` (2-dof rows) or ``k3`` (3 rows) on the whitened norm ``‖e‖/σ``: the weight
+    ``ρ_w`` = :func:`estimators._kernels.robust_weight` at that norm (``noiseModel.Robust``'s block
+    reweighting of the whitened system, ``√ρ_w`` on rows and right-hand side).
+
+    ``Lam`` (6, 6) is overwritten: ``Λ`` in its attitude block, zeros elsewhere (the information on
+    ``[δθ, δx]`` that :func:`newest_marginal` takes).
+    """
+    for i in range(6):
+        for j in range(6):
+            Lam[i, j] = 0.0
+    for i in range(head, tail):
+        if w[i] < w_min:
+            continue
+        inv = 1.0 / (sig[i] / math.sqrt(w[i]))
+        if dof[i] == 2:
+            a = np.empty(3)
+            for r in range(3):
+                a[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
+            x = (a[0] - vb[i, 0]) * inv
+            y = (a[1] - vb[i, 1]) * inv
+            z = (a[2] - vb[i, 2]) * inv
+            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k2)
+            H = skew(a)
+        else:
+            e = so3_log(_mm(Rm[i].T.copy(), R))
+            x = e[0] * inv
+            y = e[1] * inv
+            z = e[2] * inv
+            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k3)
+            H = right_jacobian_inv(e)
+        c = rw * inv * inv
+        for p in range(3):
+            for q in range(3):
+                Lam[p, q] += c * (H[0, p] * H[0, q] + H[1, p] * H[1, q] + H[2, p] * H[2, q])
 
 
 # --------------------------------------------------------------------------------- GNC

@@ -91,6 +91,9 @@ GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 # A GNC weight below this leaves the factor out of the graph (σ/√w would overflow the whitening).
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
+# losses whose measurement information the marginal recursion computes in _kernels.measurement_information
+_INFO_LOSSES = {"none": _mk.LOSS_NONE, "gnc": _mk.LOSS_NONE, "huber": _mk.LOSS_HUBER, "cauchy": _mk.LOSS_CAUCHY,
+                "tukey": _mk.LOSS_TUKEY}
 _EYE6 = np.eye(6)
 _UNIT6 = gtsam.noiseModel.Unit.Create(6)
 _ZERO6 = np.zeros((6, 6))
@@ -117,7 +120,9 @@ def _check_cached(evaluate: Any, v: gtsam.Values, e: np.ndarray, H: np.ndarray) 
 
 
 def _symbol(c: str, k: int) -> int:
-    return gtsam.symbol(c, k)
+    """``gtsam.symbol(c, k)`` without the call: GTSAM's ``Symbol`` key is the character in the top 8 bits and
+    the index in the low 56 (tested equal)."""
+    return (ord(c) << 56) | int(k)
 
 
 def _q_of_M(R_ob: np.ndarray) -> np.ndarray:
@@ -187,6 +192,15 @@ class _Rows:
             dst[:n] = src[self.head:self.tail]
         self.names = self.names[self.head:self.tail]
         self.head, self.tail = 0, n
+
+    def reserve(self, m: int) -> int:
+        """Make room for ``m`` more rows now (before a step takes row indices, which a later move of the live
+        rows to the front would invalidate); returns how far the live rows moved (0: not at all)."""
+        if self.tail + m <= self.k.shape[0]:
+            return 0
+        shift = self.head
+        self._make_room()
+        return shift
 
     def append(self, k: int, name: str, dof: int, sig: float, w: float, vb: np.ndarray | None = None,
                vo: np.ndarray | None = None, Rm: np.ndarray | None = None) -> int:
@@ -365,6 +379,10 @@ class FactorGraphEstimator(EstimatorBase):
         self.robust_ = self.loss not in ("none",)
         self.gnc_ = self.loss == "gnc"
         self.mest_ = {m: m_estimator(self.loss, self.gamma_, m) for m in (2, 3)}
+        # the measurement information of the marginal recursion in a kernel for the losses whose weight
+        # estimators._kernels.robust_weight computes (GTSAM's threshold k = γ√m); GTSAM's linearisation otherwise
+        self.info_loss_ = _INFO_LOSSES.get(self.loss)
+        self.info_k_ = (self.gamma_ * math.sqrt(2.0), self.gamma_ * math.sqrt(3.0))
         self.surrogate_ = GNC_SURROGATES[self.gnc_surrogate]
 
     def _make_smoother(self) -> Any:
@@ -408,12 +426,16 @@ class FactorGraphEstimator(EstimatorBase):
         self.innov_ = np.zeros((_MAX_ROWS, 3))
         self.S3_ = np.zeros((_MAX_ROWS, 3, 3))
         self.nis_ = np.zeros(_MAX_ROWS)
-        self.Y_ = np.zeros(2 * _MAX_ROWS + 1)
-        self.H_ = np.zeros((2 * _MAX_ROWS + 1, 3))
+        m_gnc = 2 * _MAX_ROWS + 1 if self.gnc_ else 0  # the GNC solve's linear model (none without GNC)
+        self.Y_ = np.zeros(m_gnc)
+        self.H_ = np.zeros((m_gnc, 3))
         self.rows_ = _Rows()
         self.Rwin_ = np.zeros((64, 3, 3))
         self.kwin_ = np.zeros(64, dtype=np.int64)
         self.step_out_ = np.zeros(_fk.STEP_OUT)
+        self.Lam_ = np.zeros((6, 6))  # the marginal recursion's measurement information (newest state)
+        self.Rw1_ = np.zeros((1, 3, 3))  # the published weights' attitude and step index (one state)
+        self.kw1_ = np.zeros(1, dtype=np.int64)
         o = self.step_out_
         self.step_views_ = (o[_fk.STEP_Q:_fk.STEP_Q + 4], o[_fk.STEP_X:_fk.STEP_X + 3],
                             o[_fk.STEP_P:_fk.STEP_P + 36].reshape((6, 6)),
@@ -511,7 +533,7 @@ class FactorGraphEstimator(EstimatorBase):
                                   self.sig_, n, self.innov_, self.S3_, self.nis_, self.Y_, self.H_)
 
     def _update_isam2(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                      meas_graph: gtsam.NonlinearFactorGraph, st: _State, new_state: bool, first_row: int,
+                      meas_graph: gtsam.NonlinearFactorGraph | None, st: _State, new_state: bool, first_row: int,
                       cutoff: float, smoothed: list) -> tuple[gtsam.Rot3, np.ndarray, np.ndarray]:
         """One iSAM2 update with the step's factors, the estimate of the newest state, its marginal, and the
         marginalisation of the states older than ``cutoff`` (see the module docstring): returns
@@ -544,9 +566,15 @@ class FactorGraphEstimator(EstimatorBase):
         if exact or (new_state and (self.lin_ is lin_before or self.Qd_ is None)):
             P_k = self._marginal(st)
         else:
-            Lam = np.zeros((6, 6))
-            if meas_graph.size() > 0:
-                Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
+            Lam = self.Lam_
+            if meas_graph is None:  # the step's rows at the new state's linearisation point (= theta_)
+                _fk.measurement_information(self.lin_R_, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, rows.w,
+                                            first_row, rows.tail, W_MIN, self.info_loss_, self.info_k_[0],
+                                            self.info_k_[1], Lam)
+            else:
+                Lam[:] = 0.0
+                if meas_graph.size() > 0:
+                    Lam[:3, :3] = meas_graph.linearize(values if new_state else self.theta_).hessian()[0]
             if new_state:
                 H1, H2, H3, H4 = self.lin_
                 Qd = self.Qd_
@@ -828,7 +856,7 @@ class FactorGraphEstimator(EstimatorBase):
         if dt < 0.0:
             raise ValueError(f"meas.t_s: {meas.t_s} is earlier than the previous step's {self.t_}")
         A_oi = np.ascontiguousarray(meas.A_oi, dtype=float)
-        if not math.isfinite(float(A_oi.sum())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
+        if not math.isfinite(sum(A_oi.ravel().tolist())):  # NaN or ±inf anywhere (|entries| ≤ 1: no overflow)
             raise ValueError("meas.A_oi: must be finite")
         used, rejected = usable_directions(meas)
         g_now = self.g_prev_
@@ -905,16 +933,16 @@ class FactorGraphEstimator(EstimatorBase):
             self.newest_ = st
         else:
             st = self.newest_
-        names = []
         innovations: dict[str, np.ndarray] = {}
         S: dict[str, np.ndarray] = {}
         nis: dict[str, float] = {}
-        for i in range(n):
-            nm = used[i][0]
-            names.append(nm)
-            innovations[nm] = self.innov_[i].copy()
-            S[nm] = self.S3_[i].copy()
-            nis[nm] = float(self.nis_[i])
+        if n:  # one copy of each buffer (rows of it per sensor) and the NIS as Python floats
+            inn, S3, nis_n = self.innov_[:n].copy(), self.S3_[:n].copy(), self.nis_[:n].tolist()
+            for i in range(n):
+                nm = used[i][0]
+                innovations[nm] = inn[i]
+                S[nm] = S3[i]
+                nis[nm] = nis_n[i]
         star_sigma = float(meas.star_sigma)
         if star_q is not None:
             q_conj = np.array([-q_pred[0], -q_pred[1], -q_pred[2], q_pred[3]])
@@ -923,15 +951,19 @@ class FactorGraphEstimator(EstimatorBase):
             innovations["star"] = y
             S["star"] = S_st
             nis["star"] = float(y @ np.linalg.solve(S_st, y))
-            names.append("star")
         # ---------------------------------------------------------------- measurement factors
         w_new = self._gnc_step(n, star_q is not None, P_pred, star_sigma, innovations.get("star")) if self.gnc_ \
             else None
         rows = self.rows_
+        # room for the step's rows first: first_row (and a keyframe's pending first row) stay valid
+        shift = rows.reserve(_MAX_ROWS)
+        if shift and self.pending_first_row_ >= 0:
+            self.pending_first_row_ -= shift
         first_row = rows.tail
         if between:
             self._between_rows(st, used, n, star_q, star_sigma, q_pred, A_oi, t)
-        meas_graph = gtsam.NonlinearFactorGraph() if isam and not between else None  # the step's own factors
+        # the step's own factors, for the marginal recursion's information when no kernel computes it
+        meas_graph = gtsam.NonlinearFactorGraph() if isam and not between and self.info_loss_ is None else None
         for i in range(0 if between else n):
             nm, v_b, v_o, s = used[i]
             w = 1.0 if w_new is None else float(w_new[i])
@@ -939,7 +971,7 @@ class FactorGraphEstimator(EstimatorBase):
             if w >= W_MIN:
                 f = self._direction_factor(st.kx, v_b, v_o, s, w)
                 graph.add(f)
-                if isam:
+                if meas_graph is not None:
                     meas_graph.add(f)
         if star_q is not None and not between:
             w = 1.0 if w_new is None else float(w_new[n])
@@ -947,7 +979,7 @@ class FactorGraphEstimator(EstimatorBase):
             if w >= W_MIN:
                 f = self._row_factor(j, st.kx)
                 graph.add(f)
-                if isam:
+                if meas_graph is not None:
                     meas_graph.add(f)
         if between:  # no update: publish the prediction (the measurements enter at the next keyframe)
             return self._publish_between(st, meas, n_gg, A_oi, g_now, q_pred, x_pred, P_pred, first_row,
@@ -1044,6 +1076,13 @@ class FactorGraphEstimator(EstimatorBase):
         rows = self.rows_
         if self.gnc_:
             return {rows.name(i): float(rows.w[i]) for i in range(first_row, rows.tail)}
+        if self.info_loss_ is not None:  # the weight in the kernel (estimators._kernels.robust_weight)
+            Rw, kw = self.Rw1_, self.kw1_
+            Rw[0] = R
+            kw[0] = rows.k[first_row]
+            _fk.residual_weights(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row,
+                                 rows.tail, self.info_loss_, self.info_k_[0], self.info_k_[1], rows.r, rows.w_new)
+            return dict(zip(rows.names[first_row:rows.tail], rows.w_new[first_row:rows.tail].tolist(), strict=True))
         Rw = R.reshape((1, 3, 3))
         kw = rows.k[first_row:first_row + 1].copy()
         _fk.residual_norms(Rw, kw, rows.k, rows.dof, rows.vb, rows.vo, rows.Rm, rows.sig, first_row, rows.tail,
