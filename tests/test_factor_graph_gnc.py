@@ -88,15 +88,32 @@ def faulted():
     return cases()
 
 
+#: Runs whose stored outputs are comparable only up to the first row-buffer move: the stored implementation lost
+#: the factor slots of the step that moved the buffer, so a later re-weighting of those rows added the new factor
+#: without removing the old one (counted twice); the Geman-McClure surrogate re-weighs on most steps, so it
+#: departs there (measured: first difference > 1e-12 rad at step 42, the first move; 5e-4 rad at most after it).
+#: The TLS runs re-weigh those rows rarely and match over the whole run.
+REWEIGHED_AT_MOVES = ("spikes_gm",)
+
+
 def test_outputs_match_the_stored_reference(faulted):
     """Attitude, rate, covariance and every GNC weight of fg-gnc on the three faulted runs equal the outputs of the
     implementation before the shortcuts (tolerances above); the runs do reject rows (else the window pass would
     have nothing to re-weigh)."""
-    ref = np.load(REFERENCE)
+    stored = np.load(REFERENCE)
     for case, (tel, changes) in faulted.items():
         out = outputs(tel, changes)
-        keys = sorted(k.split(":", 1)[1] for k in ref.files if k.startswith(f"{case}:"))
+        keys = sorted(k.split(":", 1)[1] for k in stored.files if k.startswith(f"{case}:"))
+        ref = {f"{case}:{k}": stored[f"{case}:{k}"] for k in keys}
         assert sorted(out) == keys, case
+        need = 10  # rows GNC must have rejected in the compared steps (else the window pass has nothing to re-weigh)
+        if case in REWEIGHED_AT_MOVES:  # compare up to the first row-buffer move (see REWEIGHED_AT_MOVES)
+            first = min(int(np.argmax(np.isnan(ref[f"{case}:{k}"]) & ~np.isnan(out[k])))
+                        for k in keys if k.startswith("weight_"))
+            assert first > 30, (case, first)  # a move leaves ≥ 32 free rows of ≥ 64
+            ref = {f"{case}:{k}": ref[f"{case}:{k}"][:first] for k in keys}
+            out = {k: v[:first] for k, v in out.items()}
+            need = 1  # ~40 steps with spikes at 10 % per step and sensor
         att = np.deg2rad(attitude_error_deg(ref[f"{case}:q_bo"], out["q_bo"]))
         assert att.max() < REF_ATT_RAD, (case, att.max())
         assert np.abs(out["omega"] - ref[f"{case}:omega"]).max() < REF_OMEGA_RAD_S, case
@@ -106,11 +123,19 @@ def test_outputs_match_the_stored_reference(faulted):
         rejected = 0
         for k in (k for k in keys if k.startswith("weight_")):
             a, b = ref[f"{case}:{k}"], out[k]
+            # the stored run (main at 0eed7fe) lost the weights of the steps whose rows moved the row buffer (a
+            # stale row index, fixed since: tests/test_factor_graph.py::test_every_step_publishes_its_weights_when
+            # _the_row_buffer_moves); there a weight in [0, 1] must be published now. A move leaves ≥ 32 free rows
+            # (of ≥ 64) and a step adds ≤ 5: at most one such step in 6
+            lost = np.isnan(a) & ~np.isnan(b)
+            assert lost.sum() <= a.shape[0] // 6, (case, k)
+            assert np.all((b[lost] >= 0.0) & (b[lost] <= 1.0)), (case, k)
+            a = np.where(lost, b, a)
             assert np.array_equal(np.isnan(a), np.isnan(b)), (case, k)
             used = ~np.isnan(a)
             assert np.all(np.abs(b[used] - a[used]) < REF_REL), (case, k)
             rejected += int(np.sum(a[used] < 0.5))
-        assert rejected >= 10, (case, rejected)  # GNC rejected rows in this run
+        assert rejected >= need, (case, rejected)  # GNC rejected rows in this run
 
 
 def test_window_pass_equals_isam2s_estimates(faulted, monkeypatch):

@@ -431,7 +431,6 @@ class FactorGraphEstimator(EstimatorBase):
         self.H_ = np.zeros((m_gnc, 3))
         self.rows_ = _Rows()
         self.Rwin_ = np.zeros((64, 3, 3))
-        self.kwin_ = np.zeros(64, dtype=np.int64)
         self.step_out_ = np.zeros(_fk.STEP_OUT)
         self.Lam_ = np.zeros((6, 6))  # the marginal recursion's measurement information (newest state)
         self.Rw1_ = np.zeros((1, 3, 3))  # the published weights' attitude and step index (one state)
