@@ -22,9 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.metadata
-import json
-import platform
-import subprocess
 import sys
 from pathlib import Path
 
@@ -85,20 +82,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--gyro-steps", type=int, default=150)
     a = p.parse_args(argv)
     out = make(a.steps, a.gyro_steps)
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "estimators"],
-                                    capture_output=True, text=True, check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown", True
-    meta = {"commit": commit, "estimators_dirty": dirty, "steps": a.steps, "gyro_steps": a.gyro_steps,
-            "python": platform.python_version(), "numpy": np.__version__, "gtsam": importlib.metadata.version("gtsam"),
-            "command": "python tools/fg_reference.py " + " ".join(argv if argv is not None else sys.argv[1:])}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(a.out, meta=np.array(json.dumps(meta)), **out)
-    print(json.dumps(meta))
-    print(f"wrote {a.out} ({a.out.stat().st_size / 1024:.0f} kB, {len(out)} arrays)")
+    from reference_file import write_reference  # tools/reference_file.py (this script's folder)
+
+    command = "python tools/fg_reference.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    write_reference(a.out, out, ROOT, command, steps=a.steps, gyro_steps=a.gyro_steps,
+                    gtsam=importlib.metadata.version("gtsam"))
 
 
 if __name__ == "__main__":
