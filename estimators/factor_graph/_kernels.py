@@ -860,6 +860,27 @@ def predicted_innovations(A, Ptt, Vb, Vo, sig, n, innov, S3, nis, Y, H):
 
 
 @_jit
+def row_error(R, dof, vb, vo, Rm):
+    """The error of one measurement factor at the attitude ``R`` (``R_ob``) of its state: ``(e, a)`` (3,), (3,).
+
+    Direction row (``dof`` 2, ``gtsam.MagFactor1`` with scale 1, bias 0): ``a = Rᵀ v_o`` (``Rot3.unrotate``) and
+    the chordal error ``e = a − v_b`` (unit ``v_b`` body, unit ``v_o`` ORC); star row (``dof`` 3,
+    ``PriorFactorRot3`` of the measured ``R_ob`` ``Rm``): ``e = Log(Rmᵀ R)`` and ``a = e``. The one place the
+    rows' errors are formed (:func:`residual_norms`, :func:`measurement_information`)."""
+    if dof == 2:
+        a = np.empty(3)
+        for r in range(3):
+            a[r] = R[0, r] * vo[0] + R[1, r] * vo[1] + R[2, r] * vo[2]
+        e = np.empty(3)
+        e[0] = a[0] - vb[0]
+        e[1] = a[1] - vb[1]
+        e[2] = a[2] - vb[2]
+        return e, a
+    e = so3_log(_mm(Rm.T.copy(), R))
+    return e, e
+
+
+@_jit
 def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
     """Whitened residual norm ``‖ζ‖`` of the measurement factors in rows ``head … tail−1`` at the attitude of
     their state.
@@ -889,19 +910,8 @@ def residual_norms(R_win, k_win, row_k, dof, vb, vo, Rm, sig, head, tail, out):
     for i in range(head, tail):
         while k_win[j] != row_k[i]:
             j += 1
-        R = R_win[j]
-        if dof[i] == 2:
-            b = np.empty(3)
-            for r in range(3):
-                b[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
-            v = vb[i]
-            x = b[0] - v[0]
-            y = b[1] - v[1]
-            z = b[2] - v[2]
-            out[i] = math.sqrt(x * x + y * y + z * z) / sig[i]
-        else:
-            e = so3_log(_mm(Rm[i].T.copy(), R))
-            out[i] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / sig[i]
+        e, _ = row_error(R_win[j], dof[i], vb[i], vo[i], Rm[i])
+        out[i] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / sig[i]
 
 
 @_jit
@@ -937,22 +947,13 @@ def measurement_information(R, dof, vb, vo, Rm, sig, w, head, tail, w_min, loss,
         if w[i] < w_min:
             continue
         inv = 1.0 / (sig[i] / math.sqrt(w[i]))
-        if dof[i] == 2:
-            a = np.empty(3)
-            for r in range(3):
-                a[r] = R[0, r] * vo[i, 0] + R[1, r] * vo[i, 1] + R[2, r] * vo[i, 2]
-            x = (a[0] - vb[i, 0]) * inv
-            y = (a[1] - vb[i, 1]) * inv
-            z = (a[2] - vb[i, 2]) * inv
-            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k2)
-            H = skew(a)
-        else:
-            e = so3_log(_mm(Rm[i].T.copy(), R))
-            x = e[0] * inv
-            y = e[1] * inv
-            z = e[2] * inv
-            rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss, k3)
-            H = right_jacobian_inv(e)
+        e, a = row_error(R, dof[i], vb[i], vo[i], Rm[i])
+        x = e[0] * inv
+        y = e[1] * inv
+        z = e[2] * inv
+        rw = 1.0 if loss == LOSS_NONE else robust_weight(math.sqrt(x * x + y * y + z * z), loss,
+                                                         k2 if dof[i] == 2 else k3)
+        H = skew(a) if dof[i] == 2 else right_jacobian_inv(e)
         c = rw * inv * inv
         for p in range(3):
             for q in range(3):

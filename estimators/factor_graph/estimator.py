@@ -78,6 +78,7 @@ from estimators.factor_graph.robust import (
     m_estimator,
     noise_model,
 )
+from estimators.mekf import LOSSES as KERNEL_LOSSES
 from estimators.mekf import TORQUE_PSD_NM2S
 from testbed import kernels as _tk
 from testbed.interfaces import Controls, Estimate, Measurements
@@ -92,8 +93,7 @@ GNC_SURROGATES = {"gm": _fk.GNC_GM, "tls": _fk.GNC_TLS}
 W_MIN = 1e-6
 _MAX_ROWS = 5  # four direction sensors + the star tracker
 # losses whose measurement information the marginal recursion computes in _kernels.measurement_information
-_INFO_LOSSES = {"none": _mk.LOSS_NONE, "gnc": _mk.LOSS_NONE, "huber": _mk.LOSS_HUBER, "cauchy": _mk.LOSS_CAUCHY,
-                "tukey": _mk.LOSS_TUKEY}
+_INFO_LOSSES = {**KERNEL_LOSSES, "gnc": _mk.LOSS_NONE}  # the MEKF's loss name → kernel id; GNC weights: L2
 _EYE6 = np.eye(6)
 _UNIT6 = gtsam.noiseModel.Unit.Create(6)
 _ZERO6 = np.zeros((6, 6))
@@ -1096,12 +1096,7 @@ class FactorGraphEstimator(EstimatorBase):
         their own."""
         if w != 1.0:
             return gtsam.noiseModel.Isotropic.Sigma(dof, s / math.sqrt(w))
-        key = ("gnc", dof, s)
-        nm = self.noise_.get(key)
-        if nm is None:
-            nm = gtsam.noiseModel.Isotropic.Sigma(dof, s)
-            self.noise_[key] = nm
-        return nm
+        return self._noise(s, dof)  # GNC has no GTSAM M-estimator: the cached isotropic model
 
     def _gnc_step(self, n: int, star: bool, P_pred: np.ndarray, star_sigma: float,
                   star_innov: np.ndarray | None) -> np.ndarray:
