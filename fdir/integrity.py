@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from estimators._base import EstimatorBase
 from fdir.recovery import exclude_sensors
 from testbed.attitude import attitude_error, quat_to_dcm, skew
 from testbed.interfaces import Controls, Estimate, Measurements
@@ -277,7 +278,7 @@ def separation_covariance(P0: np.ndarray, Pj: np.ndarray, C0j: np.ndarray | None
     return 0.5 * (D + D.T)
 
 
-class SolutionSeparationBank:
+class SolutionSeparationBank(EstimatorBase):
     """A bank of one all-in-view estimator and one sub-estimator per excluded sensor (an ``Estimator``).
 
     The all-in-view estimator's estimate is published, with ``extra`` holding the integrity quantities of the
@@ -351,9 +352,6 @@ class SolutionSeparationBank:
         all-in-view member keeps the base estimator's. ``None``: every member the same.
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "separation", "inflation", "systematic",
-               "albedo_head", "sub_params", "second_order_per_rad")
-
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None, separation: str = "cross",
                  inflation: dict[str, float] | None = None,
@@ -370,16 +368,6 @@ class SolutionSeparationBank:
         self.albedo_head = albedo_head
         self.sub_params = sub_params
         self.second_order_per_rad = second_order_per_rad
-
-    def get_params(self, deep: bool = False) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self._PARAMS}
-
-    def set_params(self, **params: Any) -> SolutionSeparationBank:
-        for k, v in params.items():
-            if k not in self._PARAMS:
-                raise ValueError(f"SolutionSeparationBank: unknown parameter {k!r} (known: {', '.join(self._PARAMS)})")
-            setattr(self, k, v)
-        return self
 
     def _member(self, excluded: str | None = None) -> Any:
         from estimators._base import clone

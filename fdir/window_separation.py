@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 
+from estimators._base import EstimatorBase
 from fdir.integrity import (
     AlbedoHead,
     IntegrityBudget,
@@ -165,7 +166,7 @@ def _graph_of(e: Any) -> Any:
     return g
 
 
-class WindowSeparation:
+class WindowSeparation(EstimatorBase):
     """Solution separation of a factor graph's sliding window (an ``Estimator``; see the module docstring).
 
     Publishes the all-in-view estimate of ``estimator`` with, in ``Estimate.extra``, the quantities of
@@ -198,8 +199,6 @@ class WindowSeparation:
         ``"albedo"`` term (passed to the companion; the window rows use the same Jacobian).
     """
 
-    _PARAMS = ("estimator", "sensors", "budget", "inertia_kg_m2", "systematic", "companion", "albedo_head")
-
     def __init__(self, estimator: Any, sensors: tuple[str, ...] = ("sun_fine", "sun_coarse", "nadir", "mag"),
                  budget: IntegrityBudget | None = None, inertia_kg_m2: Any = None,
                  systematic: dict[str, dict[str, float]] | None = None, companion: str | None = None,
@@ -211,16 +210,6 @@ class WindowSeparation:
         self.systematic = systematic
         self.albedo_head = albedo_head
         self.companion = companion
-
-    def get_params(self, deep: bool = False) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self._PARAMS}
-
-    def set_params(self, **params: Any) -> WindowSeparation:
-        for k, v in params.items():
-            if k not in self._PARAMS:
-                raise ValueError(f"WindowSeparation: unknown parameter {k!r} (known: {', '.join(self._PARAMS)})")
-            setattr(self, k, v)
-        return self
 
     def reset(self, t_s: float, q_bo: np.ndarray, omega_bi_b: np.ndarray, P0: np.ndarray) -> None:
         import estimators
